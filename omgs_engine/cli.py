@@ -1,0 +1,122 @@
+"""``omgs``: the engine's command line (offline runs, evaluation, synthetic data, weights, benchmarks).
+
+Each sub-command's work lives in its own module; this file only parses arguments and dispatches (imports are lazy so
+``omgs --help`` stays fast).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="YAML config file (defaults: the paper's values on CPU backends)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config value, e.g. --set mapping.final_iterations=100 (repeatable)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="omgs", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("run", help="run the whole system offline on a dataset")
+    p.add_argument("--data", required=True,
+                   help="tum:PATH | 7scenes:PATH | replica:PATH | scannet:PATH | video:FILE | images:DIR | synthetic:SEED")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--max-frames", type=int, default=None, help="use only the first N frames")
+    p.add_argument("--stride", type=int, default=1, help="use every N-th frame")
+    p.add_argument("--size", default=None, help="tracking resolution WxH (default: config)")
+    p.add_argument("--no-progress", action="store_true")
+    _add_config_args(p)
+    p.set_defaults(_handler="omgs_engine.run:cmd_run")
+
+    p = sub.add_parser("eval", help="evaluate a trajectory (and renders / labels) against ground truth")
+    p.add_argument("--gt", required=True, help="ground-truth trajectory (TUM format) or a dataset spec such as tum:PATH")
+    p.add_argument("--est", required=True, help="estimated trajectory (TUM format)")
+    p.add_argument("--align", choices=["sim3", "se3", "none"], default="sim3")
+    p.add_argument("--max-dt", type=float, default=0.02, help="timestamp association tolerance, seconds")
+    p.add_argument("--renders", default=None, help="folder of rendered PNGs named like the GT rgb files")
+    p.add_argument("--labels", default=None, help="folder of predicted label PNGs (for mIoU)")
+    p.add_argument("--out", default=None, help="folder for report.json and trajectory.png")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.set_defaults(_handler="omgs_engine.eval.cli:cmd_eval")
+
+    p = sub.add_parser("synth", help="write a procedural synthetic scene with exact ground truth (TUM layout)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--size", default="320x240", help="WxH")
+    p.add_argument("--objects", type=int, default=6)
+    p.add_argument("--out", required=True)
+    p.set_defaults(_handler="omgs_engine.datasets.synthetic:cmd_synth")
+
+    p = sub.add_parser("weights", help="list model weights omgs can use, or fetch one (needs internet)")
+    wsub = p.add_subparsers(dest="weights_command")
+    p.add_argument("--weights-dir", default=None, help="weights folder (default: config weights_dir / OMGS_WEIGHTS_DIR)")
+    p.add_argument("--json", action="store_true")
+    pf = wsub.add_parser("fetch", help="download one model from its official location, sha256-checked, resumable")
+    pf.add_argument("name")
+    pf.add_argument("--url", default=None, help="override the download URL (mirrors)")
+    pf.add_argument("--sha256", default=None, help="override the expected sha256")
+    pf.add_argument("--weights-dir", dest="weights_dir_fetch", default=None)
+    p.set_defaults(_handler="omgs_engine.weights:cmd_weights")
+
+    p = sub.add_parser("config", help="print the default configuration (or a loaded one) as YAML")
+    _add_config_args(p)
+    p.set_defaults(_handler="omgs_engine.cli:cmd_config")
+
+    bench = sub.add_parser("bench", help="benchmarks (print numbers, assert nothing)")
+    bsub = bench.add_subparsers(dest="bench_command", required=True)
+
+    p = bsub.add_parser("render", help="splatter forward/backward time and memory")
+    p.add_argument("--gaussians", type=int, nargs="+", default=[5000, 20000, 50000])
+    p.add_argument("--size", nargs="+", default=["160x120", "320x240"], help="WxH (several allowed)")
+    p.add_argument("--feature-dim", type=int, default=16)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--backend", choices=["auto", "torch", "gsplat"], default="auto")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(_handler="omgs_engine.bench.render:cmd_bench_render")
+
+    p = bsub.add_parser("track", help="tracking only: fps and ATE")
+    p.add_argument("--data", required=True)
+    p.add_argument("--frontend", choices=["classical", "mast3r"], default="classical")
+    p.add_argument("--size", default="320x240")
+    p.add_argument("--max-frames", type=int, default=None)
+    p.add_argument("--out", default=None)
+    p.add_argument("--json", action="store_true")
+    _add_config_args(p)
+    p.set_defaults(_handler="omgs_engine.bench.track:cmd_bench_track")
+
+    p = bsub.add_parser("semantics", help="oracle-encoder text queries on a synthetic scene, full model + ablations")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--settings", nargs="+", default=None, help="subset of settings to run")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(_handler="omgs_engine.bench.semantics:cmd_bench_semantics")
+
+    return parser
+
+
+def cmd_config(args: argparse.Namespace) -> int:
+    import yaml
+
+    from .config import load_config
+
+    cfg = load_config(args.config, args.overrides)
+    sys.stdout.write(yaml.safe_dump(cfg.model_dump(), sort_keys=False))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    module_name, func_name = args._handler.split(":")
+    handler = getattr(importlib.import_module(module_name), func_name)
+    try:
+        return int(handler(args) or 0)
+    except (FileNotFoundError, ValueError) as exc:  # user errors: one clear line, no traceback
+        print(f"omgs {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,243 @@
+"""Typed configuration tree for the engine.
+
+Every knob of omgs lives here as a pydantic model whose defaults are the paper's values (OpenMonoGS-SLAM, Sec. 4 and
+the implementation details). The same models validate per-session overrides arriving over HTTP, so unknown keys are
+an error everywhere (``extra="forbid"``), never silently ignored.
+
+Load from YAML with :func:`load_config`, apply ``a.b.c=value`` overrides with :func:`apply_overrides`, or merge a nested
+dict with :meth:`OmgsConfig.merged`.
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class _Cfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Tracking
+# --------------------------------------------------------------------------------------------------------------------
+
+
+class ClassicalTrackingConfig(_Cfg):
+    """Classical monocular frontend (the CPU default; needs no learned weights)."""
+
+    max_features: int = Field(800, ge=50, description="corners kept per frame")
+    min_feature_distance: float = Field(8.0, gt=0, description="minimum pixel distance between detected corners")
+    klt_window: int = Field(21, ge=5, description="pyramidal KLT window size in pixels")
+    klt_levels: int = Field(3, ge=0, description="pyramid levels for KLT")
+    init_min_parallax_deg: float = Field(1.5, gt=0, description="median parallax needed to initialise")
+    init_min_inliers: int = Field(60, ge=8)
+    pnp_reprojection_px: float = Field(2.0, gt=0, description="RANSAC threshold of PnP in pixels")
+    min_tracked_points: int = Field(30, ge=6, description="below this many PnP inliers the frame is lost")
+    keyframe_min_tracked_ratio: float = Field(0.6, gt=0, le=1, description="new keyframe when tracked/ref falls below")
+    keyframe_min_parallax_deg: float = Field(3.0, gt=0)
+    keyframe_max_interval: int = Field(20, ge=1, description="a keyframe at least every N frames")
+    ba_window: int = Field(8, ge=2, description="keyframes in the local bundle adjustment")
+    ba_iterations: int = Field(20, ge=1)
+    huber_px: float = Field(2.0, gt=0, description="robust loss scale of bundle adjustment, pixels")
+    dense: bool = Field(True, description="dense pointmaps by plane-sweep stereo between keyframes")
+    dense_depth_planes: int = Field(48, ge=8)
+    dense_downscale: int = Field(2, ge=1, description="dense stereo runs at 1/N resolution")
+
+
+class Mast3rTrackingConfig(_Cfg):
+    """The paper's tracking path (MASt3R-SLAM); needs the MASt3R checkpoint and, for speed, a GPU."""
+
+    checkpoint: str | None = Field(None, description="path to MASt3R_ViTLarge_BaseDecoder_512_catmlpdpt_metric.pth; "
+                                   "relative paths are resolved against the weights folder")
+    image_size: int = Field(512, description="long side of the network input (512 or 224)")
+    match_iterations: int = Field(10, ge=1, description="iterative projective matching steps")
+    match_refine_radius: int = Field(3, ge=0, description="descriptor refinement window radius, pixels")
+    match_max_dist: float = Field(0.1, gt=0, description="3D distance beyond which a match is rejected (relative)")
+    min_match_conf: float = Field(1.5, description="matches need Q > this")
+    min_valid_fraction: float = Field(0.05, description="under this fraction of valid matches: lost")
+    keyframe_threshold: float = Field(0.333, description="new keyframe when min(match, unique fraction) < this")
+    huber: float = Field(1.345, gt=0)
+    gn_iterations: int = Field(10, ge=1)
+    use_distance_residual: bool = True
+    retrieval_checkpoint: str | None = Field(None, description="optional retrieval model; default pooled encoder features")
+    loop_candidates: int = Field(3, ge=0)
+    loop_min_similarity: float = Field(0.5)
+    backend_iterations: int = Field(10, ge=1)
+
+
+class TrackingConfig(_Cfg):
+    frontend: Literal["classical", "mast3r"] = "classical"
+    classical: ClassicalTrackingConfig = ClassicalTrackingConfig()
+    mast3r: Mast3rTrackingConfig = Mast3rTrackingConfig()
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Mapping
+# --------------------------------------------------------------------------------------------------------------------
+
+
+class DensifyConfig(_Cfg):
+    """3DGS adaptive density control (for sparse initialisations; off on the MASt3R path, as in the paper)."""
+
+    enabled: bool | None = Field(None, description="None: on for the classical frontend, off for MASt3R")
+    interval: int = Field(100, ge=1, description="iterations between density control steps")
+    grad_threshold: float = Field(0.0002, gt=0, description="view-space positional gradient threshold")
+    percent_dense: float = Field(0.01, gt=0, description="clone below / split above this fraction of scene extent")
+    max_gaussians: int = Field(300_000, ge=1000)
+
+
+class MappingConfig(_Cfg):
+    renderer: Literal["auto", "torch", "gsplat"] = Field("auto", description="auto: gsplat on CUDA, torch otherwise")
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    map_resolution: int = Field(160, ge=32, description="long side of images used for mapping (CPU default); "
+                                "the GPU path uses the tracking resolution")
+    iterations_per_keyframe: int = Field(30, ge=0)
+    mapping_frame_every: int = Field(10, ge=1, description="a mapping frame every N frames when no keyframe was made")
+    window_keyframes: int = Field(8, ge=1, description="recent keyframes in each mapping window")
+    random_past_keyframes: int = Field(2, ge=0)
+    final_iterations: int = Field(300, ge=0, description="final refinement over all keyframes (paper: 30k on a GPU)")
+    ssim_lambda: float = Field(0.2, ge=0, le=1, description="L_rgb = (1-l) L1 + l (1 - SSIM)")
+    isotropic_weight: float = Field(10.0, ge=0, description="isotropic-scale regulariser weight (0 disables)")
+    exposure_compensation: bool = True
+    confidence_threshold: float = Field(0.0, ge=0, description="pointmap pixels with confidence <= this are dropped")
+    voxel_size: float = Field(0.0, ge=0, description="de-duplication voxel; 0 = from pixel footprint")
+    pixel_stride: int = Field(1, ge=1, description="keep one pointmap pixel in stride x stride")
+    prune_opacity: float = Field(0.005, ge=0, le=1)
+    prune_screen_fraction: float = Field(0.1, gt=0, description="prune Gaussians larger than this fraction of the view")
+    lr_means: float = 0.00016
+    lr_quats: float = 0.001
+    lr_scales: float = 0.005
+    lr_opacities: float = 0.05
+    lr_colors: float = 0.0025
+    lr_features: float = 0.0025
+    lr_exposure: float = 0.001
+    densify: DensifyConfig = DensifyConfig()
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Semantics
+# --------------------------------------------------------------------------------------------------------------------
+
+
+class SemanticsConfig(_Cfg):
+    enabled: bool = True
+    feature_dim: int = Field(16, ge=2, le=256, description="d: per-Gaussian semantic feature")
+    scale_levels: int = Field(4, ge=1, description="S")
+    sample_pixels: int = Field(2000, ge=16, description="|P|")
+    weight_rgb: float = Field(1.0, ge=0)
+    weight_corr: float = Field(0.05, ge=0)
+    weight_lang: float = Field(0.05, ge=0)
+    segmenter: Literal["graph", "sam"] = Field("graph", description="graph: CPU multi-scale stand-in for SAM")
+    sam_path: str | None = Field(None, description="local folder of a transformers SAM model")
+    sam_points_per_side: int = Field(32, ge=1)
+    sam_pred_iou_thresh: float = 0.88
+    sam_stability_thresh: float = 0.95
+    encoder: Literal["none", "clip", "siglip"] = Field("none", description="image-text model; none disables text queries")
+    encoder_path: str | None = Field(None, description="local folder of a transformers CLIP / SigLIP model")
+    memory_tau: float = Field(0.9, gt=-1, le=1, description="tau_m: append when cos to every entry is below")
+    memory_max: int = Field(4096, ge=1, description="bank size bound; see MemoryBank for the eviction policy")
+    readout_temperature: float = Field(1.0, gt=0)
+    relevancy_negatives: list[str] = ["object", "things", "stuff", "texture"]
+    relevancy_threshold: float = Field(0.5, ge=0, le=1)
+    # ablations (Table 5 of the paper)
+    use_contrastive: bool = True
+    use_regression: bool = True
+    use_memory: bool = True
+    scale_mode: Literal["multi", "coarse", "fine"] = "multi"
+    closed_set_classes: int = Field(0, ge=0, description="> 0 adds a closed-set cross-entropy head on GT labels")
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# System
+# --------------------------------------------------------------------------------------------------------------------
+
+
+class SystemConfig(_Cfg):
+    mapping_queue: int = Field(8, ge=1, description="bounded queue of mapping jobs; see SlamSystem for the policy")
+    semantic_queue: int = Field(4, ge=1)
+    threads: int = Field(0, ge=0, description="torch intra-op threads; 0 = leave as is")
+
+
+class OmgsConfig(_Cfg):
+    """The whole engine configuration. Defaults are the paper's values on the CPU default backends."""
+
+    weights_dir: str = Field("~/.cache/omgs/weights", description="folder where model weights are looked for")
+    seed: int = 0
+    tracking: TrackingConfig = TrackingConfig()
+    mapping: MappingConfig = MappingConfig()
+    semantics: SemanticsConfig = SemanticsConfig()
+    system: SystemConfig = SystemConfig()
+
+    @model_validator(mode="after")
+    def _check(self) -> "OmgsConfig":
+        if self.semantics.encoder != "none" and not self.semantics.encoder_path:
+            raise ValueError(f"semantics.encoder={self.semantics.encoder!r} needs semantics.encoder_path")
+        if self.semantics.segmenter == "sam" and not self.semantics.sam_path:
+            raise ValueError("semantics.segmenter='sam' needs semantics.sam_path")
+        return self
+
+    def merged(self, overrides: dict[str, Any]) -> "OmgsConfig":
+        """A new config with a nested dict of overrides applied (validated, unknown keys rejected)."""
+        base = self.model_dump()
+        _deep_merge(base, overrides)
+        return OmgsConfig.model_validate(base)
+
+    def resolve_weight(self, path: str | None) -> Path | None:
+        """Resolve a weight path: absolute as is, relative against ``weights_dir``."""
+        if path is None:
+            return None
+        p = Path(path).expanduser()
+        return p if p.is_absolute() else Path(self.weights_dir).expanduser() / p
+
+
+def _deep_merge(base: dict, over: dict, prefix: str = "") -> None:
+    if not isinstance(over, dict):
+        raise ValueError(f"config overrides must be a mapping, got {type(over).__name__}")
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(base.get(key), dict):
+            _deep_merge(base[key], value, prefix + key + ".")
+        else:
+            base[key] = copy.deepcopy(value)
+
+
+def parse_override(item: str) -> dict[str, Any]:
+    """``"mapping.final_iterations=100"`` -> ``{"mapping": {"final_iterations": 100}}`` (value parsed as YAML)."""
+    if "=" not in item:
+        raise ValueError(f"override {item!r} must look like key.sub=value")
+    key, raw = item.split("=", 1)
+    parts = [p for p in key.strip().split(".") if p]
+    if not parts:
+        raise ValueError(f"override {item!r} has an empty key")
+    value: Any = yaml.safe_load(raw) if raw.strip() else ""
+    out: dict[str, Any] = {}
+    cur = out
+    for p in parts[:-1]:
+        cur = cur.setdefault(p, {})
+    cur[parts[-1]] = value
+    return out
+
+
+def apply_overrides(cfg: OmgsConfig, items: list[str]) -> OmgsConfig:
+    merged: dict[str, Any] = {}
+    for item in items:
+        _deep_merge(merged, parse_override(item))
+    return cfg.merged(merged) if merged else cfg
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> OmgsConfig:
+    """Load a YAML config (or the defaults when ``path`` is None) and apply ``key=value`` overrides."""
+    cfg = OmgsConfig()
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise FileNotFoundError(f"config file not found: {p}")
+        data = yaml.safe_load(p.read_text()) or {}
+        if not isinstance(data, dict):
+            raise ValueError(f"config file {p} must hold a mapping at the top level")
+        cfg = OmgsConfig.model_validate(data)
+    return apply_overrides(cfg, overrides or [])

@@ -1,0 +1,6 @@
+#!/usr/bin/env bash
+# Install omgs with the server and dev extras into .venv, then run the whole test suite.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/bootstrap.sh server,dev
+exec .venv/bin/python -m pytest "$@"
