@@ -1,0 +1,28 @@
+"""Tracking frontends behind one protocol (see :mod:`omgs_engine.tracking.base`)."""
+
+from __future__ import annotations
+
+from ..camera import Intrinsics
+from ..config import OmgsConfig
+from .base import Frontend, Keyframe, TrackResult, TrackStatus
+
+__all__ = ["Frontend", "Keyframe", "TrackResult", "TrackStatus", "make_frontend"]
+
+
+def make_frontend(cfg: OmgsConfig, intrinsics: Intrinsics, device: str = "cpu") -> Frontend:
+    """Build the frontend selected by ``cfg.tracking.frontend`` for a camera with ``intrinsics``."""
+    if cfg.tracking.frontend == "classical":
+        from .classical.frontend import ClassicalFrontend
+
+        return ClassicalFrontend(cfg.tracking.classical, intrinsics)
+    if cfg.tracking.frontend == "mast3r":
+        from .mast3r.frontend import Mast3rFrontend
+
+        ckpt = cfg.resolve_weight(cfg.tracking.mast3r.checkpoint)
+        if ckpt is None:
+            raise ValueError("tracking.frontend='mast3r' needs tracking.mast3r.checkpoint (the MASt3R .pth file); "
+                             "see `omgs weights`")
+        if not ckpt.is_file():
+            raise FileNotFoundError(f"MASt3R checkpoint not found: {ckpt} (see `omgs weights` for where it goes)")
+        return Mast3rFrontend(cfg.tracking.mast3r, intrinsics, ckpt, device=device)
+    raise ValueError(f"unknown tracking frontend {cfg.tracking.frontend!r}")
