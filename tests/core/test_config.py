@@ -1,0 +1,51 @@
+import pytest
+from pydantic import ValidationError
+
+from omgs_engine.config import OmgsConfig, apply_overrides, load_config, parse_override
+
+
+def test_defaults_are_the_papers_values():
+    cfg = OmgsConfig()
+    s = cfg.semantics
+    assert (s.scale_levels, s.memory_tau, s.sample_pixels, s.feature_dim) == (4, 0.9, 2000, 16)
+    assert (s.weight_rgb, s.weight_corr, s.weight_lang) == (1.0, 0.05, 0.05)
+    assert cfg.mapping.mapping_frame_every == 10
+    assert cfg.mapping.ssim_lambda == 0.2
+    assert cfg.tracking.mast3r.image_size == 512
+    assert cfg.tracking.mast3r.huber == 1.345
+    assert s.relevancy_negatives == ["object", "things", "stuff", "texture"]
+
+
+def test_unknown_keys_are_errors(tmp_path):
+    with pytest.raises(ValidationError, match="extra"):
+        OmgsConfig().merged({"mapping": {"no_such_knob": 1}})
+    p = tmp_path / "c.yaml"
+    p.write_text("semantics:\n  scale_level: 3\n")
+    with pytest.raises(ValidationError):
+        load_config(p)
+
+
+def test_yaml_and_overrides(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("mapping:\n  final_iterations: 7\nsemantics:\n  scale_levels: 3\n")
+    cfg = load_config(p, ["mapping.final_iterations=11", "tracking.frontend=mast3r"])
+    assert cfg.mapping.final_iterations == 11
+    assert cfg.semantics.scale_levels == 3
+    assert cfg.tracking.frontend == "mast3r"
+    assert parse_override("a.b=[1, 2]") == {"a": {"b": [1, 2]}}
+
+
+def test_values_are_validated():
+    with pytest.raises(ValidationError):
+        OmgsConfig().merged({"semantics": {"scale_levels": 0}})
+    with pytest.raises(ValidationError):
+        OmgsConfig().merged({"tracking": {"frontend": "orb"}})
+    with pytest.raises(ValidationError, match="encoder_path"):
+        OmgsConfig().merged({"semantics": {"encoder": "clip"}})
+    with pytest.raises(ValueError):
+        apply_overrides(OmgsConfig(), ["no_equals_sign"])
+
+
+def test_missing_config_file(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        load_config(tmp_path / "missing.yaml")
