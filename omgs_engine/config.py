@@ -159,8 +159,13 @@ class SemanticsConfig(_Cfg):
 
 class SystemConfig(_Cfg):
     mapping_queue: int = Field(8, ge=1, description="bounded queue of mapping jobs; see SlamSystem for the policy")
-    semantic_queue: int = Field(4, ge=1)
+    semantic_queue: int = Field(4, ge=1, description="bounded queue of keyframes awaiting segmentation/encoding")
     threads: int = Field(0, ge=0, description="torch intra-op threads; 0 = leave as is")
+    track_long_side: int | None = Field(320, ge=32, description="frames are downscaled to this long side before "
+                                        "tracking (None keeps the input size)")
+    synchronous: bool = Field(False, description="run mapping and semantics inline after each frame instead of in "
+                              "background threads (deterministic; for evaluation and tests)")
+    heldout_every: int = Field(8, ge=1, description="offline runs: every N-th non-keyframe frame is a held-out view")
 
 
 class OmgsConfig(_Cfg):
