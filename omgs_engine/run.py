@@ -1,0 +1,154 @@
+"""``omgs run``: the whole system offline on a dataset, with every output a user expects.
+
+Writes into ``--out``: ``trajectory.txt`` (TUM, every frame with a pose), ``map.ply`` (3DGS PLY with semantic fields),
+``renders/`` (held-out views: rendered next to the input), ``metrics.json`` (ATE when the data has GT poses, held-out
+PSNR / SSIM, fps, peak RSS, timings) and ``run.log``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .config import OmgsConfig, load_config
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process in MiB (Linux reports ru_maxrss in KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _parse_size(text: str | None) -> tuple[int, int] | None:
+    if not text:
+        return None
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"size must look like WxH, got {text!r}") from None
+    if w <= 0 or h <= 0:
+        raise ValueError(f"size must be positive, got {text!r}")
+    return w, h
+
+
+def run_offline(data: str, out: str | Path, cfg: OmgsConfig, *, size: tuple[int, int] | None = None,
+                max_frames: int | None = None, stride: int = 1, progress: bool = True) -> dict:
+    """Run the system over a dataset spec and write every output into ``out``; return the metrics dict."""
+    from .datasets import open_dataset
+    from .eval.images import psnr, ssim
+    from .eval.trajectory import ate, write_tum
+    from .system import SlamSystem
+
+    out = Path(out)
+    (out / "renders").mkdir(parents=True, exist_ok=True)
+    logger = logging.getLogger("omgs.run")
+    handler = logging.FileHandler(out / "run.log", mode="w")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger("omgs")
+    root.addHandler(handler)
+    root.setLevel(logging.INFO)
+    try:
+        dataset = open_dataset(data, size=size, max_frames=max_frames, stride=stride)
+        logger.info("dataset %s: %d frames, %dx%d", dataset.name, len(dataset), dataset.intrinsics.width,
+                    dataset.intrinsics.height)
+        system = SlamSystem(cfg, device=cfg.mapping.device)
+        heldout: list = []
+        statuses: dict[str, int] = {}
+        t0 = time.perf_counter()
+        try:
+            iterator = iter(dataset)
+            if progress:
+                from tqdm import tqdm
+
+                iterator = tqdm(iterator, total=len(dataset), desc="omgs run", unit="frame", file=sys.stderr)
+            non_kf = 0
+            for frame in iterator:
+                try:
+                    result = system.push(frame)
+                except ValueError as exc:
+                    logger.warning("frame %d rejected: %s", frame.index, exc)
+                    continue
+                statuses[result.status.value] = statuses.get(result.status.value, 0) + 1
+                if not result.is_keyframe:
+                    non_kf += 1
+                    if non_kf % cfg.system.heldout_every == 0:
+                        heldout.append(frame)
+                if progress and hasattr(iterator, "set_postfix"):
+                    iterator.set_postfix(status=result.status.value, kf=system.counters["keyframes"],
+                                         gs=system.num_gaussians)
+            track_time = time.perf_counter() - t0
+            logger.info("streamed %d frames in %.1f s; finishing", len(dataset), track_time)
+            final = system.finish()
+            total_time = time.perf_counter() - t0
+
+            traj = system.trajectory()
+            ts = np.array([t for _, t, _ in traj])
+            poses = np.array([T for _, _, T in traj]).reshape(-1, 4, 4)
+            write_tum(out / "trajectory.txt", ts, poses)
+            system.export_ply(out / "map.ply")
+
+            pose_of = {i: T for i, _, T in traj}
+            metrics: dict = {
+                "dataset": dataset.name,
+                "frames": len(dataset),
+                "frames_with_pose": len(traj),
+                "keyframes": system.counters["keyframes"],
+                "gaussians": system.num_gaussians,
+                "status_counts": statuses,
+                "fps": len(dataset) / total_time if total_time > 0 else None,
+                "fps_streaming": len(dataset) / track_time if track_time > 0 else None,
+                "wall_s": total_time,
+                "final_refine": final,
+                "backends": system.backends(),
+            }
+            gt = dataset.gt_trajectory() if dataset.has_gt else None
+            if gt is not None and len(traj) >= 3:
+                res = ate(ts, poses, gt[0], gt[1], align="sim3")
+                metrics.update({k: v for k, v in res.to_dict().items() if not isinstance(v, (list, np.ndarray))})
+            # held-out views: rendered from the estimated pose (the map lives in the estimate's frame)
+            ps, ss = [], []
+            import cv2
+
+            for frame in heldout:
+                T = pose_of.get(frame.index)
+                if T is None:
+                    continue
+                img = system.render(T, dataset.intrinsics, "rgb")
+                ref = frame.image
+                ps.append(psnr(img.astype(np.float32) / 255, ref.astype(np.float32) / 255))
+                ss.append(ssim(img.astype(np.float32) / 255, ref.astype(np.float32) / 255))
+                side = np.concatenate([ref, img], axis=1)
+                cv2.imwrite(str(out / "renders" / f"{frame.index:06d}.png"), side[:, :, ::-1])
+            metrics["heldout_views"] = len(ps)
+            metrics["psnr"] = float(np.mean(ps)) if ps else None
+            metrics["ssim"] = float(np.mean(ss)) if ss else None
+            status = system.status()
+            metrics["timings_ms"] = status["timings_ms"]
+            metrics["dropped"] = status["dropped"]
+            metrics["peak_rss_mb"] = peak_rss_mb()
+            (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=float))
+            logger.info("metrics: %s", json.dumps({k: metrics[k] for k in ("frames", "keyframes", "gaussians",
+                                                                          "fps", "psnr", "ssim")}, default=float))
+            return metrics
+        finally:
+            system.close()
+    finally:
+        root.removeHandler(handler)
+        handler.close()
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    cfg = load_config(args.config, args.overrides)
+    metrics = run_offline(args.data, args.out, cfg, size=_parse_size(args.size), max_frames=args.max_frames,
+                          stride=args.stride, progress=not args.no_progress)
+    keys = ["frames", "frames_with_pose", "keyframes", "gaussians", "ate_rmse_m", "psnr", "ssim", "fps",
+            "peak_rss_mb"]
+    print(json.dumps({k: metrics.get(k) for k in keys}, default=float))
+    print(f"outputs written to {args.out}", file=sys.stderr)
+    return 0
