@@ -14,8 +14,8 @@ COPY server ./server
 COPY client ./client
 
 FROM base AS cpu
-RUN pip install --index-url https://download.pytorch.org/whl/cpu "torch==2.13.0" \
-    && pip install ".[server]"
+# torch from the default index; point pip at a CPU-only torch index to make the image smaller
+RUN pip install "torch==2.13.0" && pip install ".[server]"
 EXPOSE 8000
 VOLUME ["/data", "/weights"]
 HEALTHCHECK --interval=30s --timeout=5s --start-period=20s CMD curl -fsS http://127.0.0.1:8000/healthz || exit 1
