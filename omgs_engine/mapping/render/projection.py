@@ -1,0 +1,101 @@
+"""EWA projection of 3D Gaussians to screen-space 2D Gaussians (pure PyTorch, differentiable through autograd).
+
+Conventions (gsplat's): ``viewmat`` is world-to-camera, quaternions are wxyz, ``K`` is the pinhole matrix with pixel
+``(i, j)`` centred at ``(j + 0.5, i + 0.5)``. The 2D covariance is ``J W Sigma W^T J^T + eps2d I`` with ``J`` the
+Jacobian of the pinhole map at the Gaussian's centre (its x/z, y/z clamped to 1.3x the field of view, as gsplat does)
+and ``eps2d = 0.3`` px^2 the anti-aliasing low-pass of EWA splatting.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+ALPHA_MIN = 1.0 / 255.0  # a Gaussian contributes to a pixel only where its alpha reaches this
+SIGMA_CUT = 3.0  # and only inside its 3-sigma ellipse
+
+
+@dataclass
+class Projection:
+    """Screen-space Gaussians. ``radii`` is 0 for culled Gaussians (their other fields are then meaningless)."""
+
+    means2d: Tensor  # [N, 2] pixel coordinates
+    conics: Tensor  # [N, 3] inverse 2D covariance (a, b, c) of [[a, b], [b, c]]
+    depths: Tensor  # [N] camera-space z
+    radii: Tensor  # [N] int32 footprint radius in pixels
+
+
+def quat_to_rotmat(quats: Tensor) -> Tensor:
+    """[N, 4] wxyz (any norm) -> [N, 3, 3] rotation matrices."""
+    q = quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    w, x, y, z = q.unbind(-1)
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        ],
+        dim=-1,
+    ).reshape(quats.shape[:-1] + (3, 3))
+
+
+def footprint_radius(lambda_max: Tensor, opacities: Tensor) -> Tensor:
+    """Radius in pixels outside of which a Gaussian cannot reach ``ALPHA_MIN`` nor lie in its 3-sigma ellipse.
+
+    alpha = o exp(-d^2 / 2) >= 1/255 needs d^2 <= 2 ln(255 o); the ellipse needs d^2 <= 9. [N], [N] -> [N] float.
+    """
+    d2 = torch.clamp(2.0 * torch.log(opacities.clamp_min(1e-12) / ALPHA_MIN), max=SIGMA_CUT**2)
+    r = torch.ceil(torch.sqrt(d2.clamp_min(0.0) * lambda_max))
+    return torch.where(opacities >= ALPHA_MIN, r, torch.zeros_like(r))
+
+
+def project_gaussians(
+    means: Tensor,  # [N, 3]
+    quats: Tensor,  # [N, 4]
+    scales: Tensor,  # [N, 3]
+    opacities: Tensor,  # [N]
+    viewmat: Tensor,  # [4, 4]
+    K: Tensor,  # [3, 3]
+    width: int,
+    height: int,
+    near: float = 0.01,
+    far: float = 100.0,
+    eps2d: float = 0.3,
+) -> Projection:
+    """Project Gaussians to the image; culls those outside [near, far] or whose footprint misses the image."""
+    R = viewmat[:3, :3]
+    p = means @ R.T + viewmat[:3, 3]  # [N, 3] camera frame
+    x, y, z = p.unbind(-1)
+    in_depth = (z > near) & (z < far)
+    z = torch.where(in_depth, z, torch.ones_like(z))  # keeps culled entries finite (and their gradients zero)
+
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    u = fx * x / z + cx
+    v = fy * y / z + cy
+
+    tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
+    tx = z * torch.clamp(x / z, min=-(cx / fx + 0.3 * tan_x), max=(width - cx) / fx + 0.3 * tan_x)
+    ty = z * torch.clamp(y / z, min=-(cy / fy + 0.3 * tan_y), max=(height - cy) / fy + 0.3 * tan_y)
+
+    # W = R_view R_q S: columns are the camera-frame principal axes; then rows of J W.
+    W = R @ (quat_to_rotmat(quats) * scales[:, None, :])  # [N, 3, 3]
+    zi = 1.0 / z
+    row0 = (fx * zi)[:, None] * W[:, 0] - (fx * tx * zi * zi)[:, None] * W[:, 2]  # [N, 3]
+    row1 = (fy * zi)[:, None] * W[:, 1] - (fy * ty * zi * zi)[:, None] * W[:, 2]
+    ca = (row0 * row0).sum(-1) + eps2d
+    cb = (row0 * row1).sum(-1)
+    cc = (row1 * row1).sum(-1) + eps2d
+    det = (ca * cc - cb * cb).clamp_min(1e-12)
+    conics = torch.stack([cc / det, -cb / det, ca / det], dim=-1)
+
+    with torch.no_grad():
+        half_tr = 0.5 * (ca + cc)
+        lambda_max = half_tr + torch.sqrt(torch.clamp(half_tr * half_tr - det, min=0.01))
+        r = footprint_radius(lambda_max, opacities.detach())
+        visible = in_depth & torch.isfinite(lambda_max)
+        visible &= (u + r > 0) & (u - r < width) & (v + r > 0) & (v - r < height)
+        radii = torch.where(visible, r, torch.zeros_like(r)).to(torch.int32)
+    return Projection(means2d=torch.stack([u, v], dim=-1), conics=conics, depths=z, radii=radii)
+

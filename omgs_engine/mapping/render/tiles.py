@@ -1,0 +1,101 @@
+"""Binning of screen-space footprints into square tiles, per-tile depth order, and grouping of tiles into chunks.
+
+Every Gaussian with a non-zero radius is listed in each tile its ``[u - r, u + r] x [v - r, v + r]`` box touches. The
+lists are sorted by (tile, depth) with one ``torch.sort`` of a combined integer key. Tiles are then ordered by list
+length and cut into chunks whose padded ``[tiles, pixels, list]`` work arrays stay under a memory budget, so a chunk
+wastes little padding and no chunk is large.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+
+@dataclass
+class TileChunk:
+    """Tiles composited together. ``gauss`` is padded with the index N (a transparent dummy Gaussian)."""
+
+    tile_ids: Tensor  # [T] long, row-major tile index
+    counts: Tensor  # [T] long, list length of each tile (non-increasing)
+    gauss: Tensor  # [T, L] long, depth-sorted Gaussian indices
+
+
+@dataclass
+class TileBins:
+    tile_size: int
+    tiles_x: int
+    tiles_y: int
+    chunks: list[TileChunk]
+    n_intersections: int
+
+    @property
+    def n_tiles(self) -> int:
+        return self.tiles_x * self.tiles_y
+
+
+@torch.no_grad()
+def bin_gaussians(
+    means2d: Tensor,  # [N, 2]
+    radii: Tensor,  # [N] int
+    depths: Tensor,  # [N]
+    width: int,
+    height: int,
+    tile_size: int = 16,
+    max_elements: int = 1 << 22,
+    block: int = 128,
+) -> TileBins:
+    """Per-tile depth-sorted lists of the Gaussians whose footprint touches the tile."""
+    n = means2d.shape[0]
+    device = means2d.device
+    tx_n = (width + tile_size - 1) // tile_size
+    ty_n = (height + tile_size - 1) // tile_size
+    ids = torch.nonzero(radii > 0).squeeze(1)
+    if ids.numel() == 0:
+        return TileBins(tile_size, tx_n, ty_n, [], 0)
+    r = radii[ids].to(means2d.dtype)
+    m = means2d[ids]
+    x0 = torch.floor((m[:, 0] - r) / tile_size).clamp(0, tx_n - 1).long()
+    x1 = torch.floor((m[:, 0] + r) / tile_size).clamp(0, tx_n - 1).long()
+    y0 = torch.floor((m[:, 1] - r) / tile_size).clamp(0, ty_n - 1).long()
+    y1 = torch.floor((m[:, 1] + r) / tile_size).clamp(0, ty_n - 1).long()
+    wx = x1 - x0 + 1
+    per = wx * (y1 - y0 + 1)  # tiles per Gaussian
+    total = int(per.sum())
+    owner = torch.repeat_interleave(torch.arange(ids.numel(), device=device), per)  # [I] index into ids
+    start = torch.cumsum(per, 0) - per
+    k = torch.arange(total, device=device) - start[owner]
+    tile = (y0[owner] + k // wx[owner]) * tx_n + (x0[owner] + k % wx[owner])
+
+    depth_rank = torch.empty(ids.numel(), dtype=torch.long, device=device)
+    depth_rank[torch.argsort(depths[ids])] = torch.arange(ids.numel(), device=device)
+    key = tile * ids.numel() + depth_rank[owner]
+    key, order = torch.sort(key)
+    sorted_gauss = ids[owner[order]]
+    sorted_tile = key // ids.numel()
+
+    counts = torch.bincount(sorted_tile, minlength=tx_n * ty_n)
+    offsets = torch.cumsum(counts, 0) - counts
+    tiles = torch.nonzero(counts).squeeze(1)
+    tcounts = counts[tiles]
+    by_len = torch.argsort(tcounts, descending=True)
+    tiles, tcounts = tiles[by_len], tcounts[by_len]
+
+    pixels = tile_size * tile_size
+    chunks: list[TileChunk] = []
+    i, n_t = 0, tiles.numel()
+    tcounts_list = tcounts.tolist()
+    while i < n_t:
+        length = tcounts_list[i]
+        per_tile = pixels * min(length, block)
+        step = max(1, max_elements // per_tile)
+        t_ids, t_cnt = tiles[i : i + step], tcounts[i : i + step]
+        cols = torch.arange(length, device=device)
+        pos = offsets[t_ids][:, None] + cols[None, :]
+        valid = cols[None, :] < t_cnt[:, None]
+        gauss = torch.where(valid, sorted_gauss[pos.clamp_max(total - 1)], torch.full_like(pos, n))
+        chunks.append(TileChunk(tile_ids=t_ids, counts=t_cnt, gauss=gauss))
+        i += step
+    return TileBins(tile_size, tx_n, ty_n, chunks, total)
