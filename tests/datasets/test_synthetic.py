@@ -1,0 +1,132 @@
+"""Synthetic scenes: determinism, ground-truth self-consistency, camera motion, texture signal, TUM round trip."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from omgs_engine.datasets import open_dataset
+from omgs_engine.datasets.synthetic import CLASS_NAMES, render_sequence, write_tum
+from omgs_engine.lie import inv_pose, so3_log
+
+
+@pytest.fixture(scope="module")
+def seq():
+    return render_sequence(1, frames=30, width=160, height=120, n_objects=6)
+
+
+def _reproject(src, dst, T_src, T_dst):
+    """Warp dst's colours into src's pixels through src's depth; returns (src colours, warped colours) on co-visible."""
+    import cv2
+
+    k = src.intrinsics
+    h, w = src.depth.shape
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    z = src.depth.astype(np.float64)
+    pts = np.stack([(u - k.cx) / k.fx * z, (v - k.cy) / k.fy * z, z, np.ones_like(z)], axis=-1).reshape(-1, 4)
+    pj = (inv_pose(T_dst) @ T_src @ pts.T).T
+    uj = k.fx * pj[:, 0] / pj[:, 2] + k.cx
+    vj = k.fy * pj[:, 1] / pj[:, 2] + k.cy
+    inside = (pj[:, 2] > 0.05) & (uj >= 0) & (uj <= w - 1) & (vj >= 0) & (vj <= h - 1)
+    ui, vi = np.clip(np.round(uj).astype(int), 0, w - 1), np.clip(np.round(vj).astype(int), 0, h - 1)
+    visible = inside & (np.abs(dst.depth[vi, ui] - pj[:, 2]) < 0.01 * pj[:, 2])
+    mapx = uj.reshape(h, w).astype(np.float32)
+    mapy = vj.reshape(h, w).astype(np.float32)
+    warped = cv2.remap(dst.image.astype(np.float32) / 255, mapx, mapy, cv2.INTER_LINEAR).reshape(-1, 3)
+    return src.image.reshape(-1, 3)[visible] / 255.0, warped[visible], visible
+
+
+def test_deterministic_by_seed():
+    a = render_sequence(4, frames=3, width=64, height=48, n_objects=3)
+    b = render_sequence(4, frames=3, width=64, height=48, n_objects=3)
+    c = render_sequence(5, frames=3, width=64, height=48, n_objects=3)
+    for fa, fb in zip(a, b):
+        np.testing.assert_array_equal(fa.image, fb.image)
+        np.testing.assert_array_equal(fa.depth, fb.depth)
+        np.testing.assert_array_equal(fa.gt_T_wc, fb.gt_T_wc)
+    assert not np.array_equal(a[0].image, c[0].image)
+
+
+def test_frames_carry_full_ground_truth(seq):
+    assert seq.class_names == CLASS_NAMES and seq.has_depth and seq.has_gt
+    for f in (seq[0], seq[-1]):
+        assert f.image.dtype == np.uint8 and f.image.shape == (120, 160, 3)
+        assert f.depth.dtype == np.float32 and f.depth.min() > 0.1
+        assert f.labels.dtype == np.int32 and f.labels.min() >= 0 and f.labels.max() < len(CLASS_NAMES)
+        # every instance has exactly one class
+        for iid in np.unique(f.instances):
+            assert len(np.unique(f.labels[f.instances == iid])) == 1
+        # objects (instances >= 6) are in view
+        assert (f.instances >= 6).mean() > 0.1
+    objects = {CLASS_NAMES[o.class_id] for o in seq.scene.objects}
+    assert len(objects) == 6 and {"floor", "wall"} <= {CLASS_NAMES[c] for c in np.unique(seq[0].labels)}
+
+
+def test_gt_is_photometrically_self_consistent(seq):
+    i, j = 0, 8
+    a, b, visible = _reproject(seq[i], seq[j], seq.poses[i], seq.poses[j])
+    assert visible.mean() > 0.5
+    err = np.abs(a - b)
+    assert np.median(err) < 0.03, np.median(err)
+    # control: with a wrong pose for the target the agreement is lost
+    wrong = seq.poses[j].copy()
+    wrong[:3, 3] += np.array([0.15, 0.0, 0.0])
+    a2, b2, _ = _reproject(seq[i], seq[j], seq.poses[i], wrong)
+    assert np.median(np.abs(a2 - b2)) > 3 * np.median(err)
+
+
+def test_camera_moves_like_a_hand_held_camera():
+    s = render_sequence(2, frames=60, width=32, height=24)
+    p = s.poses[:, :3, 3]
+    steps = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    assert 0.3 < steps.sum() < 2.0  # tens of centimetres over two seconds
+    assert steps.max() < 0.05  # smooth: no jumps
+    angle = np.degrees(np.linalg.norm(so3_log(s.poses[0, :3, :3].T @ s.poses[-1, :3, :3])))
+    assert angle > 5.0
+    for T in s.poses:
+        np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
+
+
+def test_texture_has_trackable_corners(seq):
+    import cv2
+
+    gray = cv2.cvtColor(seq[0].image, cv2.COLOR_RGB2GRAY)
+    corners = cv2.goodFeaturesToTrack(gray, 500, 0.01, 4)
+    assert corners is not None and len(corners) > 100
+
+
+def test_write_tum_round_trip(tmp_path, seq):
+    sub = render_sequence(3, frames=4, width=64, height=48, n_objects=4)
+    write_tum(sub, tmp_path / "scene")
+    assert (tmp_path / "scene" / "groundtruth.txt").is_file()
+    back = open_dataset(f"tum:{tmp_path / 'scene'}")
+    assert len(back) == 4 and back.class_names == CLASS_NAMES and back.has_depth and back.has_gt
+    assert back.intrinsics == sub.intrinsics
+    for fa, fb in zip(sub, back):
+        assert abs(fa.timestamp - fb.timestamp) < 1e-6
+        np.testing.assert_array_equal(fa.image, fb.image)
+        np.testing.assert_allclose(fa.depth, fb.depth, atol=1.0 / 5000)
+        np.testing.assert_array_equal(fa.labels, fb.labels)
+        np.testing.assert_array_equal(fa.instances, fb.instances)
+        np.testing.assert_allclose(fa.gt_T_wc, fb.gt_T_wc, atol=1e-6)
+
+
+def test_open_dataset_synthetic_options():
+    d = open_dataset("synthetic:3?frames=12&size=48x32&objects=2", max_frames=3, stride=2)
+    assert len(d) == 3 and d.intrinsics.width == 48 and d.intrinsics.height == 32
+    assert [f.index for f in d] == [0, 1, 2]
+    np.testing.assert_allclose(d.timestamps(), [0, 2 / 30, 4 / 30])
+    assert len(d.scene.objects) == 2
+    with pytest.raises(ValueError, match="unknown synthetic option"):
+        open_dataset("synthetic:1?colour=red")
+    with pytest.raises(ValueError, match="integer seed"):
+        open_dataset("synthetic:abc")
+
+
+def test_cmd_synth(tmp_path):
+    from omgs_engine.cli import main
+
+    assert main(["synth", "--seed", "0", "--frames", "3", "--size", "40x30", "--objects", "2",
+                 "--out", str(tmp_path / "s")]) == 0
+    assert len(list((tmp_path / "s" / "rgb").glob("*.png"))) == 3
+    assert len(list((tmp_path / "s" / "labels").glob("*.png"))) == 3
