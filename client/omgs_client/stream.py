@@ -1,0 +1,782 @@
+"""The frame stream: frames in, one answer per frame out, over the session's WebSocket (msgpack, wire contract v1).
+
+    async with AsyncFrameStreamer(ws_url, api_key="k") as st:
+        for f in source:
+            await st.send(f.image, f.timestamp)        # waits while `window` frames are unanswered (flow control)
+        done = await st.end()                          # every frame answered, then the server's `done`
+    # or, without asyncio, FrameStreamer(...): the same methods, blocking, plus `stream(frames)` -> answers
+
+Answers (:class:`Pose`, :class:`Skipped`, :class:`FrameError`) come through ``async for a in st`` (``for a in
+st.answers()`` on the sync streamer) and / or an ``on_answer`` callback, each frame's exactly once.
+
+Delivery. A frame stays *pending* from its send until its answer arrives. When the connection drops, the streamer
+reconnects (exponential backoff), reads the server's hello, resends every pending frame in seq order, and goes on.
+The server answers a re-sent seq it has already answered with the stored answer (protocol.py, "Seq rules"), so an
+answer lost with the connection comes back; an answer for a seq that is no longer pending is dropped, so none is
+delivered twice. A re-sent frame the server still holds from the dead connection (answered ``non_monotonic_seq``) is
+sent again after a short wait instead of being taken as its answer.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import queue as _queue
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, AsyncIterator, Callable, Iterable, Iterator, Literal
+from urllib.parse import urlsplit, urlunsplit
+
+import numpy as np
+
+from . import protocol as wire
+from .encoding import encode_frame
+from .errors import ConnectionFailed, OmgsError, SessionBusy, StreamError, error_class, make_error, parse_error_body
+
+
+@dataclass(frozen=True)
+class Pose:
+    """The tracker's answer for a frame. ``T_wc`` is the [4, 4] camera-to-world pose, ``None`` while initialising."""
+
+    seq: int
+    timestamp: float
+    T_wc: np.ndarray | None
+    status: str  # initializing | tracking | lost | relocalized
+    keyframe: bool
+
+    kind = "pose"
+
+
+@dataclass(frozen=True)
+class Skipped:
+    """The server skipped the frame (live mode): ``reason`` is ``stale`` or ``rate_limit``."""
+
+    seq: int
+    reason: str
+
+    kind = "skipped"
+
+
+@dataclass(frozen=True)
+class FrameError:
+    """The server rejected the frame (corrupt image, bad intrinsics, ...); the session goes on."""
+
+    seq: int
+    code: str
+    message: str
+
+    kind = "error"
+
+    def to_exception(self) -> OmgsError:
+        return make_error(self.code, self.message)
+
+
+Answer = Pose | Skipped | FrameError
+
+
+@dataclass
+class StreamStats:
+    sent: int = 0  # distinct frames handed to the stream
+    answered: int = 0  # distinct frames answered
+    poses: int = 0
+    skipped: int = 0
+    errors: int = 0
+    keyframes: int = 0
+    last_status: str | None = None
+    resent: int = 0  # frame transmissions repeated after a reconnect
+    duplicates_dropped: int = 0  # answers for seqs no longer pending
+    reconnects: int = 0
+    started_at: float = field(default_factory=time.monotonic)
+
+    @property
+    def pending(self) -> int:
+        return self.sent - self.answered
+
+    def rate(self) -> float:
+        """Answered frames per second since the stream started."""
+        dt = time.monotonic() - self.started_at
+        return self.answered / dt if dt > 0 else 0.0
+
+
+def to_answer(msg: wire.PoseAnswer | wire.SkippedAnswer | wire.ErrorAnswer) -> Answer:
+    if isinstance(msg, wire.PoseAnswer):
+        T = None if msg.T_wc is None else np.asarray(msg.T_wc, dtype=np.float64).reshape(4, 4)
+        return Pose(msg.seq, msg.timestamp, T, msg.status, msg.keyframe)
+    if isinstance(msg, wire.SkippedAnswer):
+        return Skipped(msg.seq, msg.reason)
+    return FrameError(int(msg.seq), msg.code, msg.message)
+
+
+def stream_url(server: str, session_id: str) -> str:
+    """``ws(s)://host/v1/sessions/{id}/stream`` for an ``http(s)://host[/prefix]`` server URL."""
+    parts = urlsplit(server if "://" in server else f"http://{server}")
+    scheme = {"http": "ws", "https": "wss", "ws": "ws", "wss": "wss"}.get(parts.scheme)
+    if scheme is None:
+        raise ValueError(f"server URL must be http(s):// or ws(s)://, got {server!r}")
+    path = parts.path.rstrip("/") + f"/v1/sessions/{session_id}/stream"
+    return urlunsplit((scheme, parts.netloc, path, "", ""))
+
+
+# WebSocket close codes after which reconnecting is pointless: (error code, HTTP-like status).
+_FATAL_CLOSE = {1002: ("protocol_error", None), 1003: ("bad_message", None), 1007: ("bad_message", None),
+                1008: ("unauthorized", 401), 1009: ("message_too_large", 413),
+                4400: ("invalid_request", 400), 4401: ("unauthorized", 401), 4403: ("unauthorized", 403),
+                4404: ("session_not_found", 404), 4413: ("message_too_large", 413), 4422: ("invalid_request", 422)}
+
+_RESEND_WAIT_S = 0.25  # before re-sending a frame the server still held from a dead connection
+_RESEND_MAX = 120  # ~30 s of such retries, then the server's error stands as the frame's answer
+
+
+class AsyncFrameStreamer:
+    """Streams frames to one session and collects one answer per frame; reconnects and resends on a dropped link.
+
+    ``window`` bounds the frames in flight (sent, not yet answered); :meth:`send` waits while it is full. The window
+    in the server's hello lowers it further: that is the server's flow control in upload mode. ``image_format`` /
+    ``jpeg_quality`` say how arrays are encoded; bytes are sent as they are (JPEG or PNG). ``start_seq`` is the
+    first seq :meth:`send` uses; ``None`` takes the hello's ``next_seq`` (0 for a new session, the next one to send
+    when resuming).
+    """
+
+    def __init__(self, url: str, *, api_key: str | None = None, window: int = 32,
+                 image_format: Literal["jpeg", "png"] = "jpeg", jpeg_quality: int = 90, start_seq: int | None = None,
+                 reconnect: bool = True, max_retries: int = 12, backoff: tuple[float, float] = (0.1, 3.0),
+                 open_timeout: float = 10.0, hello_timeout: float = 10.0, ping_interval: float | None = 20.0,
+                 ping_timeout: float | None = 60.0,
+                 on_answer: Callable[[Answer], Any] | None = None,
+                 on_reconnect: Callable[[int], Any] | None = None):
+        if window < 1:
+            raise ValueError(f"window must be >= 1, got {window}")
+        if not 1 <= jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must be in 1..100, got {jpeg_quality}")
+        if image_format not in ("jpeg", "png"):
+            raise ValueError(f"image_format must be jpeg or png, got {image_format!r}")
+        self.url = url
+        self.api_key = api_key
+        self.window = int(window)
+        self.image_format = image_format
+        self.jpeg_quality = int(jpeg_quality)
+        self.next_seq: int | None = None if start_seq is None else int(start_seq)
+        self.reconnect = reconnect
+        self.max_retries = max_retries
+        self.backoff = backoff
+        self.open_timeout = open_timeout
+        self.hello_timeout = hello_timeout
+        self.ping_interval = ping_interval
+        self.ping_timeout = ping_timeout
+        self._callbacks: list[Callable[[Answer], Any]] = [on_answer] if on_answer else []
+        self._finish_hooks: list[Callable[[], Any]] = []
+        self._on_reconnect = on_reconnect
+        self.stats = StreamStats()
+        self.hello: wire.HelloMessage | None = None  # the latest connection's hello
+        self.done: wire.DoneMessage | None = None
+        self.stream_errors: list[wire.ErrorAnswer] = []  # errors without a seq (a message the server could not read)
+
+        self._pending: dict[int, bytes] = {}  # seq -> packed frame message, in seq order
+        self._resend_tries: dict[int, int] = {}
+        self._last_seq: int | None = None
+        self._ws = None
+        self._gen = 0  # bumped when a connection is adopted and when it is lost
+        self._recv_task: asyncio.Task | None = None
+        self._reconnect_task: asyncio.Task | None = None
+        self._tasks: set[asyncio.Task] = set()
+        self._connected: asyncio.Event | None = None
+        self._cond: asyncio.Condition | None = None
+        self._send_lock: asyncio.Lock | None = None
+        self._answers: asyncio.Queue | None = None
+        self._done_fut: asyncio.Future | None = None
+        self._ended = False
+        self._closing = False
+        self._finished = False
+        self._fatal: BaseException | None = None
+
+    # ------------------------------------------------------------------------------------------------ lifecycle
+
+    async def __aenter__(self) -> "AsyncFrameStreamer":
+        await self.connect()
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+    def add_callback(self, fn: Callable[[Answer], Any]) -> None:
+        """``fn(answer)`` for every answer (on the event loop: keep it short)."""
+        self._callbacks.append(fn)
+
+    def add_finish_hook(self, fn: Callable[[], Any]) -> None:
+        """``fn()`` once when the stream is over: done, failed for good, or closed."""
+        self._finish_hooks.append(fn)
+
+    async def connect(self) -> None:
+        """Open the WebSocket and read the hello. Raises the typed error when the server refuses (bad key:
+        :class:`AuthError`, unknown session: :class:`NotFound`, ...) or cannot be reached (:class:`ConnectionFailed`)."""
+        if self._cond is None:
+            self._cond = asyncio.Condition()
+            self._send_lock = asyncio.Lock()
+            self._connected = asyncio.Event()
+            self._answers = asyncio.Queue()
+            self._done_fut = asyncio.get_running_loop().create_future()
+        ws, hello = await self._open()
+        if not await self._adopt(ws, hello):
+            await self.wait_connected()
+
+    async def close(self) -> None:
+        """Close the connection without ending the stream: pending frames stay unanswered, the session lives on
+        (a later streamer resumes from the hello's ``next_seq``)."""
+        self._closing = True
+        tasks = [t for t in (self._reconnect_task, self._recv_task, *self._tasks) if t is not None and not t.done()]
+        for t in tasks:
+            t.cancel()
+        for t in tasks:
+            try:
+                await t
+            except BaseException:
+                pass
+        if self._ws is not None:
+            try:
+                await asyncio.wait_for(self._ws.close(), 2.0)
+            except Exception:
+                pass
+        self._finish()
+        await self._notify()
+
+    # ------------------------------------------------------------------------------------------------ sending
+
+    @property
+    def effective_window(self) -> int:
+        return min(self.window, self.hello.window) if self.hello is not None and self.hello.window > 0 else self.window
+
+    @property
+    def pending_seqs(self) -> list[int]:
+        return list(self._pending)
+
+    @property
+    def fatal_error(self) -> BaseException | None:
+        return self._fatal
+
+    def encode(self, image: np.ndarray | bytes) -> bytes:
+        """Wire bytes of a frame (arrays encoded with this streamer's format and quality)."""
+        return encode_frame(image, self.image_format, self.jpeg_quality)
+
+    async def send(self, image: np.ndarray | bytes, timestamp: float | None = None, *, seq: int | None = None,
+                   intrinsics: tuple[float, float, float, float] | None = None) -> int:
+        """Send one frame (an RGB [H, W, 3] uint8 array, encoded off the event loop, or JPEG/PNG bytes); returns
+        its seq. Waits while the window is full. ``timestamp`` defaults to the wall clock."""
+        data = await asyncio.to_thread(self.encode, image) if isinstance(image, np.ndarray) else self.encode(image)
+        return await self.send_encoded(data, timestamp, seq=seq, intrinsics=intrinsics)
+
+    async def send_encoded(self, data: bytes, timestamp: float | None = None, *, seq: int | None = None,
+                           intrinsics: tuple[float, float, float, float] | None = None) -> int:
+        """:meth:`send` for bytes that are already JPEG/PNG."""
+        self._check_usable()
+        if self._ended:
+            raise StreamError("the stream was ended; no more frames can be sent", code="stream_ended")
+        assert self._cond is not None
+        async with self._cond:
+            # flow control: at most `effective_window` frames unanswered
+            await self._cond.wait_for(lambda: len(self._pending) < self.effective_window or self._fatal is not None
+                                      or self._closing)
+            self._check_usable()
+            seq = (self.next_seq or 0) if seq is None else int(seq)
+            if self._last_seq is not None and seq <= self._last_seq:
+                raise ValueError(f"seq {seq} is not above the last seq sent ({self._last_seq})")
+            msg = wire.FrameMessage(seq=seq, timestamp=float(time.time() if timestamp is None else timestamp),
+                                    image=data, intrinsics=None if intrinsics is None else
+                                    [float(v) for v in intrinsics])
+            packed = wire.encode(msg)
+            limit = self.hello.max_message_bytes if self.hello is not None else None
+            if limit and len(packed) > limit:
+                raise ValueError(f"frame {seq} is {len(packed)} bytes, over the server's limit of {limit} "
+                                 f"(lower the JPEG quality or the resolution)")
+            self._pending[seq] = packed
+            self._last_seq = seq
+            self.next_seq = seq + 1
+            self.stats.sent += 1
+        await self._transmit(packed)
+        return seq
+
+    async def end(self, timeout: float | None = None) -> wire.DoneMessage:
+        """Say the stream is over, wait until every frame is answered and the server's ``done``; returns it."""
+        await self.send_end()
+        assert self._done_fut is not None
+        try:
+            return await asyncio.wait_for(asyncio.shield(self._done_fut), timeout)
+        except asyncio.TimeoutError:
+            raise StreamError(f"no 'done' from the server within {timeout} s ({len(self._pending)} frames unanswered)",
+                              code="timeout") from None
+
+    async def send_end(self) -> None:
+        """Send ``end`` without waiting for ``done`` (re-sent after a reconnect until ``done`` arrives)."""
+        self._check_usable()
+        if not self._ended:
+            self._ended = True
+            await self._transmit(wire.encode(wire.EndMessage()))
+
+    async def wait_answered(self, timeout: float | None = None) -> None:
+        """Wait until no frame is pending."""
+        assert self._cond is not None
+
+        async def _wait():
+            async with self._cond:
+                await self._cond.wait_for(lambda: not self._pending or self._fatal is not None or self._closing)
+
+        await asyncio.wait_for(_wait(), timeout)
+        self._check_usable()
+
+    async def wait_connected(self) -> None:
+        """Wait until a connection is up (after a drop: until the reconnect has resent the pending frames)."""
+        assert self._connected is not None
+        while not self._connected.is_set():
+            self._check_usable()
+            waiters = {asyncio.ensure_future(self._connected.wait()), asyncio.ensure_future(self._fatal_or_closed())}
+            try:
+                await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                for w in waiters:
+                    w.cancel()
+        self._check_usable()
+
+    async def _transmit(self, packed: bytes) -> None:
+        """Send on the current connection. The frame is already pending (``end`` already flagged), so when the
+        link fails, now or before we got the send lock, the reconnect resends it: nothing more to do here."""
+        assert self._send_lock is not None
+        await self.wait_connected()
+        gen, ws = self._gen, self._ws
+        async with self._send_lock:
+            if gen != self._gen:
+                return
+            try:
+                await ws.send(packed)
+            except Exception as e:  # ConnectionClosed, OSError...
+                self._connection_lost(gen, e)
+
+    async def _fatal_or_closed(self) -> None:
+        assert self._cond is not None
+        async with self._cond:
+            await self._cond.wait_for(lambda: self._fatal is not None or self._closing)
+
+    async def _notify(self) -> None:
+        if self._cond is not None:
+            async with self._cond:
+                self._cond.notify_all()
+
+    def _check_usable(self) -> None:
+        if self._fatal is not None:
+            raise self._fatal
+        if self._closing:
+            raise StreamError("the streamer is closed", code="closed")
+        if self._cond is None:
+            raise StreamError("call connect() (or use the streamer as a context manager) first", code="not_connected")
+
+    # ------------------------------------------------------------------------------------------------ answers
+
+    def __aiter__(self) -> AsyncIterator[Answer]:
+        return self._iter_answers()
+
+    async def _iter_answers(self) -> AsyncIterator[Answer]:
+        assert self._answers is not None
+        while True:
+            item = await self._answers.get()
+            if item is None:
+                self._answers.put_nowait(None)  # keep the end marker for other iterators
+                if self._fatal is not None:
+                    raise self._fatal
+                return
+            yield item
+
+    async def _handle(self, gen: int, obj: Any) -> None:
+        try:
+            msg = wire.parse_server_message(obj)
+        except Exception:
+            return  # not a v1 server message: ignored
+        if isinstance(msg, (wire.PoseAnswer, wire.SkippedAnswer)) or (isinstance(msg, wire.ErrorAnswer)
+                                                                       and msg.seq is not None):
+            await self._on_answer(gen, msg)
+        elif isinstance(msg, wire.ErrorAnswer):
+            self.stream_errors.append(msg)
+        elif isinstance(msg, wire.HelloMessage):
+            self.hello = msg
+            await self._notify()
+        elif isinstance(msg, wire.DoneMessage):
+            self.done = msg
+            assert self._done_fut is not None
+            if self._pending:
+                missing = sorted(self._pending)
+                self._set_fatal(StreamError(f"the server said done with {len(missing)} frames unanswered "
+                                            f"(first seqs {missing[:5]})", code="frames_unanswered"))
+            elif not self._done_fut.done():
+                self._done_fut.set_result(msg)
+                self._finish()
+
+    async def _on_answer(self, gen: int, msg) -> None:
+        assert self._cond is not None and self._answers is not None
+        seq = int(msg.seq)
+        if (isinstance(msg, wire.ErrorAnswer) and msg.code == "non_monotonic_seq" and seq in self._pending
+                and self._resend_tries.get(seq, 0) < _RESEND_MAX and self.stats.reconnects > 0):
+            # a re-sent frame the server still holds from the dead connection: ask again shortly
+            self._resend_tries[seq] = self._resend_tries.get(seq, 0) + 1
+            self._spawn(self._resend_later(gen, seq))
+            return
+        answer = to_answer(msg)
+        async with self._cond:
+            if seq not in self._pending:
+                self.stats.duplicates_dropped += 1  # answered before (a re-sent frame), or never ours
+                return
+            del self._pending[seq]
+            self._resend_tries.pop(seq, None)
+            s = self.stats
+            s.answered += 1
+            if isinstance(answer, Pose):
+                s.poses += 1
+                s.last_status = answer.status
+                s.keyframes += int(answer.keyframe)
+            elif isinstance(answer, Skipped):
+                s.skipped += 1
+            else:
+                s.errors += 1
+            self._cond.notify_all()
+        self._answers.put_nowait(answer)
+        for fn in self._callbacks:
+            fn(answer)
+
+    async def _resend_later(self, gen: int, seq: int) -> None:
+        await asyncio.sleep(_RESEND_WAIT_S)
+        assert self._send_lock is not None
+        async with self._send_lock:
+            packed = self._pending.get(seq)
+            if packed is None or gen != self._gen:
+                return  # answered meanwhile, or the link is gone (the reconnect resends it)
+            try:
+                await self._ws.send(packed)
+                self.stats.resent += 1
+            except Exception as e:
+                self._connection_lost(gen, e)
+
+    def _spawn(self, coro) -> None:
+        t = asyncio.ensure_future(coro)
+        self._tasks.add(t)
+        t.add_done_callback(self._tasks.discard)
+
+    # ------------------------------------------------------------------------------------------------ connection
+
+    async def _open(self):
+        """Connect and read the hello: ``(ws, HelloMessage | None)``; typed errors on refusal."""
+        from websockets.asyncio.client import connect
+        from websockets.exceptions import InvalidHandshake, InvalidStatus
+
+        headers = {"Authorization": f"Bearer {self.api_key}"} if self.api_key else None
+        try:
+            ws = await connect(self.url, additional_headers=headers, open_timeout=self.open_timeout,
+                               ping_interval=self.ping_interval, ping_timeout=self.ping_timeout,
+                               max_size=None, compression=None, proxy=None)
+        except InvalidStatus as e:
+            status = e.response.status_code
+            try:
+                import json
+
+                code, message = parse_error_body(json.loads(e.response.body or b"{}"), status)
+            except Exception:
+                code, message = f"http_{status}", ""
+            raise make_error(code, message or f"the server refused the WebSocket (HTTP {status})", status) from None
+        except InvalidHandshake as e:
+            raise StreamError(f"WebSocket handshake with {self.url} failed: {e}", code="handshake_failed") from None
+        except (OSError, asyncio.TimeoutError) as e:
+            raise ConnectionFailed(f"cannot connect to {self.url}: {e or type(e).__name__}",
+                                   code="connection_failed") from None
+        try:
+            raw = await asyncio.wait_for(ws.recv(), self.hello_timeout)
+        except Exception as e:
+            code, reason = ws.close_code, ws.close_reason
+            await ws.close()
+            if code in _FATAL_CLOSE:
+                raise self._close_error(code, reason) from None
+            if code == 4409:
+                raise SessionBusy(reason or "another stream is connected to this session", code="session_busy",
+                                  status=409) from None
+            raise ConnectionFailed(f"no hello from {self.url}: {e or type(e).__name__}",
+                                   code="connection_failed") from None
+        try:
+            hello = wire.parse_server_message(wire.decode(raw))
+        except Exception:
+            await ws.close()
+            raise StreamError("the server's first message is not a v1 hello", code="bad_message") from None
+        if isinstance(hello, wire.ErrorAnswer):
+            await ws.close()
+            raise make_error(hello.code, hello.message)
+        if not isinstance(hello, wire.HelloMessage):
+            await ws.close()
+            raise StreamError(f"expected a hello, got {hello.type!r}", code="bad_message")
+        return ws, hello
+
+    @staticmethod
+    def _close_error(code: int, reason: str | None) -> OmgsError:
+        name, status = _FATAL_CLOSE[code]
+        return error_class(name, status)(reason or f"the server closed the stream (WebSocket code {code})",
+                                         code=name, status=status)
+
+    async def _adopt(self, ws, hello: wire.HelloMessage) -> bool:
+        """Make ``ws`` the current connection: start its reader, resend the pending frames (and ``end``), open the
+        gate. False when the link failed again meanwhile."""
+        assert self._send_lock is not None and self._connected is not None
+        async with self._send_lock:
+            self.hello = hello
+            if self.next_seq is None:
+                self.next_seq = hello.next_seq
+            self._gen += 1
+            gen = self._gen
+            self._ws = ws
+            self._recv_task = asyncio.ensure_future(self._reader(gen, ws))
+            try:
+                for packed in list(self._pending.values()):
+                    await ws.send(packed)
+                    self.stats.resent += 1
+                if self._ended and self._done_fut is not None and not self._done_fut.done():
+                    await ws.send(wire.encode(wire.EndMessage()))
+            except Exception as e:
+                self._connection_lost(gen, e)
+                return False
+            if gen != self._gen:  # the reader saw the link fail already
+                return False
+            self._connected.set()
+        await self._notify()  # the window may have changed
+        return True
+
+    async def _reader(self, gen: int, ws) -> None:
+        try:
+            async for raw in ws:
+                if isinstance(raw, str):
+                    continue
+                try:
+                    obj = wire.decode(raw)
+                except Exception:
+                    continue
+                await self._handle(gen, obj)
+        except asyncio.CancelledError:
+            raise
+        except Exception as e:  # ConnectionClosedError and transport failures
+            self._connection_lost(gen, e, ws.close_code, ws.close_reason)
+            return
+        self._connection_lost(gen, None, ws.close_code, ws.close_reason)
+
+    def _connection_lost(self, gen: int, exc: BaseException | None, close_code: int | None = None,
+                         close_reason: str | None = None) -> None:
+        if gen != self._gen or self._closing or self._fatal is not None:
+            return
+        assert self._connected is not None and self._done_fut is not None
+        self._gen += 1  # this connection is finished
+        self._connected.clear()
+        if self._done_fut.done():
+            return  # the stream is complete; nothing to recover
+        if close_code in _FATAL_CLOSE:
+            self._set_fatal(self._close_error(close_code, close_reason))
+            return
+        if not self.reconnect:
+            why = exc or f"closed by the server, code {close_code}"
+            self._set_fatal(StreamError(f"connection lost ({why}) and reconnect is off", code="connection_lost"))
+            return
+        if self._reconnect_task is None or self._reconnect_task.done():
+            self._reconnect_task = asyncio.ensure_future(self._reconnect_loop())
+
+    async def _reconnect_loop(self) -> None:
+        delay, max_delay = self.backoff
+        last: BaseException | None = None
+        for _ in range(self.max_retries):
+            await asyncio.sleep(delay)
+            delay = min(max_delay, delay * 2)
+            try:
+                ws, hello = await self._open()
+            except (ConnectionFailed, StreamError, SessionBusy) as e:
+                last = e  # network trouble, or the server has not yet seen the old connection go
+                continue
+            except OmgsError as e:
+                if e.status is not None and e.status >= 500:
+                    last = e
+                    continue
+                self._set_fatal(e)  # the server refused the key or the session: retrying cannot help
+                return
+            self.stats.reconnects += 1
+            if not await self._adopt(ws, hello):
+                last = StreamError("the link failed again while resending", code="connection_lost")
+                continue
+            if self._on_reconnect is not None:
+                self._on_reconnect(self.stats.reconnects)
+            return
+        self._set_fatal(StreamError(f"connection lost; {self.max_retries} reconnect attempts failed: {last}",
+                                    code="reconnect_failed"))
+
+    def _set_fatal(self, exc: BaseException) -> None:
+        if self._fatal is not None:
+            return
+        self._fatal = exc
+        if self._done_fut is not None and not self._done_fut.done():
+            self._done_fut.set_exception(exc)
+            self._done_fut.exception()  # retrieved: no "never retrieved" warning
+        self._finish()
+        if self._cond is not None:
+            self._spawn(self._notify())
+
+    def _finish(self) -> None:
+        if self._finished:
+            return
+        self._finished = True
+        if self._answers is not None:
+            self._answers.put_nowait(None)
+        for fn in self._finish_hooks:
+            fn()
+
+    def _abort_connection(self) -> None:
+        """Drop the TCP connection abruptly (no close handshake), as a network failure would. For tests."""
+        if self._ws is not None:
+            self._ws.transport.abort()
+
+
+class FrameStreamer:
+    """Blocking version of :class:`AsyncFrameStreamer` (same arguments), for scripts and notebooks.
+
+    The WebSocket runs on an event loop in a background thread. :meth:`send` encodes in the calling thread and
+    blocks while the window is full; answers come through :meth:`answers` (an iterator), :meth:`stream` (send an
+    iterable, get the answers) and / or ``on_answer`` (called on the background thread: keep it short).
+    """
+
+    def __init__(self, url: str, **kwargs):
+        self._queue: _queue.Queue = _queue.Queue()
+        user_cb = kwargs.pop("on_answer", None)
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, name="omgs-stream", daemon=True)
+        self._thread.start()
+        self._async = AsyncFrameStreamer(url, **kwargs)
+        self._async.add_callback(self._queue.put)
+        if user_cb is not None:
+            self._async.add_callback(user_cb)
+        self._async.add_finish_hook(lambda: self._queue.put(None))
+        self._closed = False
+
+    def _run(self, coro, timeout: float | None = None):
+        fut = asyncio.run_coroutine_threadsafe(coro, self._loop)
+        try:
+            return fut.result(timeout)
+        except BaseException:
+            fut.cancel()
+            raise
+
+    @property
+    def stats(self) -> StreamStats:
+        return self._async.stats
+
+    @property
+    def hello(self) -> wire.HelloMessage | None:
+        return self._async.hello
+
+    @property
+    def next_seq(self) -> int | None:
+        return self._async.next_seq
+
+    @property
+    def pending_seqs(self) -> list[int]:
+        return self._async.pending_seqs
+
+    @property
+    def done(self) -> wire.DoneMessage | None:
+        return self._async.done
+
+    def __enter__(self) -> "FrameStreamer":
+        self.connect()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def connect(self, timeout: float | None = None) -> None:
+        try:
+            self._run(self._async.connect(), timeout)
+        except BaseException:
+            self.close()
+            raise
+
+    def send(self, image: np.ndarray | bytes, timestamp: float | None = None, *, seq: int | None = None,
+             intrinsics: tuple[float, float, float, float] | None = None, timeout: float | None = None) -> int:
+        data = self._async.encode(image)
+        return self._run(self._async.send_encoded(data, timestamp, seq=seq, intrinsics=intrinsics), timeout)
+
+    def end(self, timeout: float | None = None) -> wire.DoneMessage:
+        return self._run(self._async.end(timeout))
+
+    def wait_answered(self, timeout: float | None = None) -> None:
+        self._run(self._async.wait_answered(timeout))
+
+    def answers(self, timeout: float | None = None) -> Iterator[Answer]:
+        """Answers in arrival order until the stream is over (done; failed: raised; or closed); ``timeout`` bounds
+        each wait."""
+        while True:
+            try:
+                item = self._queue.get(timeout=timeout)
+            except _queue.Empty:
+                raise StreamError(f"no answer within {timeout} s", code="timeout") from None
+            if item is None:
+                self._queue.put(None)
+                if self._async.fatal_error is not None:
+                    raise self._async.fatal_error
+                return
+            yield item
+
+    def poll_answers(self) -> list[Answer]:
+        """The answers that arrived since the last call, without waiting."""
+        out = []
+        while True:
+            try:
+                item = self._queue.get_nowait()
+            except _queue.Empty:
+                return out
+            if item is None:
+                self._queue.put(None)
+                return out
+            out.append(item)
+
+    def stream(self, frames: Iterable, timeout: float | None = None) -> Iterator[Answer]:
+        """Send ``frames`` from a background thread and yield the answers as they come; the stream is ended after
+        the last frame and the iteration stops after the server's ``done`` (then in :attr:`done`). A frame is an
+        RGB array, JPEG/PNG bytes, an ``(image, timestamp)`` pair or anything with ``.image`` and ``.timestamp``
+        (a :class:`~omgs_client.sources.SourceFrame`)."""
+        failure: list[BaseException] = []
+
+        def _send_all():
+            try:
+                for f in frames:
+                    if hasattr(f, "image"):
+                        self.send(f.image, getattr(f, "timestamp", None))
+                    elif isinstance(f, tuple):
+                        self.send(f[0], f[1])
+                    else:
+                        self.send(f)
+                self._run(self._async.send_end())
+            except BaseException as e:  # surfaced in the consuming thread
+                failure.append(e)
+                self._queue.put(None)
+
+        t = threading.Thread(target=_send_all, name="omgs-send", daemon=True)
+        t.start()
+        for a in self.answers(timeout):
+            if failure:
+                break
+            yield a
+        t.join()
+        if failure:
+            raise failure[0]
+
+    def abort_connection(self) -> None:
+        """Drop the TCP connection abruptly, as a network failure would (tests and demos of the reconnect)."""
+        self._loop.call_soon_threadsafe(self._async._abort_connection)
+
+    def close(self) -> None:
+        """Close the connection without ending the stream (see :meth:`AsyncFrameStreamer.close`)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._run(self._async.close(), 10.0)
+        except Exception:
+            pass
+        finally:
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(5.0)
+            if not self._thread.is_alive():
+                self._loop.close()
