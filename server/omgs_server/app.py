@@ -1,0 +1,73 @@
+"""The FastAPI app factory. Nothing touches the disk until the app starts (lifespan), so the OpenAPI document can be
+built from a bare app."""
+
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from omgs_client import protocol as P
+
+from .auth import KeyRing, load_or_generate_key
+from .errors import install_error_handlers
+from .metrics import Metrics
+from .routes import router, v1
+from .settings import ServerSettings, is_loopback
+from .stream import stream_endpoint
+
+log = logging.getLogger("omgs.server")
+
+
+class StartupError(RuntimeError):
+    """The server refuses to start (e.g. auth disabled on a non-loopback address)."""
+
+
+def resolve_keys(settings: ServerSettings) -> tuple[KeyRing, str | None]:
+    """The key ring, and the generated key when none was configured (to be printed)."""
+    if settings.auth_disabled:
+        if not is_loopback(settings.host):
+            raise StartupError(f"refusing to start without auth on non-loopback address {settings.host!r}: set "
+                               "OMGS_API_KEYS or bind to 127.0.0.1")
+        return KeyRing([], disabled=True), None
+    keys = settings.key_list()
+    if keys:
+        return KeyRing(keys), None
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    key, _ = load_or_generate_key(settings.data_dir)
+    return KeyRing([key]), key
+
+
+def create_app(settings: ServerSettings | None = None) -> FastAPI:
+    settings = settings or ServerSettings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        from .manager import SessionManager
+
+        ring, generated = resolve_keys(settings)
+        if generated:
+            print(f"omgs-server: no OMGS_API_KEYS set; API key (kept in {settings.data_dir}/api_key): {generated}",
+                  flush=True)
+        app.state.keys = ring
+        manager = SessionManager(settings)
+        manager.open()
+        app.state.manager = manager
+        app.state.metrics.watch(manager)
+        try:
+            yield
+        finally:
+            manager.close()
+
+    app = FastAPI(title="omgs mapping server", version=f"{P.PROTOCOL_VERSION}",
+                  description="Open-vocabulary monocular Gaussian-splatting SLAM as a service (OpenMonoGS-SLAM). "
+                  "Wire contract v1; the frame stream is the WebSocket `/v1/sessions/{session_id}/stream` (msgpack, "
+                  "see omgs_client.protocol).", lifespan=lifespan)
+    app.state.settings = settings
+    app.state.metrics = Metrics()
+    install_error_handlers(app)
+    app.include_router(router)
+    app.include_router(v1)
+    app.add_api_websocket_route("/v1/sessions/{session_id}/stream", stream_endpoint)
+    return app

@@ -1,0 +1,48 @@
+"""``omgs-server --host H --port P --device cpu|cuda --data-dir DIR``: serve the mapping API with uvicorn.
+
+Every other knob comes from ``OMGS_*`` environment variables (:class:`omgs_server.settings.ServerSettings`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="omgs-server", description=__doc__.split("\n")[0])
+    p.add_argument("--host", default=None, help="bind address (default OMGS_HOST or 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="port (default OMGS_PORT or 8000)")
+    p.add_argument("--device", choices=["cpu", "cuda", "auto"], default=None, help="engine device (default cpu)")
+    p.add_argument("--data-dir", default=None, help="sessions, frames and checkpoints (default OMGS_DATA_DIR)")
+    p.add_argument("--engine-config", default=None, help="YAML engine config every session starts from")
+    p.add_argument("--log-level", default="info")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from .app import StartupError, create_app, resolve_keys
+    from .settings import ServerSettings
+
+    overrides = {k: v for k, v in {"host": args.host, "port": args.port, "device": args.device,
+                                   "data_dir": args.data_dir, "engine_config": args.engine_config}.items()
+                 if v is not None}
+    settings = ServerSettings(**overrides)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        resolve_keys(settings)  # refuse early (before binding) when auth would be off on a public address
+    except StartupError as exc:
+        print(f"omgs-server: {exc}", file=sys.stderr)
+        return 2
+    import uvicorn
+
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=args.log_level,
+                ws="websockets", ws_max_size=settings.hard_message_bytes, ws_per_message_deflate=False,
+                timeout_graceful_shutdown=10)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,128 @@
+"""The sessions of a server: create (limits, config validation), look up (scoped by key), delete, restore at start."""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import threading
+import time
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from omgs_client import protocol as P
+from omgs_engine.config import OmgsConfig, load_config
+
+from .errors import ApiError, validation_message
+from .session import Session
+from .settings import ServerSettings
+from .store import SESSION_ID_RE, SessionStore, session_dir
+
+log = logging.getLogger("omgs.server")
+
+
+class SessionManager:
+    def __init__(self, settings: ServerSettings):
+        self.settings = settings
+        self.data_dir = Path(settings.data_dir).resolve()
+        self.base_cfg = load_config(settings.engine_config) if settings.engine_config else OmgsConfig()
+        self._sessions: dict[str, Session] = {}
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------------------------------------ life
+
+    def open(self) -> None:
+        """Load every session found in the data directory; each restores on its own worker (state 'restoring')."""
+        (self.data_dir / "sessions").mkdir(parents=True, exist_ok=True)
+        for d in sorted((self.data_dir / "sessions").iterdir()):
+            if not (SESSION_ID_RE.match(d.name) and (d / "meta.sqlite").is_file()):
+                continue
+            try:
+                store = SessionStore(d, fsync=self.settings.fsync)
+                meta = store.meta()
+                if "owner" not in meta:  # creation never finished
+                    store.remove()
+                    continue
+                cfg = self.base_cfg.merged(meta.get("config") or {})
+                sess = Session(d.name, meta["owner"], store, self.settings, cfg, self.settings.device, meta)
+                self._sessions[d.name] = sess
+                sess.start(restore=True)
+                log.info("session %s found: restoring (%d answers stored)", d.name, sum(sess.counts.values()))
+            except Exception:
+                log.exception("session folder %s could not be opened; left as is", d)
+
+    def close(self) -> None:
+        with self._lock:
+            sessions = list(self._sessions.values())
+            self._sessions.clear()
+        for s in sessions:
+            try:
+                s.close()
+            except Exception:
+                log.exception("session %s: close failed", s.id)
+
+    # ------------------------------------------------------------------------------------------------ access
+
+    def all(self) -> list[Session]:
+        with self._lock:
+            return [s for s in self._sessions.values() if s is not None]
+
+    def count(self) -> int:
+        return len(self.all())
+
+    def lookup(self, owner: str, session_id: str) -> Session | None:
+        with self._lock:
+            s = self._sessions.get(session_id)
+        return s if s is not None and s.owner == owner else None
+
+    def get(self, owner: str, session_id: str) -> Session:
+        s = self.lookup(owner, session_id)
+        if s is None:
+            raise ApiError(404, "session_not_found", f"no session {session_id[:80]!r} for this key")
+        return s
+
+    def owned(self, owner: str) -> list[Session]:
+        return sorted((s for s in self.all() if s.owner == owner), key=lambda s: s.created_at)
+
+    # ------------------------------------------------------------------------------------------------ changes
+
+    def create(self, owner: str, body: P.SessionCreate) -> Session:
+        """Blocking (run it in a thread): validates, makes the folder and the engine."""
+        try:
+            cfg = self.base_cfg.merged(body.config or {})
+        except ValidationError as exc:
+            raise ApiError(422, "invalid_config", "config: " + validation_message(exc.errors(include_url=False)))
+        except ValueError as exc:
+            raise ApiError(422, "invalid_config", f"config: {exc}")
+        sid = secrets.token_urlsafe(24)
+        with self._lock:
+            if len(self._sessions) >= self.settings.max_sessions:
+                raise ApiError(503, "too_many_sessions", f"the server holds {len(self._sessions)} sessions, its "
+                               f"limit (OMGS_MAX_SESSIONS={self.settings.max_sessions}); delete one or retry later",
+                               headers={"Retry-After": "30"})
+            self._sessions[sid] = None  # type: ignore[assignment]  # reserve the place
+        try:
+            store = SessionStore(session_dir(self.data_dir, sid), fsync=self.settings.fsync, create=True)
+            meta = {"name": body.name, "mode": body.mode, "created_at": time.time(),
+                    "intrinsics": body.intrinsics.model_dump() if body.intrinsics else None,
+                    "config": body.config or {}, "state": "active"}
+            store.set_meta(**meta)
+            store.set_meta(owner=owner)  # last: a folder without an owner is an unfinished creation
+            sess = Session(sid, owner, store, self.settings, cfg, self.settings.device, meta)
+            sess.start(restore=False).result()
+        except BaseException:
+            with self._lock:
+                self._sessions.pop(sid, None)
+            raise
+        with self._lock:
+            self._sessions[sid] = sess
+        if sess.state == "failed":
+            self.delete(sess)
+            raise ApiError(500, "session_failed", sess.error or "engine failed to start")
+        return sess
+
+    def delete(self, sess: Session) -> None:
+        """Blocking: stop the engine and remove the session's folder."""
+        with self._lock:
+            self._sessions.pop(sess.id, None)
+        sess.close(remove=True)

@@ -1,0 +1,62 @@
+"""Prometheus metrics (one registry per app): frames answered, pose latency, sessions, Gaussians, queue depths."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client.core import GaugeMetricFamily
+
+if TYPE_CHECKING:
+    from .manager import SessionManager
+    from .session import Answer
+
+LATENCY_BUCKETS = (0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+
+
+class _SessionCollector:
+    """Per-session gauges read from the sessions at scrape time."""
+
+    def __init__(self, manager: "SessionManager"):
+        self.manager = manager
+
+    def collect(self):
+        sessions = GaugeMetricFamily("omgs_sessions", "sessions held by the server", labels=["state"])
+        gaussians = GaugeMetricFamily("omgs_gaussians", "Gaussians in each session's map", labels=["session"])
+        keyframes = GaugeMetricFamily("omgs_keyframes", "keyframes in each session", labels=["session"])
+        queues = GaugeMetricFamily("omgs_queue_depth", "engine worker queue depth", labels=["session", "queue"])
+        by_state: dict[str, int] = {}
+        for s in self.manager.all():
+            by_state[s.state] = by_state.get(s.state, 0) + 1
+            st = s.engine_status()
+            short = s.id[:8]
+            gaussians.add_metric([short], float(st.get("gaussians", 0)))
+            keyframes.add_metric([short], float(st.get("keyframes", 0)))
+            for q, n in st.get("queue_depths", {}).items():
+                queues.add_metric([short, q], float(n))
+        for state in ("restoring", "active", "finalizing", "ready", "failed"):
+            sessions.add_metric([state], float(by_state.get(state, 0)))
+        yield sessions
+        yield gaussians
+        yield keyframes
+        yield queues
+
+
+class Metrics:
+    def __init__(self):
+        self.registry = CollectorRegistry()
+        self.frames = Counter("omgs_frames", "frame answers sent, by kind (pose, skipped, error, resent)",
+                              ["kind"], registry=self.registry)
+        self.latency = Histogram("omgs_pose_latency_seconds", "frame received -> pose answer sent",
+                                 buckets=LATENCY_BUCKETS, registry=self.registry)
+        self.streams = Gauge("omgs_streams", "connected WebSocket streams", registry=self.registry)
+
+    def watch(self, manager: "SessionManager") -> None:
+        self.registry.register(_SessionCollector(manager))
+
+    def answer(self, ans: "Answer") -> None:
+        import time
+
+        self.frames.labels(ans.kind).inc()
+        if ans.kind == "pose" and ans.received is not None:
+            self.latency.observe(time.monotonic() - ans.received)

@@ -1,0 +1,53 @@
+"""Server settings: environment variables ``OMGS_*`` (pydantic-settings), overridden by the command line."""
+
+from __future__ import annotations
+
+import ipaddress
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class ServerSettings(BaseSettings):
+    """Every limit and knob of the server. Environment: ``OMGS_<NAME>`` (e.g. ``OMGS_MAX_SESSIONS=4``)."""
+
+    model_config = SettingsConfigDict(env_prefix="OMGS_", extra="ignore")
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    device: Literal["cpu", "cuda", "auto"] = "cpu"
+    data_dir: Path = Path("omgs-data")
+    api_keys: str = Field("", description="comma-separated Bearer keys; empty: one is generated (and kept in "
+                          "DATA_DIR/api_key)")
+    auth_disabled: bool = Field(False, description="no auth at all: refused unless the host is a loopback address")
+    engine_config: Path | None = Field(None, description="YAML engine config all sessions start from")
+
+    max_sessions: int = Field(8, ge=1)
+    upload_window: int = Field(8, ge=1, le=1024, description="upload mode: frames in flight per stream")
+    max_fps: float = Field(60.0, gt=0, description="live: faster frames are skipped; upload: reading is paced")
+    max_message_bytes: int = Field(8 << 20, ge=1024, description="larger WebSocket messages get an error answer")
+    hard_message_bytes: int = Field(64 << 20, ge=1024, description="larger WebSocket messages close the socket (1009)")
+    max_image_bytes: int = Field(6 << 20, ge=1024)
+    max_image_side: int = Field(4096, ge=16)
+    max_image_pixels: int = Field(4096 * 3072, ge=256)
+    max_render_side: int = Field(2048, ge=16)
+    max_render_pixels: int = Field(2048 * 2048, ge=256)
+    max_query_chars: int = Field(200, ge=1)
+    checkpoint_every: int = Field(100, ge=1, description="engine checkpoint every N pushed frames (and at "
+                                  "finalize / end of stream)")
+    fsync: bool = Field(True, description="fsync the frame log and SQLite on every answer (power-loss safe); "
+                        "without it a process crash still loses nothing acknowledged")
+
+    def key_list(self) -> list[str]:
+        return [k.strip() for k in self.api_keys.split(",") if k.strip()]
+
+
+def is_loopback(host: str) -> bool:
+    if host in ("localhost", "ip6-localhost"):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False

@@ -1,0 +1,248 @@
+"""``WS /v1/sessions/{id}/stream``: msgpack frames in, exactly one answer per frame seq out.
+
+One connection per session at a time. The reader (this coroutine) parses and checks messages on the event loop (cheap
+checks only); decoding and tracking run on the session's worker thread. Answers leave through one ordered outbox, so
+they go out in seq order in both modes:
+
+- ``upload``: each frame goes to the worker; the reader stops reading while ``upload_window`` frames are unanswered
+  (backpressure), and paces reads to ``max_fps``.
+- ``live``: one frame at a time in the engine; the newest waiting frame sits in a one-place slot, and a newer arrival
+  answers the waiting one ``skipped/stale``; arrivals above ``max_fps`` (token bucket) are ``skipped/rate_limit``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from typing import Any
+
+import msgpack
+from fastapi import WebSocket, WebSocketDisconnect
+from fastapi.responses import JSONResponse
+
+from omgs_client import protocol as P
+
+from .auth import websocket_owner
+from .errors import error_body
+from .session import Answer, Session, error_answer, pack, parse_frame
+
+log = logging.getLogger("omgs.server.stream")
+
+_RATE_BURST = 3.0  # live mode token bucket: frames allowed back to back
+
+
+async def _deny(ws: WebSocket, status: int, code: str, message: str) -> None:
+    """Refuse the handshake with an HTTP answer in the usual error shape (or a close code if unsupported)."""
+    try:
+        await ws.send_denial_response(JSONResponse(error_body(code, message), status_code=status))
+    except RuntimeError:
+        await ws.close(code=4000 + status, reason=code)
+
+
+async def stream_endpoint(ws: WebSocket, session_id: str) -> None:
+    app = ws.app
+    owner = websocket_owner(ws)
+    if owner is None:
+        return await _deny(ws, 401, "unauthorized", "missing or unknown API key: send 'Authorization: Bearer <key>' "
+                           "or '?token=<key>'")
+    sess = app.state.manager.lookup(owner, session_id)
+    if sess is None:
+        return await _deny(ws, 404, "session_not_found", "no such session")
+    got = await asyncio.to_thread(sess.stream_lock.acquire, True, 5.0)
+    if not got:
+        return await _deny(ws, 409, "session_busy", "another stream is connected to this session")
+    try:
+        await ws.accept()
+        sess.websocket = ws
+        await _Connection(ws, sess, app.state.settings, app.state.metrics).run()
+    finally:
+        sess.websocket = None
+        sess.stream_lock.release()
+
+
+class _Connection:
+    def __init__(self, ws: WebSocket, sess: Session, settings, metrics):
+        self.ws, self.sess, self.settings, self.metrics = ws, sess, settings, metrics
+        self.loop = asyncio.get_running_loop()
+        self.outbox: asyncio.Queue = asyncio.Queue()
+        self.inflight: set[int] = set()
+        self.window = asyncio.Semaphore(settings.upload_window)
+        self.closed = False
+        # live mode
+        self.slot: tuple | None = None
+        self.slot_event = asyncio.Event()
+        self.ending = False
+        self.tokens = _RATE_BURST
+        self.last_token = time.monotonic()
+        self.next_read = 0.0
+
+    # ------------------------------------------------------------------------------------------------ sending
+
+    def _queue(self, item: Any, seq: int | None = None, window: bool = False) -> None:
+        """Queue an answer (an Answer, or a future of one) in order."""
+        if seq is not None:
+            self.inflight.add(seq)
+        self.outbox.put_nowait((item, seq, window))
+
+    def _queue_thread(self, fn, *args, seq: int | None = None) -> None:
+        self._queue(asyncio.ensure_future(asyncio.to_thread(fn, *args)), seq)
+
+    async def _sender(self) -> None:
+        while True:
+            item, seq, window = await self.outbox.get()
+            if item is None:
+                return
+            try:
+                ans: Answer = await item if asyncio.isfuture(item) else item
+            except Exception as exc:  # storing the answer failed: say so, the frame is not acknowledged
+                log.exception("session %s: answer for seq %s failed", self.sess.id, seq)
+                ans = error_answer(seq, "internal_error", f"{type(exc).__name__}: {exc}")
+            finally:
+                if seq is not None:
+                    self.inflight.discard(seq)
+                if window:
+                    self.window.release()
+            if not self.closed:
+                try:
+                    await self.ws.send_bytes(ans.data)
+                except Exception:
+                    self.closed = True
+            self.metrics.answer(ans)
+
+    # ------------------------------------------------------------------------------------------------ live mode
+
+    async def _tracker(self) -> None:
+        """live: give the engine the newest waiting frame, one at a time."""
+        while True:
+            await self.slot_event.wait()
+            self.slot_event.clear()
+            if self.slot is None:
+                if self.ending:
+                    return
+                continue
+            seq, raw, received, msg = self.slot
+            self.slot = None
+            fut = self.loop.run_in_executor(self.sess._worker, self.sess.process, seq, raw, received, msg)
+            self._queue(fut, seq)
+            try:
+                await asyncio.shield(fut)
+            except Exception:
+                pass
+            if self.slot is not None:
+                self.slot_event.set()
+
+    def _live_frame(self, seq: int, raw: bytes, received: float, msg: P.FrameMessage) -> None:
+        now = received
+        self.tokens = min(_RATE_BURST, self.tokens + (now - self.last_token) * self.settings.max_fps)
+        self.last_token = now
+        if self.tokens < 1.0:
+            self._queue_thread(self.sess.skip, seq, "rate_limit", received, seq=seq)
+            return
+        self.tokens -= 1.0
+        if self.slot is not None:
+            old = self.slot
+            self._queue_thread(self.sess.skip, old[0], "stale", old[2], seq=old[0])
+        self.slot = (seq, raw, received, msg)
+        self.inflight.add(seq)
+        self.slot_event.set()
+
+    # ------------------------------------------------------------------------------------------------ reading
+
+    async def run(self) -> None:
+        s, sess = self.settings, self.sess
+        hello = P.HelloMessage(session_id=sess.id, mode=sess.mode, window=s.upload_window,
+                               next_seq=sess.last_answered + 1, max_fps=s.max_fps,
+                               max_message_bytes=s.max_message_bytes)
+        await self.ws.send_bytes(pack(hello))
+        sender = asyncio.create_task(self._sender())
+        tracker = asyncio.create_task(self._tracker()) if sess.mode == "live" else None
+        self.metrics.streams.inc()
+        ended = False
+        try:
+            ended = await self._read_loop()
+        except WebSocketDisconnect:
+            pass
+        finally:
+            self.metrics.streams.dec()
+            if tracker is not None:
+                if not ended:  # a frame waiting in the slot was never acknowledged: drop it
+                    if self.slot is not None:
+                        self.inflight.discard(self.slot[0])
+                    self.slot = None
+                self.ending = True
+                self.slot_event.set()
+                await tracker
+            self._queue(None)
+            await sender  # every frame handed to the engine is answered (and stored) before the lock is released
+        if ended and not self.closed:
+            await self.ws.send_bytes(pack(sess.done_message()))
+            sess.submit(sess.checkpoint)
+            await self.ws.close(code=1000)
+
+    async def _read_loop(self) -> bool:
+        """Read until ``end`` (True) or a disconnect (False)."""
+        s, sess = self.settings, self.sess
+        while True:
+            if sess.deleted:
+                await self.ws.close(code=1001, reason="session deleted")
+                return False
+            msg = await self.ws.receive()
+            if msg["type"] == "websocket.disconnect":
+                self.closed = True
+                return False
+            received = time.monotonic()
+            data = msg.get("bytes")
+            if data is None:
+                self._queue(error_answer(None, "bad_message", "send binary msgpack messages, not text"))
+                continue
+            try:
+                obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
+            except Exception as exc:
+                self._queue(error_answer(None, "bad_message", f"not valid msgpack: {type(exc).__name__}: {exc}"))
+                continue
+            kind = obj.get("type") if isinstance(obj, dict) else None
+            if kind == "end":
+                return True
+            if kind != "frame":
+                self._queue(error_answer(None, "bad_message", f"expected a map with type 'frame' or 'end', got "
+                                         f"{('type ' + repr(kind)) if isinstance(obj, dict) else type(obj).__name__}"))
+                continue
+            frame, seq, problem = parse_frame(obj)
+            if seq is None:
+                self._queue(error_answer(None, "bad_message", f"frame without a valid seq: {problem or 'seq'}"))
+                continue
+            if seq <= sess.last_seen:
+                await self._repeat(seq)
+                continue
+            sess.last_seen = seq
+            if len(data) > s.max_message_bytes:
+                self._queue_thread(sess.reject, seq, "message_too_large", f"message is {len(data)} bytes, the "
+                                   f"limit is {s.max_message_bytes}", received, seq=seq)
+                continue
+            if frame is None:
+                self._queue_thread(sess.reject, seq, "bad_message", problem, received, seq=seq)
+                continue
+            if sess.mode == "live":
+                self._live_frame(seq, data, received, frame)
+                continue
+            # upload: bounded window, then pacing
+            await self.window.acquire()
+            fut = self.loop.run_in_executor(sess._worker, sess.process, seq, data, received, frame)
+            self._queue(fut, seq, window=True)
+            now = time.monotonic()
+            self.next_read = max(self.next_read + 1.0 / s.max_fps, now - 1.0 / s.max_fps)
+            if self.next_read > now:
+                await asyncio.sleep(self.next_read - now)
+
+    async def _repeat(self, seq: int) -> None:
+        """A seq not above the highest seen: resend its stored answer, or say why not."""
+        if seq in self.inflight:
+            self._queue(error_answer(seq, "non_monotonic_seq", f"seq {seq} is still in flight; seqs must increase"))
+            return
+        stored = await asyncio.to_thread(self.sess.store.answer, seq)
+        if stored is not None:
+            self._queue(Answer(seq, "resent", stored.answer))
+        else:
+            self._queue(error_answer(seq, "non_monotonic_seq", f"seq {seq} is not above the highest seq seen "
+                                     f"({self.sess.last_seen}) and was never answered"))

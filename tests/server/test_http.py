@@ -1,0 +1,132 @@
+"""REST logic of the server on the fake engine, in process: auth, scoping, errors, limits, renders, queries."""
+
+from __future__ import annotations
+
+import base64
+
+import cv2
+import numpy as np
+
+from .conftest import AUTH, K320, OTHER_KEY
+
+I16 = [1.0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 1.0]
+
+
+def _create(c, **body):
+    r = c.post("/v1/sessions", json={"intrinsics": K320, **body}, headers=AUTH)
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def _err(r, status, code):
+    assert r.status_code == status, r.text
+    body = r.json()
+    assert set(body) == {"detail"} and body["detail"]["code"] == code, body
+    assert isinstance(body["detail"]["message"], str) and body["detail"]["message"]
+    return body["detail"]["message"]
+
+
+def test_healthz_needs_no_key_and_everything_else_does(make_client):
+    c = make_client()
+    assert c.get("/healthz").json()["status"] == "ok"
+    _err(c.get("/v1/sessions"), 401, "unauthorized")
+    _err(c.get("/metrics"), 401, "unauthorized")
+    _err(c.get("/v1/sessions", headers={"Authorization": "Bearer nope"}), 401, "unauthorized")
+    _err(c.get("/v1/sessions", headers={"Authorization": "Basic abc"}), 401, "unauthorized")
+    assert c.get("/v1/sessions", headers=AUTH).json() == {"sessions": []}
+    assert "omgs_frames" in c.get("/metrics", headers=AUTH).text
+
+
+def test_sessions_are_scoped_to_their_key(make_client):
+    c = make_client()
+    s = _create(c, name="mine")
+    assert len(s["session_id"]) >= 32 and s["mode"] == "upload" and s["state"] == "active"
+    other = {"Authorization": f"Bearer {OTHER_KEY}"}
+    assert c.get("/v1/sessions", headers=other).json() == {"sessions": []}
+    _err(c.get(f"/v1/sessions/{s['session_id']}", headers=other), 404, "session_not_found")
+    _err(c.delete(f"/v1/sessions/{s['session_id']}", headers=other), 404, "session_not_found")
+    assert [x["session_id"] for x in c.get("/v1/sessions", headers=AUTH).json()["sessions"]] == [s["session_id"]]
+    assert c.delete(f"/v1/sessions/{s['session_id']}", headers=AUTH).status_code == 204
+    _err(c.get(f"/v1/sessions/{s['session_id']}", headers=AUTH), 404, "session_not_found")
+
+
+def test_config_overrides_are_validated(make_client):
+    c = make_client()
+    msg = _err(c.post("/v1/sessions", json={"config": {"mapping": {"no_such_knob": 1}}}, headers=AUTH), 422,
+               "invalid_config")
+    assert "no_such_knob" in msg
+    _err(c.post("/v1/sessions", json={"config": {"mapping": {"iterations_per_keyframe": -3}}}, headers=AUTH), 422,
+         "invalid_config")
+    assert _create(c, config={"mapping": {"iterations_per_keyframe": 2}})["state"] == "active"
+
+
+def test_validation_errors_use_the_error_shape(make_client):
+    c = make_client()
+    _err(c.post("/v1/sessions", json={"mode": "fast"}, headers=AUTH), 422, "invalid_request")
+    _err(c.post("/v1/sessions", content=b"{not json", headers={**AUTH, "Content-Type": "application/json"}), 422,
+         "invalid_request")
+    for bad in ({"fx": 0}, {"fx": -1}, {"fy": float("nan")}):
+        r = c.post("/v1/sessions", content=__import__("json").dumps({"intrinsics": {**K320, **bad}}),
+                   headers={**AUTH, "Content-Type": "application/json"})
+        _err(r, 422, "invalid_request")
+    _err(c.get("/v1/nope", headers=AUTH), 404, "not_found")
+    _err(c.put("/v1/sessions", headers=AUTH), 405, "method_not_allowed")
+
+
+def test_max_sessions_gives_503(make_client):
+    c = make_client(max_sessions=2)
+    _create(c)
+    _create(c)
+    msg = _err(c.post("/v1/sessions", json={}, headers=AUTH), 503, "too_many_sessions")
+    assert "limit" in msg
+
+
+def test_render_outputs_and_limits(make_client):
+    c = make_client(max_render_side=512)
+    sid = _create(c)["session_id"]
+    url = f"/v1/sessions/{sid}/render"
+    r = c.post(url, json={"T_wc": I16, "width": 64, "height": 48, "output": "rgb"}, headers=AUTH)
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+    img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert img.shape == (48, 64, 3)
+    r = c.post(url, json={"T_wc": I16, "width": 64, "height": 48, "output": "depth"}, headers=AUTH)
+    d = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert d.dtype == np.uint16 and d.shape == (48, 64) and int(d[0, 0]) == 1500  # 1.5 m in mm
+    _err(c.post(url, json={"T_wc": I16, "width": 64, "height": 48, "output": "relevancy"}, headers=AUTH), 422,
+         "invalid_request")
+    _err(c.post(url, json={"T_wc": I16, "width": 64, "height": 48, "output": "relevancy", "text": "chair"},
+                headers=AUTH), 409, "text_queries_unavailable")
+    _err(c.post(url, json={"T_wc": I16, "width": 4096, "height": 48}, headers=AUTH), 422, "render_too_large")
+    _err(c.post(url, json={"T_wc": I16[:15], "width": 64, "height": 48}, headers=AUTH), 422, "invalid_request")
+    bad = list(I16)
+    bad[0] = 5.0  # not a rotation
+    _err(c.post(url, json={"T_wc": bad, "width": 64, "height": 48}, headers=AUTH), 422, "invalid_pose")
+    _err(c.post(url, json={"T_wc": I16, "width": 64, "height": 48, "text": "x" * 500, "output": "relevancy"},
+                headers=AUTH), 422, "query_too_long")
+
+
+def test_render_needs_intrinsics_when_the_session_has_none(make_client):
+    c = make_client()
+    sid = c.post("/v1/sessions", json={}, headers=AUTH).json()["session_id"]
+    _err(c.post(f"/v1/sessions/{sid}/render", json={"T_wc": I16, "width": 64, "height": 48}, headers=AUTH), 422,
+         "intrinsics_required")
+    r = c.post(f"/v1/sessions/{sid}/render", json={"T_wc": I16, "width": 64, "height": 48, "intrinsics": K320},
+               headers=AUTH)
+    assert r.status_code == 200
+
+
+def test_query_point_and_text(make_client):
+    c = make_client()
+    sid = _create(c)["session_id"]
+    url = f"/v1/sessions/{sid}/query"
+    r = c.post(url, json={"point": {"T_wc": I16, "x": 9, "y": 4, "scale": 1},
+                          "view": {"T_wc": I16, "width": 32, "height": 24}}, headers=AUTH)
+    assert r.status_code == 200, r.text
+    q = r.json()
+    assert q["count"] == 3 and q["centroid"] == [0.5, 0.5, 0.5] and q["mask_pixels"] == 50
+    mask = cv2.imdecode(np.frombuffer(base64.b64decode(q["mask_png_base64"]), np.uint8), cv2.IMREAD_UNCHANGED)
+    assert mask.shape == (24, 32) and int((mask > 0).sum()) == 50
+    _err(c.post(url, json={"point": {"T_wc": I16, "x": 400, "y": 4}}, headers=AUTH), 422, "invalid_request")
+    _err(c.post(url, json={"text": "chair"}, headers=AUTH), 409, "text_queries_unavailable")
+    _err(c.post(url, json={"text": "c" * 201}, headers=AUTH), 422, "query_too_long")
+    _err(c.post(url, json={}, headers=AUTH), 422, "invalid_request")
