@@ -1,0 +1,132 @@
+"""Local bundle adjustment: Levenberg-Marquardt on reprojection errors with a Huber loss and the Schur complement.
+
+The camera block is small (a sliding window of keyframes, 6 parameters each) and the point block is block-diagonal
+(3x3 per point), so every iteration eliminates the points in closed form and solves only the reduced camera system.
+This is the sparse structure scipy's ``least_squares(jac_sparsity=...)`` would exploit, written out so that one BA of
+a window costs milliseconds on a CPU.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ...lie import se3_exp
+from .geometry import projection_jacobian_point, projection_jacobian_pose
+
+
+@dataclass
+class BundleResult:
+    """poses: [C, 4, 4] T_cw after BA. points: [P, 3]. inlier: [O] observations within the final outlier threshold."""
+
+    poses: np.ndarray
+    points: np.ndarray
+    inlier: np.ndarray
+    initial_cost: float
+    final_cost: float
+    iterations: int
+
+
+def huber_cost(r: np.ndarray, delta: float) -> np.ndarray:
+    """Huber rho of residual norms [N] (quadratic inside ``delta``)."""
+    return np.where(r <= delta, 0.5 * r * r, delta * (r - 0.5 * delta))
+
+
+def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt_idx: np.ndarray, uv: np.ndarray,
+                  K: np.ndarray, fixed: np.ndarray, huber_px: float = 2.0, iterations: int = 10,
+                  outlier_px: float = 4.0) -> BundleResult:
+    """Jointly refine free camera poses and all points.
+
+    poses: [C, 4, 4] view matrices T_cw. points: [P, 3] world. cam_idx, pt_idx: [O] int, one row per observation uv [O, 2].
+    fixed: [C] bool, cameras held still (they fix the gauge: the oldest keyframe and the frame of reference of the
+    map; with two fixed cameras the scale is fixed too). Points seen by no free camera still move.
+    """
+    poses = poses.astype(np.float64).copy()
+    points = points.astype(np.float64).copy()
+    C, P = len(poses), len(points)
+    free = ~np.asarray(fixed, bool)
+    col = -np.ones(C, int)
+    col[free] = np.arange(free.sum())
+    nc = int(free.sum())
+    fx, fy = K[0, 0], K[1, 1]
+
+    def residuals(ps: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        R, t = ps[cam_idx, :3, :3], ps[cam_idx, :3, 3]
+        p = np.einsum("nij,nj->ni", R, X[pt_idx]) + t
+        z = p[:, 2]
+        valid = z > 1e-6
+        zs = np.where(valid, z, 1.0)
+        r = np.stack([fx * p[:, 0] / zs + K[0, 2], fy * p[:, 1] / zs + K[1, 2]], 1) - uv
+        r[~valid] = 0.0
+        return r, p, valid
+
+    def cost(ps: np.ndarray, X: np.ndarray) -> float:
+        r, _, valid = residuals(ps, X)
+        e = np.linalg.norm(r, axis=1)
+        return float(huber_cost(e[valid], huber_px).sum() + (~valid).sum() * huber_px * 50.0)
+
+    lam = 1e-3
+    c0 = cur = cost(poses, points)
+    it = 0
+    for it in range(1, iterations + 1):
+        r, p, valid = residuals(poses, points)
+        e = np.linalg.norm(r, axis=1)
+        w = np.where(e <= huber_px, 1.0, huber_px / np.maximum(e, 1e-12)) * valid
+        Jp = projection_jacobian_point(np.where(valid[:, None], p, [0, 0, 1.0]), fx, fy) @ poses[cam_idx, :3, :3]
+        Jc = projection_jacobian_pose(np.where(valid[:, None], p, [0, 0, 1.0]), fx, fy)
+        Hpp = np.zeros((P, 3, 3))
+        np.add.at(Hpp, pt_idx, np.einsum("n,nki,nkj->nij", w, Jp, Jp))
+        bp = np.zeros((P, 3))
+        np.add.at(bp, pt_idx, np.einsum("n,nki,nk->ni", w, Jp, r))
+        obs_free = free[cam_idx]
+        Hcc = np.zeros((nc, 6, nc, 6))
+        bc = np.zeros((nc, 6))
+        Hcp = np.zeros((nc, 6, P, 3))
+        if nc:
+            ci, pj, wf = col[cam_idx[obs_free]], pt_idx[obs_free], w[obs_free]
+            Jcf, Jpf, rf = Jc[obs_free], Jp[obs_free], r[obs_free]
+            np.add.at(Hcc, (ci, slice(None), ci), np.einsum("n,nki,nkj->nij", wf, Jcf, Jcf))
+            np.add.at(bc, ci, np.einsum("n,nki,nk->ni", wf, Jcf, rf))
+            np.add.at(Hcp, (ci, slice(None), pj), np.einsum("n,nki,nkj->nij", wf, Jcf, Jpf))
+        Hcc = Hcc.reshape(6 * nc, 6 * nc)
+        Hcp = Hcp.reshape(6 * nc, P, 3)
+        bc = bc.reshape(-1)
+        improved = False
+        for _ in range(6):
+            Hpp_d = Hpp + lam * (np.einsum("nii->ni", Hpp)[:, :, None] * np.eye(3) + 1e-9 * np.eye(3))
+            Hpp_inv = np.linalg.inv(Hpp_d)
+            if nc:
+                A = Hcc + lam * np.diag(np.diag(Hcc)) + 1e-9 * np.eye(6 * nc)
+                W = np.einsum("apk,pkl->apl", Hcp, Hpp_inv)  # Hcp Hpp^-1, [6C, P, 3]
+                S = A - np.einsum("apk,bpk->ab", W, Hcp)
+                g = bc - np.einsum("apk,pk->a", W, bp)
+                try:
+                    dc = -np.linalg.solve(S, g)
+                except np.linalg.LinAlgError:
+                    lam *= 10
+                    continue
+                dX = -np.einsum("pkl,pl->pk", Hpp_inv, bp + np.einsum("apk,a->pk", Hcp, dc))
+            else:
+                dc = np.zeros(0)
+                dX = -np.einsum("pkl,pl->pk", Hpp_inv, bp)
+            new_poses = poses.copy()
+            for c in np.flatnonzero(free):
+                new_poses[c] = se3_exp(dc[6 * col[c]: 6 * col[c] + 6]) @ poses[c]
+            new_points = points + dX
+            nxt = cost(new_poses, new_points)
+            if nxt < cur:
+                poses, points = new_poses, new_points
+                rel = (cur - nxt) / max(cur, 1e-12)
+                cur, improved = nxt, True
+                lam = max(lam / 10, 1e-7)
+                break
+            lam *= 10
+        if not improved or rel < 1e-6:
+            break
+    r, _, valid = residuals(poses, points)
+    inlier = valid & (np.linalg.norm(r, axis=1) < outlier_px)
+    return BundleResult(poses, points, inlier, c0, cur, it)
+
+
+__all__ = ["bundle_adjust", "BundleResult", "huber_cost"]

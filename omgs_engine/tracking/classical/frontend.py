@@ -1,0 +1,720 @@
+"""The classical monocular frontend: KLT tracks, two-view initialisation, PnP tracking, keyframes, local BA, relocalisation.
+
+Per frame (``track``):
+
+1. undistort when the camera carries distortion; track the feature set from the previous frame with pyramidal KLT
+   seeded by the motion model's prediction (map points are projected, other tracks follow the predicted rotation);
+2. before the map exists: buffer the frame and try two-view initialisation against the reference frame (essential
+   matrix, cheirality, parallax); the reference moves forward when too few of its tracks survive;
+3. afterwards: robust pose from the tracked map points (motion-model start, PnP RANSAC when that fails), status
+   ``tracking``; under ``min_tracked_points`` inliers the frame is ``lost`` (pose from the motion model) and each
+   following frame tries ORB relocalisation against the keyframes until one succeeds (``relocalized``);
+4. a keyframe when the tracked ratio against the reference keyframe falls, the parallax grows or too many frames
+   passed: observations are recorded, new points triangulated against the keyframe where each track was first seen,
+   local bundle adjustment runs over the window, and the keyframe's pointmap is built (plane sweep + sparse points).
+
+Frames are stored relative to their reference keyframe with the keyframe's Sim(3) scale at that time, so bundle
+adjustment corrections (including a change of local scale) reach every pose in ``trajectory()``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any
+
+import numpy as np
+
+from ...camera import Intrinsics, Undistorter
+from ...config import ClassicalTrackingConfig
+from ...frame import Frame
+from ...lie import inv_pose
+from ..base import Keyframe, TrackResult, TrackStatus
+from .bundle import bundle_adjust
+from .features import KLTTracker, OrbMatcher, detect_corners, to_gray
+from .geometry import bearings, check_triangulated, project, rotation_between, solve_pnp, triangulate, two_view_init
+from .map import KeyframeState, SparseMap
+from .pointmap import build_pointmap, dense_depth
+
+
+class ClassicalFrontend:
+    """Monocular tracker without learned weights; implements :class:`omgs_engine.tracking.base.Frontend`."""
+
+    def __init__(self, cfg: ClassicalTrackingConfig, intrinsics: Intrinsics):
+        if not isinstance(intrinsics, Intrinsics):
+            raise ValueError(f"intrinsics must be an Intrinsics, got {type(intrinsics).__name__}")
+        self.cfg = cfg
+        self.source_intrinsics = intrinsics
+        self.undistorter = Undistorter(intrinsics) if intrinsics.has_distortion else None
+        self.intrinsics = intrinsics.undistorted()
+        self.K = self.intrinsics.K
+        self.klt = KLTTracker(cfg.klt_window, cfg.klt_levels, cfg.klt_fb_threshold_px)
+        self.orb = OrbMatcher(cfg.orb_features)
+        self._reset()
+
+    # ------------------------------------------------------------------------------------------------ state
+    def _reset(self) -> None:
+        self.initialized = False
+        self.n_frames = 0
+        self.init_frames: int | None = None  # frames consumed before the map existed
+        self.trk_uv = np.zeros((0, 2), np.float32)
+        self.trk_id = np.zeros(0, np.int64)
+        self.trk_mp = np.zeros(0, np.int64)
+        self.next_track = 0
+        self.trk_first_kf: dict[int, tuple[int, float, float]] = {}  # track -> (kf id, u, v) of first keyframe
+        self.prev_gray: np.ndarray | None = None
+        self.prev_pyr: np.ndarray | None = None
+        self.prev_ids: np.ndarray | None = None
+        self.prev_uv: np.ndarray | None = None
+        self.buffer: list[dict[str, Any]] = []  # pre-initialisation frames: index, timestamp, image, ids, uv
+        self.ref_buffer_pos = 0
+        self.init_candidate: tuple[int, np.ndarray] | None = None
+        self.lost_since = -1
+        self.map = SparseMap()
+        self.kfs: dict[int, KeyframeState] = {}
+        self.kf_order: list[int] = []
+        self.frames: dict[int, dict[str, Any]] = {}  # index -> timestamp, kf, T_rel [4, 4], rho, source
+        self.last_T_wc: np.ndarray | None = None
+        self.prev_T_wc: np.ndarray | None = None
+        self.last_kf_index = -1
+        self.lost = False
+        self.ref_kf_tracked = 0
+
+    # ------------------------------------------------------------------------------------------------ protocol
+    def track(self, frame: Frame) -> TrackResult:
+        """Track one frame (frames must come in order) -> its TrackResult."""
+        t0 = time.perf_counter()
+        image = self._prepare(frame)
+        gray = to_gray(image)
+        pyr = self.klt.pyramid(gray)
+        if not self.initialized:
+            res = self._track_initializing(frame, image, gray, pyr)
+        else:
+            res = self._track_mapped(frame, image, gray, pyr)
+        self.prev_gray, self.prev_pyr = gray, pyr
+        self.prev_ids, self.prev_uv = self.trk_id.copy(), self.trk_uv.copy()
+        self.n_frames += 1
+        res.info["time_s"] = time.perf_counter() - t0
+        res.info["tracks"] = int(len(self.trk_id))
+        res.info["map_points"] = len(self.map)
+        return res
+
+    def trajectory(self) -> list[tuple[int, float, np.ndarray]]:
+        """(frame index, timestamp, T_wc [4, 4] SE(3)) for every frame with a pose, with the latest corrections."""
+        return [(i, self.frames[i]["timestamp"], self._frame_pose(i)) for i in sorted(self.frames)]
+
+    def keyframes(self) -> list[Keyframe]:
+        return [self._public_keyframe(self.kfs[k]) for k in self.kf_order]
+
+    # ------------------------------------------------------------------------------------------------ input
+    def _prepare(self, frame: Frame) -> np.ndarray:
+        """The frame's image, undistorted when its intrinsics carry distortion (datasets may have done it already)."""
+        w, h = self.intrinsics.width, self.intrinsics.height
+        if frame.image.shape[:2] != (h, w):
+            raise ValueError(f"frame {frame.index} is {frame.image.shape[1]}x{frame.image.shape[0]} but the frontend "
+                             f"was built for {w}x{h}")
+        if not frame.intrinsics.has_distortion:
+            return frame.image
+        if self.undistorter is None or self.undistorter.source != frame.intrinsics:
+            self.undistorter = Undistorter(frame.intrinsics)
+        return self.undistorter(frame.image)
+
+    # ------------------------------------------------------------------------------------------------ tracks
+    def _klt_step(self, pyr: list[np.ndarray], guess: np.ndarray | None = None) -> None:
+        """Advance all tracks into the current frame and drop the ones KLT lost."""
+        if self.prev_pyr is None or len(self.trk_id) == 0:
+            return
+        uv, ok = self.klt.track(self.prev_pyr, pyr, self.trk_uv, guess)
+        self._keep(ok, uv)
+
+    def _keep(self, ok: np.ndarray, uv: np.ndarray | None = None) -> None:
+        if uv is not None:
+            self.trk_uv = uv.astype(np.float32)
+        for t in self.trk_id[~ok]:
+            self.trk_first_kf.pop(int(t), None)
+        self.trk_uv, self.trk_id, self.trk_mp = self.trk_uv[ok], self.trk_id[ok], self.trk_mp[ok]
+
+    def _top_up(self, gray: np.ndarray, force: bool = False) -> np.ndarray:
+        """Detect new corners away from the existing tracks when the set is thin (or ``force``) -> new track ids."""
+        n = len(self.trk_id)
+        if not force and n >= self.cfg.redetect_ratio * self.cfg.max_features:
+            return np.zeros(0, np.int64)
+        new = detect_corners(gray, self.cfg.max_features - n, self.cfg.min_feature_distance, self.trk_uv)
+        ids = np.arange(self.next_track, self.next_track + len(new), dtype=np.int64)
+        self.next_track += len(new)
+        self.trk_uv = np.concatenate([self.trk_uv, new]).astype(np.float32)
+        self.trk_id = np.concatenate([self.trk_id, ids])
+        self.trk_mp = np.concatenate([self.trk_mp, -np.ones(len(new), np.int64)])
+        return ids
+
+    # ------------------------------------------------------------------------------------------------ initialising
+    def _track_initializing(self, frame: Frame, image: np.ndarray, gray: np.ndarray,
+                            pyr: list[np.ndarray]) -> TrackResult:
+        self._klt_step(pyr)
+        if self.buffer:
+            self._reject_by_epipolar(self.buffer[-1])
+        self._top_up(gray)
+        self.buffer.append({"index": frame.index, "timestamp": float(frame.timestamp), "image": image,
+                            "gray": gray, "ids": self.trk_id.copy(), "uv": self.trk_uv.copy()})
+        ref = self.buffer[self.ref_buffer_pos]
+        common_ref, common_cur = _common(ref["ids"], self.trk_id)
+        info: dict[str, Any] = {"init_candidates": int(len(common_ref))}
+        if len(self.buffer) - 1 > self.ref_buffer_pos and len(common_ref) >= self.cfg.init_min_inliers:
+            tv = two_view_init(ref["uv"][common_ref].astype(np.float64), self.trk_uv[common_cur].astype(np.float64),
+                               self.K, self.cfg.init_min_inliers, self.cfg.init_min_parallax_deg,
+                               ransac_px=self.cfg.init_ransac_px)
+            if tv is not None:
+                info["init_parallax_deg"] = tv.median_parallax_deg
+                if self._consistent_candidate(tv):
+                    return self._initialize(frame, tv, common_ref, common_cur)
+                self.init_candidate = (self.ref_buffer_pos, tv.T21)
+            else:
+                self.init_candidate = None
+        if len(common_ref) < max(self.cfg.init_min_inliers, self.cfg.init_reset_ratio * len(ref["ids"])):
+            self.ref_buffer_pos = len(self.buffer) - 1  # the reference lost too many tracks: start the pair again
+            info["init_reference_reset"] = True
+        return TrackResult(frame.index, float(frame.timestamp), None, TrackStatus.INITIALIZING, info=info)
+
+    def _consistent_candidate(self, tv) -> bool:
+        """A two-view solution is accepted only when the previous frame's solution against the same reference points
+        the translation the same way (a degenerate, rotation-dominated pair gives an unstable direction)."""
+        prev = self.init_candidate
+        if prev is None or prev[0] != self.ref_buffer_pos:
+            return False
+        t0, t1 = prev[1][:3, 3], tv.T21[:3, 3]
+        cos = float(t0 @ t1 / max(np.linalg.norm(t0) * np.linalg.norm(t1), 1e-12))
+        return cos >= self.cfg.init_consistency_cos
+
+    def _reject_by_epipolar(self, prev: dict[str, Any]) -> None:
+        """Drop tracks that break the fundamental-matrix RANSAC model between the previous and the current frame."""
+        import cv2
+
+        a, b = _common(prev["ids"], self.trk_id)
+        if len(a) < 16:
+            return
+        _, mask = cv2.findFundamentalMat(prev["uv"][a], self.trk_uv[b], cv2.FM_RANSAC, 1.0, 0.999)
+        if mask is None:
+            return
+        ok = np.ones(len(self.trk_id), bool)
+        ok[b[~mask.ravel().astype(bool)]] = False
+        self._keep(ok)
+
+    def _initialize(self, frame: Frame, tv, common_ref: np.ndarray, common_cur: np.ndarray) -> TrackResult:
+        ref = self.buffer[self.ref_buffer_pos]
+        cur = self.buffer[-1]
+        kf0 = self._new_keyframe_state(ref["index"], ref["timestamp"], ref["image"], ref["gray"], np.eye(4))
+        kf1 = self._new_keyframe_state(frame.index, float(frame.timestamp), cur["image"], cur["gray"],
+                                       inv_pose(tv.T21))
+        # map points from the pair; tracks keep their association
+        pos_cur = {int(t): i for i, t in enumerate(self.trk_id)}
+        for row, X in zip(tv.index, tv.points):
+            i_ref, i_cur = common_ref[row], common_cur[row]
+            u0, u1 = ref["uv"][i_ref].astype(np.float64), self.trk_uv[i_cur].astype(np.float64)
+            pid = self.map.add(X, _colour(cur["image"], u1), {kf0.id: u0, kf1.id: u1})
+            self.trk_mp[pos_cur[int(ref["ids"][i_ref])]] = pid
+        # tracks without a point remember where a keyframe first saw them
+        ref_pos = {int(t): i for i, t in enumerate(ref["ids"])}
+        for t, uv, mp in zip(self.trk_id, self.trk_uv, self.trk_mp):
+            if mp >= 0:
+                continue
+            if int(t) in ref_pos:
+                u0 = ref["uv"][ref_pos[int(t)]]
+                self.trk_first_kf[int(t)] = (kf0.id, float(u0[0]), float(u0[1]))
+            else:
+                self.trk_first_kf[int(t)] = (kf1.id, float(uv[0]), float(uv[1]))
+        self.initialized = True
+        self.init_frames = len(self.buffer)
+        moved = self._local_ba()
+        self._attach(ref["index"], ref["timestamp"], kf0.id, np.eye(4), "keyframe")
+        self._attach(frame.index, float(frame.timestamp), kf1.id, np.eye(4), "keyframe")
+        self._pose_buffered_frames()
+        for kf in (kf0, kf1):
+            self._finish_keyframe(kf)
+        self.last_T_wc = self.kfs[kf1.id].T_wc.copy()
+        prev = self.buffer[-2]["index"] if len(self.buffer) > 1 else None
+        self.prev_T_wc = self._frame_pose(prev) if prev is not None and prev in self.frames else self.last_T_wc
+        self.last_kf_index = frame.index
+        self.ref_kf_tracked = int((self.trk_mp >= 0).sum())
+        self._top_up(cur["gray"], force=True)
+        self.buffer = []
+        info = {"init_frames": self.init_frames, "init_parallax_deg": tv.median_parallax_deg,
+                "init_points": int(len(tv.points)), "new_keyframes": [self._public_keyframe(kf0),
+                                                                      self._public_keyframe(kf1)]}
+        moved.pop(kf1.id, None)
+        moved.pop(kf0.id, None)
+        return TrackResult(frame.index, float(frame.timestamp), self.last_T_wc.copy(), TrackStatus.TRACKING,
+                           new_keyframe=self._public_keyframe(kf1), moved_keyframes=moved, info=info)
+
+    def _pose_buffered_frames(self) -> None:
+        """Poses for the frames buffered before initialisation: PnP on their tracked map points, walking outwards from
+        the reference frame; where too few points are shared the frame gets the rotation-only fallback (the rotation
+        from its tracks shared with the neighbour already posed, that neighbour's position)."""
+        ref = self.buffer[self.ref_buffer_pos]
+        track_point = {int(t): int(mp) for t, mp in zip(self.trk_id, self.trk_mp) if mp >= 0}
+        order = list(range(self.ref_buffer_pos + 1, len(self.buffer) - 1)) + \
+            list(range(self.ref_buffer_pos - 1, -1, -1))
+        posed = {self.ref_buffer_pos: self._frame_pose(ref["index"]), len(self.buffer) - 1:
+                 self._frame_pose(self.buffer[-1]["index"])}
+        kf_ref = self.kf_order[0]
+        for pos in order:
+            b = self.buffer[pos]
+            nb = pos - 1 if pos > self.ref_buffer_pos else pos + 1
+            T_guess = posed[nb]
+            mps = np.array([track_point.get(int(t), -1) for t in b["ids"]])
+            has = mps >= 0
+            T_wc, source = None, "pnp"
+            if has.sum() >= max(12, self.cfg.min_tracked_points // 2):
+                sol = solve_pnp(self.map.points_of(mps[has]), b["uv"][has].astype(np.float64), self.K,
+                                inv_pose(T_guess), self.cfg.pnp_reprojection_px, self.cfg.huber_px)
+                if sol is not None and sol[1].sum() >= 12:
+                    T_wc = inv_pose(sol[0])
+            if T_wc is None:
+                nbb = self.buffer[nb]
+                a, c = _common(nbb["ids"], b["ids"])
+                T_wc = T_guess.copy()
+                source = "motion_fallback"
+                if len(a) >= 8:
+                    # b_nb ~ R b_this with R = R_nb^T R_this (pure rotation between the two frames)
+                    R = rotation_between(bearings(b["uv"][c].astype(np.float64), self.K),
+                                         bearings(nbb["uv"][a].astype(np.float64), self.K))
+                    T_wc[:3, :3] = T_guess[:3, :3] @ R.T
+                    source = "rotation_only_fallback"
+            posed[pos] = T_wc
+            self._attach(b["index"], b["timestamp"], kf_ref, inv_pose(self.kfs[kf_ref].T_wc) @ T_wc, source)
+
+    # ------------------------------------------------------------------------------------------------ tracking
+    def _predict(self) -> np.ndarray:
+        """Constant-velocity motion model: T_pred = T_last (T_prev^-1 T_last)."""
+        if self.prev_T_wc is None:
+            return self.last_T_wc.copy()
+        return self.last_T_wc @ (inv_pose(self.prev_T_wc) @ self.last_T_wc)
+
+    def _track_mapped(self, frame: Frame, image: np.ndarray, gray: np.ndarray, pyr: list[np.ndarray]) -> TrackResult:
+        T_pred = self._predict()
+        info: dict[str, Any] = {}
+        status = TrackStatus.TRACKING
+        guess = self._klt_guess(T_pred)
+        self._klt_step(pyr, guess)
+        T_wc = None
+        if not self.lost:
+            T_wc, n_inl = self._pose_from_tracks(T_pred)
+            info["inliers"] = n_inl
+        if T_wc is None:
+            if not self.lost:
+                self.lost, self.lost_since = True, frame.index
+            T_rot = self._rotation_only_pose()
+            reloc = None
+            if (frame.index - self.lost_since) % self.cfg.reloc_every == 0:
+                reloc = self._relocalize(gray, T_rot if T_rot is not None else T_pred)
+            if reloc is not None:
+                T_wc, n_inl = reloc
+                status = TrackStatus.RELOCALIZED
+                self.lost = False
+                info["inliers"] = n_inl
+            else:
+                status = TrackStatus.LOST
+                if T_rot is not None:
+                    T_wc = T_rot
+                    info["pose_source"] = "rotation_only_fallback"
+                else:
+                    T_wc = self.last_T_wc.copy()
+                    info["pose_source"] = "hold_fallback"
+        self.prev_T_wc, self.last_T_wc = self.last_T_wc, T_wc
+        new_kf, moved = None, {}
+        if status != TrackStatus.LOST and self._need_keyframe(frame.index, T_wc, status):
+            kf = self._make_keyframe(frame, image, gray, T_wc)
+            moved = self._local_ba()
+            self.last_T_wc = self.kfs[kf.id].T_wc.copy()
+            self._attach(frame.index, float(frame.timestamp), kf.id, np.eye(4), "keyframe")
+            self._finish_keyframe(kf)
+            moved.pop(kf.id, None)
+            new_kf = self._public_keyframe(kf)
+            self._top_up(gray, force=True)
+        else:
+            kf_id = self.kf_order[-1]
+            self._attach(frame.index, float(frame.timestamp), kf_id, inv_pose(self.kfs[kf_id].T_wc) @ T_wc,
+                         info.get("pose_source", "pnp"))
+            self._top_up(gray)
+        return TrackResult(frame.index, float(frame.timestamp), self.last_T_wc.copy(), status, new_keyframe=new_kf,
+                           moved_keyframes=moved, info=info)
+
+    def _klt_guess(self, T_pred: np.ndarray) -> np.ndarray | None:
+        """Predicted pixel of every track: map points projected with the predicted pose, the others moved by the
+        predicted rotation (the infinite homography K R K^-1)."""
+        if len(self.trk_id) == 0 or self.last_T_wc is None:
+            return None
+        T_cw = inv_pose(T_pred)
+        R_rel = T_cw[:3, :3] @ self.last_T_wc[:3, :3]  # last camera -> predicted camera
+        Hinf = self.K @ R_rel @ np.linalg.inv(self.K)
+        x = np.concatenate([self.trk_uv.astype(np.float64), np.ones((len(self.trk_uv), 1))], 1) @ Hinf.T
+        guess = x[:, :2] / np.where(np.abs(x[:, 2:]) < 1e-9, 1e-9, x[:, 2:])
+        has = self.trk_mp >= 0
+        if has.any():
+            uv, z = project(T_cw, self.map.points_of(self.trk_mp[has]), self.K)
+            good = z > 0
+            g = guess[has]
+            g[good] = uv[good]
+            guess[has] = g
+        h, w = self.intrinsics.height, self.intrinsics.width
+        bad = ~np.all(np.isfinite(guess), 1) | (guess[:, 0] < -w) | (guess[:, 0] > 2 * w) | (guess[:, 1] < -h) | \
+            (guess[:, 1] > 2 * h)
+        guess[bad] = self.trk_uv[bad]
+        return guess.astype(np.float32)
+
+    def _rotation_only_pose(self) -> np.ndarray | None:
+        """Fallback pose while lost: the rotation from the previous frame by a trimmed Kabsch fit of the tracks' rays,
+        the position held (for a hand-held camera that mostly rotates, the honest guess when no map point is seen)."""
+        if self.prev_ids is None:
+            return None
+        a, b = _common(self.prev_ids, self.trk_id)
+        if len(a) < 8:
+            return None
+        b0 = bearings(self.prev_uv[a].astype(np.float64), self.K)
+        b1 = bearings(self.trk_uv[b].astype(np.float64), self.K)
+        keep = np.ones(len(a), bool)
+        for _ in range(3):
+            R = rotation_between(b0[keep], b1[keep])  # b1 ~ R b0: previous camera -> current camera
+            err = np.degrees(np.arccos(np.clip(np.sum((b0 @ R.T) * b1, 1), -1, 1)))
+            keep = err < max(3 * np.median(err), 0.2)
+            if keep.sum() < 8:
+                return None
+        T = self.last_T_wc.copy()
+        T[:3, :3] = self.last_T_wc[:3, :3] @ R.T
+        return T
+
+    def _pose_from_tracks(self, T_pred: np.ndarray) -> tuple[np.ndarray | None, int]:
+        has = np.flatnonzero(self.trk_mp >= 0)
+        alive = np.array([int(self.trk_mp[i]) in self.map.xyz for i in has], bool)
+        for i in has[~alive]:
+            self.trk_mp[i] = -1
+        has = has[alive]
+        if len(has) < self.cfg.min_tracked_points:
+            return None, int(len(has))
+        sol = solve_pnp(self.map.points_of(self.trk_mp[has]), self.trk_uv[has].astype(np.float64), self.K,
+                        inv_pose(T_pred), self.cfg.pnp_reprojection_px, self.cfg.huber_px)
+        if sol is None or sol[1].sum() < self.cfg.min_tracked_points:
+            return None, 0 if sol is None else int(sol[1].sum())
+        T_cw, inl = sol
+        # outlier tracks of map points are dropped (their KLT position is unreliable)
+        keep = np.ones(len(self.trk_id), bool)
+        keep[has[~inl]] = False
+        self._keep(keep)
+        return inv_pose(T_cw), int(inl.sum())
+
+    def _need_keyframe(self, index: int, T_wc: np.ndarray, status: TrackStatus) -> bool:
+        if status == TrackStatus.RELOCALIZED:
+            return True
+        n_tracked = int((self.trk_mp >= 0).sum())
+        if n_tracked < self.cfg.keyframe_min_tracked_ratio * max(self.ref_kf_tracked, 1):
+            return True
+        if index - self.last_kf_index >= self.cfg.keyframe_max_interval:
+            return True
+        kf = self.kfs[self.kf_order[-1]]
+        # translation parallax: baseline over median scene depth, as an angle
+        base = np.linalg.norm(T_wc[:3, 3] - kf.T_wc[:3, 3])
+        if self._median_depth(kf) > 0:
+            ang = np.degrees(np.arctan2(base, self._median_depth(kf)))
+            if ang >= self.cfg.keyframe_min_parallax_deg:
+                return True
+        return False
+
+    def _median_depth(self, kf: KeyframeState) -> float:
+        if kf.confidence is None:
+            return 1.0
+        z = kf.points[..., 2][kf.confidence >= 1.0]
+        return float(np.median(z)) if len(z) else 1.0
+
+    # ------------------------------------------------------------------------------------------------ keyframes
+    def _new_keyframe_state(self, index: int, timestamp: float, image: np.ndarray, gray: np.ndarray,
+                            T_wc: np.ndarray) -> KeyframeState:
+        kid = len(self.kf_order) and self.kf_order[-1] + 1
+        kf = KeyframeState(kid, int(index), float(timestamp), image, gray, T_wc.copy())
+        self.kfs[kid] = kf
+        self.kf_order.append(kid)
+        return kf
+
+    def _make_keyframe(self, frame: Frame, image: np.ndarray, gray: np.ndarray, T_wc: np.ndarray) -> KeyframeState:
+        """Record observations of tracked points, triangulate new points against the first keyframe of each track."""
+        kf = self._new_keyframe_state(frame.index, float(frame.timestamp), image, gray, T_wc)
+        T_cw = inv_pose(T_wc)
+        by_kf: dict[int, list[int]] = {}
+        for i, (t, uv, mp) in enumerate(zip(self.trk_id, self.trk_uv, self.trk_mp)):
+            if mp >= 0 and int(mp) in self.map.obs:
+                self.map.obs[int(mp)][kf.id] = uv.astype(np.float64)
+            elif int(t) in self.trk_first_kf:
+                by_kf.setdefault(self.trk_first_kf[int(t)][0], []).append(i)
+            else:
+                self.trk_first_kf[int(t)] = (kf.id, float(uv[0]), float(uv[1]))
+        for src_id, rows in by_kf.items():
+            if src_id not in self.kfs:
+                continue
+            src = self.kfs[src_id]
+            rows = np.array(rows)
+            uv0 = np.array([self.trk_first_kf[int(self.trk_id[r])][1:] for r in rows])
+            uv1 = self.trk_uv[rows].astype(np.float64)
+            X = triangulate(src.T_cw, T_cw, uv0, uv1, self.K)
+            ok = check_triangulated(src.T_cw, T_cw, X, uv0, uv1, self.K, self.cfg.triangulation_max_err_px,
+                                    self.cfg.triangulation_min_parallax_deg)
+            for r, u0, x, good in zip(rows, uv0, X, ok):
+                if good:
+                    pid = self.map.add(x, _colour(image, self.trk_uv[r]), {src_id: u0, kf.id: self.trk_uv[r]})
+                    self.trk_mp[r] = pid
+                    self.trk_first_kf.pop(int(self.trk_id[r]), None)
+        self.last_kf_index = frame.index
+        self.ref_kf_tracked = int((self.trk_mp >= 0).sum())
+        return kf
+
+    def _finish_keyframe(self, kf: KeyframeState) -> None:
+        """ORB descriptors associated to map points (relocalisation) and the pointmap (dense + sparse)."""
+        uv_orb, desc = self.orb.detect(kf.gray)
+        pid_list = [pid for pid, o in self.map.obs.items() if kf.id in o]
+        pids = np.array(pid_list, np.int64)
+        orb_point = -np.ones(len(uv_orb), np.int64)
+        if len(pids) and len(uv_orb):
+            obs_uv = np.stack([self.map.obs[int(p)][kf.id] for p in pids])
+            d = np.linalg.norm(uv_orb[:, None, :] - obs_uv[None, :, :], axis=2)
+            j = np.argmin(d, axis=1)
+            near = d[np.arange(len(uv_orb)), j] < self.cfg.orb_association_px
+            orb_point[near] = pids[j[near]]
+        kf.orb_uv, kf.orb_desc, kf.orb_point = uv_orb, desc, orb_point
+        self._build_pointmap(kf)
+
+    def _sparse_in(self, kf: KeyframeState) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels [M, 2] and depths [M] of the map points the keyframe observes (projected with the current map)."""
+        pids = [pid for pid, o in self.map.obs.items() if kf.id in o]
+        if not pids:
+            return np.zeros((0, 2)), np.zeros(0)
+        uv, z = project(kf.T_cw, self.map.points_of(np.array(pids)), self.K)
+        ok = z > 0
+        return uv[ok], z[ok]
+
+    def _build_pointmap(self, kf: KeyframeState) -> None:
+        h, w = self.intrinsics.height, self.intrinsics.width
+        uv, z = self._sparse_in(kf)
+        depth, conf = np.zeros((h, w), np.float32), np.zeros((h, w), np.float32)
+        if self.cfg.dense and len(z) >= 10:
+            nbrs = self._stereo_neighbours(kf, float(np.median(z)))
+            if nbrs:
+                depth, conf = dense_depth(kf.gray, [(self.kfs[n].gray, self.kfs[n].T_cw @ kf.T_wc) for n in nbrs],
+                                          self.K, z, self.cfg.dense_downscale, self.cfg.dense_depth_planes)
+        kf.points, kf.confidence = build_pointmap(depth, conf, uv, z, self.K)
+        kf.rho = 1.0
+
+    def _stereo_neighbours(self, kf: KeyframeState, median_depth: float) -> list[int]:
+        """Up to two other keyframes for the plane sweep, best baseline first, among the nearby keyframes whose viewing
+        direction stays within ``dense_max_angle_deg`` and whose baseline subtends at least ``dense_min_baseline_deg``."""
+        cands = []
+        pos = self.kf_order.index(kf.id)
+        for k in self.kf_order[max(0, pos - 6): pos + 3]:
+            if k == kf.id:
+                continue
+            o = self.kfs[k]
+            ang = np.degrees(np.arccos(np.clip((np.trace(o.T_wc[:3, :3].T @ kf.T_wc[:3, :3]) - 1) / 2, -1, 1)))
+            base = np.degrees(np.arctan2(np.linalg.norm(o.T_wc[:3, 3] - kf.T_wc[:3, 3]), median_depth))
+            if ang <= self.cfg.dense_max_angle_deg and base >= self.cfg.dense_min_baseline_deg:
+                cands.append((base, k))
+        return [k for _, k in sorted(cands, reverse=True)[:2]]
+
+    # ------------------------------------------------------------------------------------------------ BA
+    def _local_ba(self) -> dict[int, np.ndarray]:
+        """Bundle adjustment over the last ``ba_window`` keyframes -> {keyframe id: new Sim(3) T_wc} of moved ones."""
+        window = self.kf_order[-self.cfg.ba_window:]
+        wset = set(window)
+        pids = np.array(self.map.seen_by(wset), np.int64)
+        if len(pids) < 10:
+            return {}
+        others = sorted({k for p in pids for k in self.map.obs[int(p)]} - wset)
+        cams = others + window
+        fixed = np.array([k in others for k in cams], bool)
+        fixed[len(others)] = True  # the oldest keyframe of the window
+        if self.cfg.ba_fix_two and len(others) == 0 and len(window) > 2:
+            fixed[1] = True  # no outer anchor: hold the scale with the second keyframe too
+        cam_pos = {k: i for i, k in enumerate(cams)}
+        ci, pi, uvs = [], [], []
+        for j, p in enumerate(pids):
+            for k, uv in self.map.obs[int(p)].items():
+                if k in cam_pos:
+                    ci.append(cam_pos[k])
+                    pi.append(j)
+                    uvs.append(uv)
+        poses = np.stack([self.kfs[k].T_cw for k in cams])
+        X0 = self.map.points_of(pids)
+        res = bundle_adjust(poses, X0, np.array(ci), np.array(pi), np.array(uvs), self.K, fixed,
+                            self.cfg.huber_px, self.cfg.ba_iterations, self.cfg.ba_outlier_px)
+        # the window's local scale change per keyframe: median ratio of the depths of its points
+        moved = {}
+        ci, pi = np.array(ci), np.array(pi)
+        for c, k in enumerate(cams):
+            if fixed[c]:
+                continue
+            kf = self.kfs[k]
+            sel = pi[ci == c]
+            z_old = (X0[sel] @ poses[c][:3, :3].T + poses[c][:3, 3])[:, 2]
+            z_new = (res.points[sel] @ res.poses[c][:3, :3].T + res.poses[c][:3, 3])[:, 2]
+            good = (z_old > 0) & (z_new > 0)
+            ratio = float(np.median(z_new[good] / z_old[good])) if good.sum() >= 5 else 1.0
+            old_T = kf.T_wc
+            kf.T_wc = inv_pose(res.poses[c])
+            kf.rho *= ratio
+            if np.abs(kf.T_wc - old_T).max() > 1e-9 or ratio != 1.0:
+                moved[k] = kf.sim3_T_wc()
+        for j, p in enumerate(pids):
+            self.map.xyz[int(p)] = res.points[j]
+        # drop outlier observations and points left with fewer than two
+        for (c, j), ok in zip(zip(ci, pi), res.inlier):
+            if not ok:
+                self.map.obs[int(pids[j])].pop(cams[c], None)
+        dead = {int(p) for p in pids if len(self.map.obs[int(p)]) < 2}
+        for p in dead:
+            self.map.remove(p)
+        if dead:
+            self.trk_mp[np.isin(self.trk_mp, list(dead))] = -1
+        return moved
+
+    # ------------------------------------------------------------------------------------------------ relocalise
+    def _relocalize(self, gray: np.ndarray, T_guess: np.ndarray) -> tuple[np.ndarray, int] | None:
+        """Match ORB features of the frame against the keyframes that look the most like the guessed viewing direction,
+        PnP RANSAC on the matched map points; on success the track set restarts from the inlier matches."""
+        uv_q, d_q = self.orb.detect(gray)
+        if len(uv_q) < self.cfg.min_tracked_points:
+            return None
+        best = None
+        z = T_guess[:3, 2]
+        order = sorted(self.kf_order, key=lambda k: -float(self.kfs[k].T_wc[:3, 2] @ z))
+        for k in order[:self.cfg.reloc_keyframes]:
+            kf = self.kfs[k]
+            valid = np.flatnonzero((kf.orb_point >= 0) & np.isin(kf.orb_point, list(self.map.xyz)))
+            if len(valid) < self.cfg.min_tracked_points:
+                continue
+            m = self.orb.match(d_q, kf.orb_desc[valid])
+            if len(m) < self.cfg.min_tracked_points:
+                continue
+            pids = kf.orb_point[valid[m[:, 1]]]
+            sol = solve_pnp(self.map.points_of(pids), uv_q[m[:, 0]].astype(np.float64), self.K, None,
+                            self.cfg.pnp_reprojection_px, self.cfg.huber_px)
+            if sol is None:
+                continue
+            n = int(sol[1].sum())
+            if n >= self.cfg.min_tracked_points and (best is None or n > best[0]):
+                best = (n, sol[0], uv_q[m[sol[1], 0]], pids[sol[1]])
+        if best is None:
+            return None
+        n, T_cw, uv, pids = best
+        _, first = np.unique(pids, return_index=True)
+        for t in self.trk_id:
+            self.trk_first_kf.pop(int(t), None)
+        self.trk_uv = uv[first].astype(np.float32)
+        self.trk_mp = pids[first].astype(np.int64)
+        self.trk_id = np.arange(self.next_track, self.next_track + len(first), dtype=np.int64)
+        self.next_track += len(first)
+        self._top_up(gray, force=True)
+        return inv_pose(T_cw), n
+
+    # ------------------------------------------------------------------------------------------------ poses
+    def _attach(self, index: int, timestamp: float, kf_id: int, T_rel: np.ndarray, source: str) -> None:
+        """Store a frame's pose relative to keyframe ``kf_id`` (T_rel [4, 4]: frame camera -> keyframe camera)."""
+        self.frames[int(index)] = {"timestamp": float(timestamp), "kf": int(kf_id), "T_rel": T_rel.copy(),
+                                   "rho": float(self.kfs[kf_id].rho), "source": source}
+
+    def _frame_pose(self, index: int) -> np.ndarray:
+        f = self.frames[index]
+        kf = self.kfs[f["kf"]]
+        T_rel = f["T_rel"].copy()
+        T_rel[:3, 3] *= kf.rho / f["rho"]  # the keyframe's local Sim(3) scale change since the frame was attached
+        return kf.T_wc @ T_rel
+
+    def _public_keyframe(self, kf: KeyframeState) -> Keyframe:
+        h, w = self.intrinsics.height, self.intrinsics.width
+        pts = kf.points if kf.points is not None else np.zeros((h, w, 3), np.float32)
+        conf = kf.confidence if kf.confidence is not None else np.zeros((h, w), np.float32)
+        return Keyframe(kf.id, kf.frame_index, kf.timestamp, kf.image, self.intrinsics, kf.sim3_T_wc(), pts, conf)
+
+    # ------------------------------------------------------------------------------------------------ persistence
+    def state_dict(self) -> dict[str, Any]:
+        """Numpy arrays and JSON-able values only: tracks, map, keyframes, frame poses, motion model, init buffer."""
+        s: dict[str, Any] = {
+            "meta": json.dumps({"initialized": self.initialized, "n_frames": self.n_frames,
+                                "init_frames": self.init_frames, "next_track": self.next_track,
+                                "ref_buffer_pos": self.ref_buffer_pos, "kf_order": self.kf_order,
+                                "last_kf_index": self.last_kf_index, "lost": self.lost,
+                                "ref_kf_tracked": self.ref_kf_tracked,
+                                "intrinsics": self.source_intrinsics.to_dict()}),
+            "trk_uv": self.trk_uv, "trk_id": self.trk_id, "trk_mp": self.trk_mp,
+            "trk_first_kf": np.array([[t, k, u, v] for t, (k, u, v) in self.trk_first_kf.items()],
+                                     np.float64).reshape(-1, 4),
+            "prev_gray": self.prev_gray if self.prev_gray is not None else np.zeros((0, 0), np.uint8),
+            "last_T_wc": self.last_T_wc if self.last_T_wc is not None else np.zeros((0, 4)),
+            "prev_T_wc": self.prev_T_wc if self.prev_T_wc is not None else np.zeros((0, 4)),
+        }
+        for k, v in self.map.to_arrays().items():
+            s[f"map.{k}"] = v
+        for k in self.kf_order:
+            kf = self.kfs[k]
+            for name in ("image", "gray", "T_wc", "points", "confidence", "orb_uv", "orb_desc", "orb_point"):
+                s[f"kf.{k}.{name}"] = getattr(kf, name)
+            s[f"kf.{k}.meta"] = json.dumps({"frame_index": kf.frame_index, "timestamp": kf.timestamp, "rho": kf.rho})
+        idx = sorted(self.frames)
+        s["frames.index"] = np.array(idx, np.int64)
+        s["frames.timestamp"] = np.array([self.frames[i]["timestamp"] for i in idx], np.float64)
+        s["frames.kf"] = np.array([self.frames[i]["kf"] for i in idx], np.int64)
+        s["frames.T_rel"] = np.array([self.frames[i]["T_rel"] for i in idx], np.float64).reshape(-1, 4, 4)
+        s["frames.rho"] = np.array([self.frames[i]["rho"] for i in idx], np.float64)
+        s["frames.source"] = json.dumps([self.frames[i]["source"] for i in idx])
+        s["buffer.meta"] = json.dumps([{"index": b["index"], "timestamp": b["timestamp"]} for b in self.buffer])
+        for j, b in enumerate(self.buffer):
+            for name in ("image", "gray", "ids", "uv"):
+                s[f"buffer.{j}.{name}"] = b[name]
+        return s
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        meta = json.loads(state["meta"])
+        if Intrinsics.from_dict(meta["intrinsics"]) != self.source_intrinsics:
+            raise ValueError("state was saved by a frontend with different intrinsics")
+        self._reset()
+        self.initialized, self.n_frames, self.init_frames = meta["initialized"], meta["n_frames"], meta["init_frames"]
+        self.next_track, self.ref_buffer_pos = meta["next_track"], meta["ref_buffer_pos"]
+        self.kf_order, self.last_kf_index = [int(k) for k in meta["kf_order"]], meta["last_kf_index"]
+        self.lost, self.ref_kf_tracked = meta["lost"], meta["ref_kf_tracked"]
+        self.trk_uv = np.asarray(state["trk_uv"], np.float32)
+        self.trk_id = np.asarray(state["trk_id"], np.int64)
+        self.trk_mp = np.asarray(state["trk_mp"], np.int64)
+        self.trk_first_kf = {int(t): (int(k), float(u), float(v)) for t, k, u, v in state["trk_first_kf"]}
+        pg = np.asarray(state["prev_gray"])
+        self.prev_gray = pg if pg.size else None
+        self.prev_pyr = self.klt.pyramid(pg) if pg.size else None
+        lt, pt = np.asarray(state["last_T_wc"]), np.asarray(state["prev_T_wc"])
+        self.last_T_wc = lt.copy() if lt.size else None
+        self.prev_T_wc = pt.copy() if pt.size else None
+        self.map = SparseMap.from_arrays({k[4:]: v for k, v in state.items() if k.startswith("map.")})
+        for k in self.kf_order:
+            km = json.loads(state[f"kf.{k}.meta"])
+            kf = KeyframeState(k, int(km["frame_index"]), float(km["timestamp"]), np.asarray(state[f"kf.{k}.image"]),
+                               np.asarray(state[f"kf.{k}.gray"]), np.asarray(state[f"kf.{k}.T_wc"], np.float64),
+                               float(km["rho"]))
+            for name in ("points", "confidence", "orb_uv", "orb_desc", "orb_point"):
+                setattr(kf, name, np.asarray(state[f"kf.{k}.{name}"]))
+            self.kfs[k] = kf
+        sources = json.loads(state["frames.source"])
+        for j, i in enumerate(state["frames.index"]):
+            self.frames[int(i)] = {"timestamp": float(state["frames.timestamp"][j]), "kf": int(state["frames.kf"][j]),
+                                   "T_rel": np.asarray(state["frames.T_rel"][j], np.float64),
+                                   "rho": float(state["frames.rho"][j]), "source": sources[j]}
+        for j, b in enumerate(json.loads(state["buffer.meta"])):
+            self.buffer.append({"index": b["index"], "timestamp": b["timestamp"],
+                                **{n: np.asarray(state[f"buffer.{j}.{n}"]) for n in ("image", "gray", "ids", "uv")}})
+
+
+def _common(ids_a: np.ndarray, ids_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (in a, in b) of the track ids both arrays hold."""
+    _, ia, ib = np.intersect1d(ids_a, ids_b, assume_unique=True, return_indices=True)
+    return ia, ib
+
+
+def _colour(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    h, w = image.shape[:2]
+    x = int(np.clip(round(float(uv[0])), 0, w - 1))
+    y = int(np.clip(round(float(uv[1])), 0, h - 1))
+    return image[y, x]
+
+
+__all__ = ["ClassicalFrontend"]

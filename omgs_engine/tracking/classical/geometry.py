@@ -1,0 +1,227 @@
+"""Multi-view geometry of the classical frontend: projection, triangulation, two-view initialisation, pose refinement.
+
+Poses inside this module are world-to-camera ``T_cw`` [4, 4] (the view matrix), since that is what projection uses;
+the frontend converts to the project's camera-to-world convention at its boundary.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ...lie import hat, se3_exp
+
+
+def project(T_cw: np.ndarray, X: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Project world points X [N, 3] with view matrix T_cw [4, 4] -> (pixels [N, 2], depth [N])."""
+    p = X @ T_cw[:3, :3].T + T_cw[:3, 3]
+    z = p[:, 2]
+    zs = np.where(np.abs(z) < 1e-9, 1e-9, z)
+    uv = np.stack([K[0, 0] * p[:, 0] / zs + K[0, 2], K[1, 1] * p[:, 1] / zs + K[1, 2]], axis=1)
+    return uv, z
+
+
+def bearings(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels [N, 2] -> unit rays [N, 3] in the camera frame."""
+    x = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))], axis=1)
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def triangulate(T1_cw: np.ndarray, T2_cw: np.ndarray, uv1: np.ndarray, uv2: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Linear (DLT) triangulation of pixel pairs [N, 2] seen by two views -> world points [N, 3]."""
+    if len(uv1) == 0:
+        return np.zeros((0, 3))
+    P1, P2 = K @ T1_cw[:3], K @ T2_cw[:3]
+    # rows of the 4x4 DLT system per point: u * P[2] - P[0], v * P[2] - P[1] for both views
+    A = np.stack([
+        uv1[:, :1] * P1[2] - P1[0], uv1[:, 1:2] * P1[2] - P1[1],
+        uv2[:, :1] * P2[2] - P2[0], uv2[:, 1:2] * P2[2] - P2[1],
+    ], axis=1)  # [N, 4, 4]
+    _, _, vt = np.linalg.svd(A)
+    Xh = vt[:, -1]
+    w = Xh[:, 3:4]
+    w = np.where(np.abs(w) < 1e-12, 1e-12, w)
+    return Xh[:, :3] / w
+
+
+def parallax_deg(T1_cw: np.ndarray, T2_cw: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Angle in degrees at each world point X [N, 3] between the rays to the two camera centres."""
+    c1 = -T1_cw[:3, :3].T @ T1_cw[:3, 3]
+    c2 = -T2_cw[:3, :3].T @ T2_cw[:3, 3]
+    a, b = X - c1, X - c2
+    cos = np.sum(a * b, axis=1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def check_triangulated(T1_cw: np.ndarray, T2_cw: np.ndarray, X: np.ndarray, uv1: np.ndarray, uv2: np.ndarray,
+                       K: np.ndarray, max_err_px: float, min_parallax_deg: float) -> np.ndarray:
+    """[N] bool: in front of both cameras (cheirality), reprojects within ``max_err_px`` in both, enough parallax."""
+    ok = np.all(np.isfinite(X), axis=1)
+    for T, uv in ((T1_cw, uv1), (T2_cw, uv2)):
+        proj, z = project(T, X, K)
+        ok &= (z > 0) & (np.linalg.norm(proj - uv, axis=1) < max_err_px)
+    return ok & (parallax_deg(T1_cw, T2_cw, X) >= min_parallax_deg)
+
+
+@dataclass
+class TwoViewResult:
+    """Relative pose of view 2 (T21: view-1 camera -> view-2 camera, unit-free) and the triangulated points.
+
+    T21: [4, 4]. points: [M, 3] in view-1 camera coordinates, scaled so that their median depth is 1 (the scale of the
+    map is fixed by the first pair). index: [M] rows of the input correspondences that became points.
+    """
+
+    T21: np.ndarray
+    points: np.ndarray
+    index: np.ndarray
+    median_parallax_deg: float
+    inliers: int
+
+
+def two_view_init(uv1: np.ndarray, uv2: np.ndarray, K: np.ndarray, min_inliers: int, min_parallax_deg: float,
+                  ransac_px: float = 1.0, max_err_px: float = 2.0) -> TwoViewResult | None:
+    """Two-view initialisation from pixel correspondences [N, 2] (undistorted), or None when the pair is not good.
+
+    Essential matrix by RANSAC (five-point), the cheirality-consistent decomposition, triangulation, then the checks
+    that keep pure rotation from initialising a bad map: enough points in front of both cameras with a reprojection
+    error under ``max_err_px``, and a median triangulation angle of at least ``min_parallax_deg`` (under pure rotation
+    the rays of a correspondence stay parallel once the rotation is removed, so this angle is noise-sized).
+    """
+    if len(uv1) < max(8, min_inliers):
+        return None
+    E, mask = cv2.findEssentialMat(uv1, uv2, K, method=cv2.RANSAC, prob=0.999, threshold=ransac_px)
+    if E is None or E.shape != (3, 3):
+        return None  # several solutions come stacked when the sample is degenerate; that pair is not good
+    inl = mask.ravel().astype(bool)
+    if inl.sum() < min_inliers:
+        return None
+    _, R, t, _ = cv2.recoverPose(E, uv1[inl], uv2[inl], K)
+    T21 = np.eye(4)
+    T21[:3, :3], T21[:3, 3] = R, t.ravel()
+    idx = np.flatnonzero(inl)
+    X = triangulate(np.eye(4), T21, uv1[idx], uv2[idx], K)
+    good = check_triangulated(np.eye(4), T21, X, uv1[idx], uv2[idx], K, max_err_px, 0.0)
+    if good.sum() < min_inliers:
+        return None
+    par = parallax_deg(np.eye(4), T21, X[good])
+    med = float(np.median(par))
+    if med < min_parallax_deg:
+        return None
+    # drop the near-parallel rays (their depth is unreliable) but keep the pair
+    good[good] = par >= 0.25 * min_parallax_deg
+    scale = 1.0 / float(np.median(X[good, 2]))
+    T21[:3, 3] *= scale
+    return TwoViewResult(T21, X[good] * scale, idx[good], med, int(inl.sum()))
+
+
+def refine_pose(T_cw: np.ndarray, X: np.ndarray, uv: np.ndarray, K: np.ndarray, huber_px: float = 2.0,
+                iterations: int = 10, inlier_px: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """Robust (Huber IRLS) Gauss-Newton on the reprojection error of a single pose, points fixed.
+
+    T_cw: [4, 4] start. X: [N, 3] world points. uv: [N, 2] observed pixels. Returns (T_cw, inlier mask [N]) where the
+    inliers are the points in front of the camera that reproject within ``inlier_px`` at the end. The pose update is
+    a left perturbation ``exp(delta) T_cw`` with delta = (rho, phi).
+    """
+    T = T_cw.copy()
+    fx, fy = K[0, 0], K[1, 1]
+    for _ in range(iterations):
+        p = X @ T[:3, :3].T + T[:3, 3]
+        z = p[:, 2]
+        front = z > 1e-6
+        if front.sum() < 4:
+            break
+        p, uvo = p[front], uv[front]
+        iz = 1.0 / p[:, 2]
+        r = np.stack([fx * p[:, 0] * iz + K[0, 2], fy * p[:, 1] * iz + K[1, 2]], 1) - uvo
+        J = projection_jacobian_pose(p, fx, fy)  # [M, 2, 6]
+        e = np.linalg.norm(r, axis=1)
+        w = np.where(e <= huber_px, 1.0, huber_px / np.maximum(e, 1e-12))
+        H = np.einsum("n,nki,nkj->ij", w, J, J)
+        g = np.einsum("n,nki,nk->i", w, J, r)
+        try:
+            delta = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
+        except np.linalg.LinAlgError:
+            break
+        T = se3_exp(delta) @ T
+        if np.linalg.norm(delta) < 1e-8:
+            break
+    uvp, z = project(T, X, K)
+    inl = (z > 0) & (np.linalg.norm(uvp - uv, axis=1) < inlier_px)
+    return T, inl
+
+
+def projection_jacobian_pose(p: np.ndarray, fx: float, fy: float) -> np.ndarray:
+    """d(pixel)/d(delta) [N, 2, 6] at camera-frame points p [N, 3] for the left perturbation exp(delta) T_cw."""
+    dpi = projection_jacobian_point(p, fx, fy)  # [N, 2, 3]
+    dp = np.concatenate([np.broadcast_to(np.eye(3), (len(p), 3, 3)), -hat_batch(p)], axis=2)  # [N, 3, 6]
+    return dpi @ dp
+
+
+def projection_jacobian_point(p: np.ndarray, fx: float, fy: float) -> np.ndarray:
+    """d(pixel)/d(p) [N, 2, 3] of the pinhole projection at camera-frame points p [N, 3]."""
+    iz = 1.0 / p[:, 2]
+    J = np.zeros((len(p), 2, 3))
+    J[:, 0, 0] = fx * iz
+    J[:, 0, 2] = -fx * p[:, 0] * iz * iz
+    J[:, 1, 1] = fy * iz
+    J[:, 1, 2] = -fy * p[:, 1] * iz * iz
+    return J
+
+
+def hat_batch(w: np.ndarray) -> np.ndarray:
+    """[N, 3] -> [N, 3, 3] skew-symmetric matrices."""
+    out = np.zeros((len(w), 3, 3))
+    out[:, 0, 1], out[:, 0, 2] = -w[:, 2], w[:, 1]
+    out[:, 1, 0], out[:, 1, 2] = w[:, 2], -w[:, 0]
+    out[:, 2, 0], out[:, 2, 1] = -w[:, 1], w[:, 0]
+    return out
+
+
+def solve_pnp(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T_guess: np.ndarray | None, reprojection_px: float,
+              huber_px: float = 2.0) -> tuple[np.ndarray, np.ndarray] | None:
+    """PnP with RANSAC (EPnP minimal sets in OpenCV) then robust refinement -> (T_cw, inliers [N]) or None.
+
+    With ``T_guess`` the robust refinement is tried first from it and RANSAC only runs when that leaves under half of
+    the correspondences as inliers (the motion model is usually right, and this is far cheaper).
+    """
+    n = len(X)
+    if n < 6:
+        return None
+    if T_guess is not None:
+        T, inl = refine_pose(T_guess, X, uv, K, huber_px, 8, reprojection_px * 2)
+        if inl.sum() >= 0.5 * n and inl.sum() >= 6:
+            T, inl = refine_pose(T, X[inl], uv[inl], K, huber_px, 5, reprojection_px)
+            _, full = _inliers(T, X, uv, K, reprojection_px)
+            return T, full
+    ok, rvec, tvec, idx = cv2.solvePnPRansac(X.astype(np.float64), uv.astype(np.float64), K, None,
+                                             iterationsCount=200, reprojectionError=reprojection_px,
+                                             confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+    if not ok or idx is None or len(idx) < 6:
+        return None
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+    inl = np.zeros(n, bool)
+    inl[idx.ravel()] = True
+    T, _ = refine_pose(T, X[inl], uv[inl], K, huber_px, 8, reprojection_px)
+    _, full = _inliers(T, X, uv, K, reprojection_px)
+    return T, full
+
+
+def _inliers(T: np.ndarray, X: np.ndarray, uv: np.ndarray, K: np.ndarray, px: float) -> tuple[np.ndarray, np.ndarray]:
+    proj, z = project(T, X, K)
+    err = np.linalg.norm(proj - uv, axis=1)
+    return err, (z > 0) & (err < px)
+
+
+def rotation_between(b1: np.ndarray, b2: np.ndarray) -> np.ndarray:
+    """Rotation R [3, 3] with b2 ~ R b1 for unit rays [N, 3] (Kabsch); the pure-rotation model of two views."""
+    H = b1.T @ b2
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    return Vt.T @ D @ U.T
+
+
+__all__ = ["project", "bearings", "triangulate", "parallax_deg", "check_triangulated", "TwoViewResult",
+           "two_view_init", "refine_pose", "solve_pnp", "rotation_between", "hat"]
