@@ -30,23 +30,40 @@ class _Cfg(BaseModel):
 class ClassicalTrackingConfig(_Cfg):
     """Classical monocular frontend (the CPU default; needs no learned weights)."""
 
-    max_features: int = Field(800, ge=50, description="corners kept per frame")
-    min_feature_distance: float = Field(8.0, gt=0, description="minimum pixel distance between detected corners")
+    max_features: int = Field(400, ge=50, description="corners kept per frame")
+    min_feature_distance: float = Field(10.0, gt=0, description="minimum pixel distance between detected corners")
+    redetect_ratio: float = Field(0.7, gt=0, le=1, description="detect new corners when tracks < ratio * max_features")
     klt_window: int = Field(21, ge=5, description="pyramidal KLT window size in pixels")
     klt_levels: int = Field(3, ge=0, description="pyramid levels for KLT")
-    init_min_parallax_deg: float = Field(1.5, gt=0, description="median parallax needed to initialise")
+    klt_fb_threshold_px: float = Field(1.0, gt=0, description="forward-backward KLT agreement needed, pixels")
+    init_min_parallax_deg: float = Field(1.5, gt=0, description="median triangulation angle needed to initialise")
     init_min_inliers: int = Field(60, ge=8)
+    init_ransac_px: float = Field(1.0, gt=0, description="essential-matrix RANSAC threshold, pixels")
+    init_consistency_cos: float = Field(0.95, ge=-1, le=1, description="two consecutive two-view solutions must agree "
+                                        "on the translation direction this well")
+    init_reset_ratio: float = Field(0.3, ge=0, le=1, description="restart the init pair when fewer of the reference's "
+                                    "tracks survive")
     pnp_reprojection_px: float = Field(2.0, gt=0, description="RANSAC threshold of PnP in pixels")
     min_tracked_points: int = Field(30, ge=6, description="below this many PnP inliers the frame is lost")
     keyframe_min_tracked_ratio: float = Field(0.6, gt=0, le=1, description="new keyframe when tracked/ref falls below")
-    keyframe_min_parallax_deg: float = Field(3.0, gt=0)
+    keyframe_min_parallax_deg: float = Field(3.0, gt=0, description="new keyframe when the baseline subtends this")
     keyframe_max_interval: int = Field(20, ge=1, description="a keyframe at least every N frames")
+    triangulation_min_parallax_deg: float = Field(1.0, gt=0, description="new map points need this ray angle")
+    triangulation_max_err_px: float = Field(2.0, gt=0)
     ba_window: int = Field(8, ge=2, description="keyframes in the local bundle adjustment")
-    ba_iterations: int = Field(20, ge=1)
+    ba_iterations: int = Field(10, ge=1)
+    ba_outlier_px: float = Field(4.0, gt=0, description="observations beyond this after BA are removed")
+    ba_fix_two: bool = Field(True, description="hold the two oldest window keyframes when nothing outside anchors it")
     huber_px: float = Field(2.0, gt=0, description="robust loss scale of bundle adjustment, pixels")
+    orb_features: int = Field(800, ge=50, description="ORB features per keyframe / relocalisation query")
+    orb_association_px: float = Field(2.0, gt=0, description="ORB keypoint to map-point observation distance")
+    reloc_keyframes: int = Field(4, ge=1, description="keyframes (closest viewing direction) tried per relocalisation")
+    reloc_every: int = Field(2, ge=1, description="while lost, try relocalising every N frames")
     dense: bool = Field(True, description="dense pointmaps by plane-sweep stereo between keyframes")
     dense_depth_planes: int = Field(48, ge=8)
     dense_downscale: int = Field(2, ge=1, description="dense stereo runs at 1/N resolution")
+    dense_max_angle_deg: float = Field(25.0, gt=0, description="stereo neighbours view within this angle")
+    dense_min_baseline_deg: float = Field(1.0, gt=0, description="stereo neighbours' baseline subtends at least this")
 
 
 class Mast3rTrackingConfig(_Cfg):
