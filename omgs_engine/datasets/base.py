@@ -130,6 +130,13 @@ class Dataset:
         """[N] timestamps of the frames (no image is read)."""
         return np.array([self._raw_timestamp(r) for r in self._raw_indices], dtype=np.float64)
 
+    def frame_names(self) -> list[str]:
+        """[N] PNG file names that identify the frames (renders / label maps for ``omgs eval`` use these names)."""
+        return [self._raw_name(r) for r in self._raw_indices]
+
+    def _raw_name(self, r: int) -> str:
+        return f"{self._raw_timestamp(r):.6f}.png"
+
     def gt_trajectory(self) -> tuple[np.ndarray, np.ndarray] | None:
         """GT of the frames: ([N] timestamps, [N, 4, 4] T_wc), frames without a GT pose left out; None without GT."""
         ts, poses = [], []

@@ -174,6 +174,9 @@ class TumDataset(Dataset):
     def _raw_pose(self, r: int) -> np.ndarray | None:
         return self._poses[r]
 
+    def _raw_name(self, r: int) -> str:
+        return Path(self._rgb_files[r]).stem + ".png"
+
     def _raw_read(self, r: int) -> RawFrame:
         rgb_rel = self._rgb_files[r]
         image = read_image_rgb(self.root / rgb_rel)
