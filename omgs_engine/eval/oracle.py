@@ -1,0 +1,77 @@
+"""The oracle image-text encoder: evaluation only, never selectable in the server.
+
+It stands in for CLIP when scoring the 3D semantic pipeline (masks, lifting, scales, contrastive loss, memory,
+read-out, queries) against ground-truth labels on synthetic scenes, where no CLIP weights exist. Each GT class gets a
+fixed unit vector (orthonormal, so classes are perfectly separable in the embedding space); the text of a class name
+maps to that vector; any other text (the canonical negatives, say) maps to its own fixed unit vector orthogonal to all
+classes. A masked region is the normalised mean of its pixels' class vectors, read from the GT label image, which must
+be set for the image being encoded (``set_labels``) — so the oracle sees the truth, and its numbers measure the fusion,
+never open-vocabulary recognition.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+
+class OracleEncoder:
+    """GT-label oracle with the ImageTextEncoder interface. class_names: the scene's classes (label i = name i)."""
+
+    name = "oracle (GT labels; evaluation only)"
+
+    def __init__(self, class_names: list[str], dim: int = 32, extra_texts: tuple[str, ...] = (), seed: int = 0):
+        names = [str(n) for n in class_names]
+        if len(set(names)) != len(names):
+            raise ValueError("class names must be unique")
+        others = [t for t in dict.fromkeys(("object", "things", "stuff", "texture", *extra_texts)) if t not in names]
+        if dim < len(names) + len(others):
+            raise ValueError(f"dim={dim} is too small for {len(names)} classes + {len(others)} other texts")
+        g = torch.Generator().manual_seed(seed)
+        q, _ = torch.linalg.qr(torch.randn(dim, dim, generator=g, dtype=torch.float64))
+        basis = q.T.to(torch.float32)  # orthonormal rows
+        self.dim = int(dim)
+        self.class_names = names
+        self.class_vectors = basis[: len(names)]  # [C, D]
+        self._other = {t: basis[len(names) + i] for i, t in enumerate(others)}
+        self._labels: np.ndarray | None = None
+
+    def set_labels(self, labels: np.ndarray) -> None:
+        """GT class ids [H, W] int (-1 = unlabelled) of the image the next ``encode_image_regions`` call sees."""
+        labels = np.asarray(labels)
+        if labels.ndim != 2:
+            raise ValueError(f"labels must be [H, W], got {labels.shape}")
+        if labels.max(initial=-1) >= len(self.class_names):
+            raise ValueError(f"label {labels.max()} has no class name ({len(self.class_names)} classes)")
+        self._labels = labels.astype(np.int64)
+
+    def encode_image_regions(self, image: np.ndarray, masks: np.ndarray) -> Tensor:
+        """[N, D]: normalised mean class vector of each mask's labelled pixels (zero row when none is labelled)."""
+        if self._labels is None:
+            raise RuntimeError("OracleEncoder needs set_labels(labels) for the image before encoding its regions")
+        masks = np.asarray(masks, dtype=bool)
+        if masks.ndim != 3 or masks.shape[1:] != self._labels.shape or image.shape[:2] != self._labels.shape:
+            raise ValueError(f"masks {masks.shape} / image {image.shape} do not match labels {self._labels.shape}")
+        c = len(self.class_names)
+        flat = self._labels.ravel()
+        ok = flat >= 0
+        onehot = np.zeros((flat.size, c), dtype=np.float32)
+        onehot[np.nonzero(ok)[0], flat[ok]] = 1.0
+        hist = masks.reshape(len(masks), -1).astype(np.float32) @ onehot  # [N, C] class pixel counts
+        emb = torch.from_numpy(hist) @ self.class_vectors
+        return F.normalize(emb, dim=-1, eps=1e-12)
+
+    def encode_text(self, texts: list[str]) -> Tensor:
+        if isinstance(texts, str):
+            raise ValueError("texts must be a list of strings")
+        rows = []
+        for t in texts:
+            if t in self.class_names:
+                rows.append(self.class_vectors[self.class_names.index(t)])
+            elif t in self._other:
+                rows.append(self._other[t])
+            else:
+                raise KeyError(f"the oracle knows only the scene's class names and {sorted(self._other)}, not {t!r}")
+        return torch.stack(rows) if rows else torch.zeros(0, self.dim)

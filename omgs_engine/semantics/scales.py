@@ -1,0 +1,90 @@
+"""Multi-scale masks: 3D mask sizes, the S scale levels, the scale-conditioned identity V(s, p) and Corr_m.
+
+OpenMonoGS-SLAM Sec. 3.2. Each 2D mask is lifted to 3D with the keyframe's depth and intrinsics; its 3D size (scale)
+is ``2 * || std of its points per axis ||``. The scale axis is cut into S levels taken from the distribution of sizes.
+At level s a pixel p activates mask M_i when p is in M_i and no smaller mask M_j with ``s <= size(M_j) < size(M_i)``
+contains p. Read literally, masks smaller than s are never suppressed: at a coarse level two pixels correspond when
+they share any small mask or the smallest mask of size >= s, which is the "coarse grouping" of the paper; at the
+finest level (s = smallest size) each pixel keeps only its smallest masks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..camera import Intrinsics
+
+
+def backproject(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    """Camera-frame points [H, W, 3] of a depth map [H, W] (metres along +z, 0 = missing -> points with z = 0)."""
+    h, w = depth.shape
+    if (w, h) != (intrinsics.width, intrinsics.height):
+        raise ValueError(f"depth is {w}x{h} but intrinsics are for {intrinsics.width}x{intrinsics.height}")
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    z = depth.astype(np.float64)
+    x = (u - intrinsics.cx) / intrinsics.fx * z
+    y = (v - intrinsics.cy) / intrinsics.fy * z
+    return np.stack([x, y, z], axis=-1)
+
+
+def mask_sizes(masks: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics, min_points: int = 3) -> np.ndarray:
+    """3D size of each mask: ``2 * ||std_xyz||`` of its lifted valid-depth points.
+
+    masks: [N, H, W] bool. depth: [H, W] (0 / non-finite = no point). Returns [N] float64; NaN for a mask with fewer
+    than ``min_points`` valid points (callers drop those masks).
+    """
+    masks = np.asarray(masks, dtype=bool)
+    if masks.ndim != 3 or masks.shape[1:] != depth.shape:
+        raise ValueError(f"masks must be [N, H, W] matching depth {depth.shape}, got {masks.shape}")
+    valid = np.isfinite(depth) & (depth > 0)
+    pts = backproject(np.where(valid, depth, 0.0), intrinsics)
+    out = np.full(len(masks), np.nan)
+    for i, m in enumerate(masks):
+        sel = m & valid
+        if sel.sum() < min_points:
+            continue
+        p = pts[sel]
+        out[i] = 2.0 * float(np.linalg.norm(p.std(axis=0)))
+    return out
+
+
+def scale_levels(sizes: np.ndarray, num_levels: int) -> np.ndarray:
+    """The S level values from the distribution of mask sizes: quantiles at k / (S - 1), k = 0..S-1, ascending.
+
+    Level 0 is the smallest size (finest: every pixel keeps its smallest masks), level S-1 the largest (coarsest: every
+    mask containing p is active). With S = 1 the single level is the median size.
+    """
+    sizes = np.asarray(sizes, dtype=np.float64)
+    sizes = sizes[np.isfinite(sizes)]
+    if sizes.size == 0:
+        raise ValueError("scale_levels needs at least one finite mask size")
+    if num_levels < 1:
+        raise ValueError(f"num_levels must be >= 1, got {num_levels}")
+    if num_levels == 1:
+        return np.array([float(np.median(sizes))])
+    q = np.arange(num_levels) / (num_levels - 1)
+    return np.quantile(sizes, q)
+
+
+def identity_vectors(membership: Tensor, sizes: Tensor, level: float) -> Tensor:
+    """V(s, p) for one level s.
+
+    membership: [P, N] bool, p in M_i. sizes: [N] 3D sizes. Returns [P, N] bool: mask i is active for pixel p when p is
+    in M_i and no M_j containing p has ``s <= size_j < size_i``. Equivalently: active when size_i < s, or size_i equals
+    the smallest size >= s among p's masks.
+    """
+    if membership.ndim != 2 or sizes.shape != (membership.shape[1],):
+        raise ValueError(f"membership [P, N] and sizes [N] expected, got {tuple(membership.shape)} {tuple(sizes.shape)}")
+    sizes = sizes.to(torch.float64)
+    eligible = membership & (sizes >= level)[None, :]  # [P, N] masks that can suppress larger ones at this level
+    inf = torch.tensor(float("inf"), dtype=torch.float64, device=sizes.device)
+    smallest = torch.where(eligible, sizes[None, :], inf).min(dim=1).values  # [P]
+    return membership & ((sizes[None, :] < level) | (sizes[None, :] <= smallest[:, None]))
+
+
+def mask_correspondence(v: Tensor) -> Tensor:
+    """Corr_m(s, p1, p2) = 1[V(s, p1) . V(s, p2) > 0]. v: [P, N] bool -> [P, P] float in {0, 1}."""
+    vf = v.to(torch.float32)
+    return (vf @ vf.T > 0).to(torch.float32)

@@ -1,0 +1,110 @@
+"""NMS by hand, stability score, the graph segmenter on a drawn image, and a tiny random SAM through the real loader."""
+
+import numpy as np
+import pytest
+import torch
+
+from omgs_engine.config import SemanticsConfig
+from omgs_engine.semantics.segmenters import (GraphSegmenter, SamSegmenter, box_iou, box_nms, build_segmenter,
+                                              mask_boxes, mask_nms, point_grid, stability_score)
+
+
+def test_box_nms_by_hand():
+    boxes = torch.tensor([[0.0, 0.0, 9.0, 9.0], [1.0, 1.0, 10.0, 10.0], [20.0, 20.0, 29.0, 29.0]])
+    scores = torch.tensor([0.9, 0.95, 0.5])
+    # boxes 0 and 1: 10x10 each, overlap 9x9 = 81 -> IoU 81 / 119
+    assert box_iou(boxes[:1], boxes[1:2]).item() == pytest.approx(81 / 119)
+    assert box_nms(boxes, scores, 0.5).tolist() == [1, 2]  # box 1 scores higher and suppresses box 0
+    assert box_nms(boxes, scores, 0.7).tolist() == [1, 0, 2]  # 0.68 < 0.7: both kept, in score order
+
+
+def test_mask_boxes_and_mask_nms():
+    masks = torch.zeros(3, 5, 6, dtype=torch.bool)
+    masks[0, 1:3, 2:5] = True
+    masks[1, 1:3, 2:4] = True  # IoU with mask 0: 4 / 6
+    assert mask_boxes(masks)[0].tolist() == [2.0, 1.0, 4.0, 2.0]
+    assert mask_boxes(masks)[2].tolist() == [0.0, 0.0, 0.0, 0.0]  # empty
+    scores = torch.tensor([0.5, 0.6, 0.1])
+    assert mask_nms(masks[:2], scores[:2], 0.6).tolist() == [1]
+    assert mask_nms(masks[:2], scores[:2], 0.7).tolist() == [1, 0]
+
+
+def test_stability_score_and_grid():
+    logits = torch.tensor([[3.0, 0.5], [-0.5, -3.0]])  # > 1: one pixel, > -1: three pixels
+    assert stability_score(logits).item() == pytest.approx(1 / 3)
+    grid = point_grid(2, 4, 2)
+    assert grid.tolist() == [[1.0, 0.5], [3.0, 0.5], [1.0, 1.5], [3.0, 1.5]]
+
+
+def _drawn_scene(rng):
+    """Blue background; an object made of two green shades (parts) standing on it; a red disc."""
+    img = np.zeros((60, 80, 3), dtype=np.float64)
+    img[:] = (40, 60, 200)
+    img[10:40, 10:25] = (30, 140, 40)  # object, left part
+    img[10:40, 25:40] = (60, 170, 60)  # object, right part (lighter shade of the same green)
+    yy, xx = np.mgrid[:60, :80]
+    img[(yy - 30) ** 2 + (xx - 62) ** 2 < 81] = (210, 40, 40)
+    img += rng.normal(0, 4, img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def test_graph_segmenter_gives_parts_and_wholes(rng):
+    image = _drawn_scene(rng)
+    masks, scores = GraphSegmenter()(image)
+    assert masks.dtype == bool and masks.shape[1:] == (60, 80) and scores.shape == (len(masks),)
+    assert np.all((scores > 0) & (scores <= 1))
+
+    def best_iou(target):
+        return ((masks & target).sum((1, 2)) / (masks | target).sum((1, 2))).max()
+
+    left = np.zeros((60, 80), bool)
+    left[10:40, 10:25] = True
+    right = np.zeros((60, 80), bool)
+    right[10:40, 25:40] = True
+    yy, xx = np.mgrid[:60, :80]
+    disc = (yy - 30) ** 2 + (xx - 62) ** 2 < 81
+    assert best_iou(left) > 0.8 and best_iou(right) > 0.8  # parts (smoothing moves the shared edge by a pixel)
+    assert best_iou(left | right) > 0.9  # the whole object
+    assert best_iou(disc) > 0.85
+    with pytest.raises(ValueError):
+        GraphSegmenter()(image.astype(np.float32))
+
+
+def _tiny_sam(path):
+    from transformers import SamConfig, SamModel
+    from transformers.models.sam import SamImageProcessorPil
+
+    cfg = SamConfig(
+        vision_config=dict(hidden_size=32, output_channels=32, num_hidden_layers=2, num_attention_heads=2,
+                           image_size=64, patch_size=8, window_size=4, global_attn_indexes=[1], num_pos_feats=16,
+                           mlp_dim=64),
+        prompt_encoder_config=dict(hidden_size=32, image_size=64, patch_size=8, mask_input_channels=4),
+        mask_decoder_config=dict(hidden_size=32, mlp_dim=64, num_hidden_layers=2, num_attention_heads=2,
+                                 iou_head_hidden_dim=32),
+    )
+    torch.manual_seed(0)
+    SamModel(cfg).save_pretrained(str(path))
+    SamImageProcessorPil(size={"longest_edge": 64}, pad_size={"height": 64, "width": 64},
+                         mask_size={"longest_edge": 16}, mask_pad_size={"height": 16, "width": 16}
+                         ).save_pretrained(str(path))
+    return path
+
+
+def test_tiny_sam_through_the_real_loader(tmp_path, rng):
+    path = _tiny_sam(tmp_path / "sam")
+    image = (rng.random((30, 40, 3)) * 255).astype(np.uint8)
+    # filters off: masks come out at the image size, boxes NMS'd
+    seg = SamSegmenter(path, points_per_side=4, pred_iou_thresh=-1e9, stability_thresh=0.0)
+    masks, scores = seg(image)
+    assert masks.dtype == bool and masks.shape[1:] == (30, 40) and len(scores) == len(masks) >= 1
+    boxes = mask_boxes(torch.from_numpy(masks))
+    iou = box_iou(boxes, boxes) - torch.eye(len(boxes))
+    assert len(masks) == 1 or float(iou.max()) <= 0.7  # the NMS contract
+    # the paper's filters (0.88 / 0.95) keep a subset of those
+    strict = SamSegmenter(path, points_per_side=4)
+    assert len(strict(image)[0]) <= len(masks)
+    # through the config
+    cfg = SemanticsConfig(segmenter="sam", sam_path=str(path), sam_points_per_side=2)
+    assert isinstance(build_segmenter(cfg), SamSegmenter)
+    with pytest.raises(FileNotFoundError):
+        SamSegmenter(tmp_path / "missing")

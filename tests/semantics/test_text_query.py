@@ -1,0 +1,79 @@
+"""LERF relevancy, text labelling, point queries and the oracle encoder, by hand."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from omgs_engine.eval.oracle import OracleEncoder
+from omgs_engine.semantics.query import label_by_text, point_query, point_threshold, relevancy, selection_from_mask
+
+
+def _sig(x: float) -> float:
+    return 1.0 / (1.0 + math.exp(-x))
+
+
+def test_relevancy_by_hand():
+    q = torch.tensor([1.0, 0.0, 0.0])
+    negatives = torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    # phi = q: s_q = 1, s_n = (0, 0) -> sigmoid(1)
+    assert relevancy(torch.tensor([2.0, 0.0, 0.0]), q, negatives).item() == pytest.approx(_sig(1.0))
+    # phi = (0.6, 0.8, 0): s_q = 0.6, s_n = (0.8, 0) -> min(sigmoid(-0.2), sigmoid(0.6)) = sigmoid(-0.2) < 0.5
+    assert relevancy(torch.tensor([0.6, 0.8, 0.0]), q, negatives).item() == pytest.approx(_sig(-0.2))
+
+
+def test_label_by_text_argmax_and_threshold():
+    texts = torch.eye(3)[:2]
+    negatives = torch.eye(3)[2:]
+    emb = torch.tensor([[[1.0, 0.1, 0.0], [0.1, 1.0, 0.0], [0.1, 0.0, 1.0]]])  # [1, 3, D]
+    assert label_by_text(emb, texts, negatives).tolist() == [[0, 1, 0]]  # the last pixel: text 0 wins, barely
+    assert label_by_text(emb, texts, negatives, threshold=0.5).tolist() == [[0, 1, -1]]
+
+
+def test_selection_box_and_centroid():
+    means = torch.tensor([[0.0, 0.0, 0.0], [2.0, 4.0, 0.0], [9.0, 9.0, 9.0]])
+    sel = selection_from_mask(means, torch.tensor([True, True, False]))
+    assert sel.count == 2
+    assert np.allclose(sel.box_min, [0, 0, 0]) and np.allclose(sel.box_max, [2, 4, 0])
+    assert np.allclose(sel.centroid, [1, 2, 0])
+    assert selection_from_mask(means, torch.zeros(3, dtype=torch.bool)).to_dict()["count"] == 0
+
+
+def test_point_query_by_hand():
+    assert point_threshold(0, 4) == pytest.approx(0.9) and point_threshold(3, 4) == pytest.approx(0.6)
+    assert point_threshold(1, 4) == pytest.approx(0.8)
+    feats = torch.tensor([[1.0, 0.0], [0.95, math.sqrt(1 - 0.95 ** 2)], [0.7, math.sqrt(1 - 0.49)], [0.0, 1.0]])
+    means = torch.arange(12, dtype=torch.float32).reshape(4, 3)
+    fmap = torch.tensor([[[2.0, 0.0], [0.0, 3.0]]])  # 1 x 2 view
+    sel, mask = point_query(fmap, 0, 0, feats, means, level=0, num_levels=4)  # cos > 0.9: Gaussians 0, 1
+    assert sel.indices.tolist() == [0, 1] and mask.tolist() == [[True, False]]
+    sel, _ = point_query(fmap, 0, 0, feats, means, level=3, num_levels=4)  # cos > 0.6: 0, 1, 2
+    assert sel.indices.tolist() == [0, 1, 2]
+    with pytest.raises(ValueError):
+        point_query(fmap, 5, 0, feats, means, level=0, num_levels=4)
+    with pytest.raises(ValueError):
+        point_query(fmap, 0, 0, feats, means, level=4, num_levels=4)
+
+
+def test_oracle_encoder_regions_and_texts():
+    enc = OracleEncoder(["floor", "chair", "table"], dim=8)
+    v = enc.class_vectors
+    assert torch.allclose(v @ v.T, torch.eye(3), atol=1e-6)
+    t = enc.encode_text(["chair", "object"])
+    assert torch.allclose(t[0], v[1]) and abs(float(t[1] @ v[1])) < 1e-6
+    labels = np.array([[0, 0, 1, 1], [0, -1, 1, 2]])
+    masks = np.zeros((3, 2, 4), dtype=bool)
+    masks[0, :, :2] = True  # floor x3 and one unlabelled pixel -> the floor vector
+    masks[1, :, 2:] = True  # chair x2, chair, table: normalise(3 chair + 1 table)
+    masks[2, 1, 1] = True  # unlabelled only -> zero row
+    image = np.zeros((2, 4, 3), dtype=np.uint8)
+    with pytest.raises(RuntimeError):
+        enc.encode_image_regions(image, masks)
+    enc.set_labels(labels)
+    emb = enc.encode_image_regions(image, masks)
+    assert torch.allclose(emb[0], v[0], atol=1e-6)
+    assert torch.allclose(emb[1], (3 * v[1] + v[2]) / math.sqrt(10.0), atol=1e-6)
+    assert torch.allclose(emb[2], torch.zeros(8))
+    with pytest.raises(KeyError):
+        enc.encode_text(["giraffe"])
