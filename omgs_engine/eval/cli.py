@@ -70,7 +70,7 @@ def _weights_dir() -> str:
 def image_metrics(ds, renders_dir: Path, weights_dir: str | None = None) -> dict:
     """PSNR / SSIM / LPIPS of every render named like a dataset frame."""
     from ..camera import resize_image
-    from ..datasets.tum import read_image_rgb
+    from ..datasets.io import read_image_rgb
     from .images import load_lpips, psnr, ssim
 
     lp, why = load_lpips(weights_dir)
@@ -102,7 +102,7 @@ def image_metrics(ds, renders_dir: Path, weights_dir: str | None = None) -> dict
 def label_metrics(ds, labels_dir: Path) -> dict:
     """mIoU / FWIoU / pixel accuracy of predicted label PNGs named like the dataset frames."""
     from ..datasets.base import resize_nearest
-    from ..datasets.tum import read_png_uint16
+    from ..datasets.io import read_png_uint16
     from .segmentation import confusion_matrix, segmentation_report
 
     if not ds.class_names:

@@ -97,7 +97,7 @@ def test_rpe_known_answer(rng):
 
 
 def _perturbed_estimate(tum_rpy_path, tmp_path, rng):
-    from omgs_engine.datasets.tum import read_list
+    from omgs_engine.datasets.io import read_list
 
     rgb_t, _ = read_list(tum_rpy_path / "rgb.txt")
     gt_t, gt_T = read_tum(tum_rpy_path / "groundtruth.txt")

@@ -1,0 +1,117 @@
+"""File helpers shared by the readers: images, 16-bit PNGs, intrinsics.yaml, classes.json, timestamp lookup.
+
+Every error names the file (and line, for text lists).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..camera import Intrinsics
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+
+def nearest_within(t_ref: np.ndarray, t_query: np.ndarray, max_dt: float) -> np.ndarray:
+    """For each query time the index of the nearest sorted ``t_ref`` within ``max_dt``, else -1. -> [Q] int."""
+    t_ref = np.asarray(t_ref, dtype=np.float64)
+    t_query = np.asarray(t_query, dtype=np.float64)
+    if len(t_ref) == 0:
+        return np.full(len(t_query), -1, np.int64)
+    hi = np.clip(np.searchsorted(t_ref, t_query), 0, len(t_ref) - 1)
+    lo = np.clip(hi - 1, 0, len(t_ref) - 1)
+    j = np.where(np.abs(t_ref[lo] - t_query) <= np.abs(t_ref[hi] - t_query), lo, hi)
+    return np.where(np.abs(t_ref[j] - t_query) <= max_dt, j, -1)
+
+
+def read_image_rgb(path: Path) -> np.ndarray:
+    """[H, W, 3] uint8 RGB from any image file OpenCV reads; FileNotFoundError / ValueError naming the file."""
+    import cv2
+
+    if not path.is_file():
+        raise FileNotFoundError(f"image not found: {path}")
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError(f"cannot decode image {path}")
+    return np.ascontiguousarray(img[:, :, ::-1])
+
+
+def read_png_uint16(path: Path) -> np.ndarray:
+    """[H, W] uint16 (depth or label PNG)."""
+    import cv2
+
+    if not path.is_file():
+        raise FileNotFoundError(f"image not found: {path}")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ValueError(f"cannot decode image {path}")
+    if img.ndim == 3:
+        img = img[:, :, 0]
+    return img
+
+
+def read_list(path: Path) -> tuple[np.ndarray, list[str]]:
+    """A TUM ``timestamp filename`` list -> ([N] timestamps, [N] relative file names)."""
+    if not path.is_file():
+        raise FileNotFoundError(f"list file not found: {path}")
+    ts, names = [], []
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        parts = s.split()
+        if len(parts) < 2:
+            raise ValueError(f"{path}:{lineno}: expected 'timestamp filename', got {s!r}")
+        try:
+            ts.append(float(parts[0]))
+        except ValueError:
+            raise ValueError(f"{path}:{lineno}: bad timestamp {parts[0]!r}") from None
+        names.append(parts[1])
+    if not ts:
+        raise ValueError(f"{path}: no entries")
+    return np.array(ts), names
+
+
+def read_intrinsics_yaml(path: Path) -> tuple[Intrinsics, float | None]:
+    """``intrinsics.yaml`` -> (Intrinsics, depth_scale or None)."""
+    import yaml
+
+    try:
+        d = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ValueError(f"{path}: not valid YAML ({exc})") from None
+    if not isinstance(d, dict):
+        raise ValueError(f"{path}: expected a mapping with fx, fy, cx, cy, width, height")
+    missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in d]
+    if missing:
+        raise ValueError(f"{path}: missing {', '.join(missing)}")
+    try:
+        k = Intrinsics.from_dict(d)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: {exc}") from None
+    scale = d.get("depth_scale")
+    return k, None if scale is None else float(scale)
+
+
+def read_class_names(path: Path) -> list[str] | None:
+    """``classes.json`` (a list, or ``{"class_names": [...]}``) -> names by label id; None when absent."""
+    if not path.is_file():
+        return None
+    try:
+        d = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    names = d.get("class_names") if isinstance(d, dict) else d
+    if not isinstance(names, list) or not all(isinstance(x, str) for x in names):
+        raise ValueError(f"{path}: expected a list of class names (or {{'class_names': [...]}})")
+    return names
+
+
+def read_label_png(path: Path) -> np.ndarray:
+    """uint16 label PNG -> [H, W] int32 with 65535 -> -1 (unlabelled)."""
+    a = read_png_uint16(path).astype(np.int32)
+    a[a == 65535] = -1
+    return a
