@@ -20,6 +20,8 @@ batched matmul against the tile-local basis [1, x, y, x^2, xy, y^2] instead of f
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -29,15 +31,16 @@ from .tiles import TileBins
 ALPHA_MAX = 0.999
 T_MIN = 1e-4
 SIGMA_MAX = 0.5 * SIGMA_CUT**2
+LOG_255 = math.log(255.0)
+SAVE_ELEMENTS = 1 << 25  # keep the forward's per-block alpha / transmittance for backward up to this many entries
 
 
-def _tile_grid(tile_size: int, dtype, device) -> tuple[Tensor, Tensor, Tensor]:
-    """Tile-local pixel-centre coordinates relative to the tile centre: x [S], y [S], basis [S*S, 6]."""
+def _tile_grid(tile_size: int, dtype, device) -> tuple[Tensor, Tensor]:
+    """Tile-local pixel-centre coordinates relative to the tile centre: c [S] and the basis [S*S, 6]."""
     c = torch.arange(tile_size, dtype=dtype, device=device) + 0.5 - 0.5 * tile_size
     yy, xx = torch.meshgrid(c, c, indexing="ij")
     xx, yy = xx.reshape(-1), yy.reshape(-1)
-    basis = torch.stack([torch.ones_like(xx), xx, yy, xx * xx, xx * yy, yy * yy], dim=-1)
-    return c, c, basis
+    return c, torch.stack([torch.ones_like(xx), xx, yy, xx * xx, xx * yy, yy * yy], dim=-1)
 
 
 def _tile_centres(tile_ids: Tensor, bins: TileBins, dtype) -> tuple[Tensor, Tensor]:
@@ -47,34 +50,61 @@ def _tile_centres(tile_ids: Tensor, bins: TileBins, dtype) -> tuple[Tensor, Tens
     return tx, ty
 
 
-def _alpha_block(mx: Tensor, my: Tensor, con: Tensor, op: Tensor, gx: Tensor, gy: Tensor):
-    """alpha [T, P, L] (0 where a rule drops it), raw Gaussian exp(-sigma) [T, P, L] and the unclamped mask.
+def _block_alpha(mx: Tensor, my: Tensor, con: Tensor, op: Tensor, grid: Tensor) -> Tensor:
+    """alpha [T, P, L], 0 where a rule drops it. mx, my [T, L] tile-local centres; con [T, L, 3]; op [T, L].
 
-    mx, my: [T, L] tile-local centres; con [T, L, 3]; op [T, L]; gx, gy [S] tile-local pixel coordinates.
+    With s = sigma - ln o, alpha = exp(-s); the 3-sigma and 1/255 rules together read s <= min(4.5 - ln o, ln 255).
     """
     a, b, c = con.unbind(-1)
-    dx = gx[None, :, None] - mx[:, None, :]  # [T, S(cols), L]
-    dy = gy[None, :, None] - my[:, None, :]  # [T, S(rows), L]
-    sig = (0.5 * c[:, None, :] * dy * dy)[:, :, None, :] + (0.5 * a[:, None, :] * dx * dx)[:, None, :, :]
-    sig = sig + dy[:, :, None, :] * (b[:, None, :] * dx)[:, None, :, :]
-    t, s, _, l = sig.shape
-    sig = sig.reshape(t, s * s, l)
-    g = torch.exp(-sig)
-    raw = op[:, None, :] * g
-    keep = (raw >= ALPHA_MIN) & (sig <= SIGMA_MAX)
-    unclamped = raw < ALPHA_MAX
-    alpha = torch.where(keep, torch.clamp(raw, max=ALPHA_MAX), torch.zeros_like(raw))
-    return alpha, g, unclamped
+    log_o = torch.log(op.clamp_min(1e-30))
+    dx = grid[None, :, None] - mx[:, None, :]  # [T, S(cols), L]
+    dy = grid[None, :, None] - my[:, None, :]  # [T, S(rows), L]
+    row = (-0.5 * c[:, None, :]) * dy * dy + log_o[:, None, :]  # -(row part of s)
+    col = (-0.5 * a[:, None, :]) * dx * dx
+    ns = row[:, :, None, :] + col[:, None, :, :]  # [T, S, S, L] = -s
+    ns.addcmul_(dy[:, :, None, :], (-b[:, None, :] * dx)[:, None, :, :])
+    t, s, _, l = ns.shape
+    ns = ns.reshape(t, s * s, l)
+    thr = -torch.clamp(SIGMA_MAX - log_o, max=LOG_255)  # keep where -s >= thr
+    drop = ns < thr[:, None, :]
+    alpha = ns.exp_().masked_fill_(drop, 0.0)
+    if bool((op >= ALPHA_MAX).any()):
+        alpha.clamp_(max=ALPHA_MAX)
+    return alpha
 
 
-def _walk(bins: TileBins, means2d, conics, opac, feats, block: int, backward_state=None):
-    """Shared block traversal of forward and backward. Returns per-tile (out, T_final) or the gradients."""
+def _block_weights(alpha: Tensor, T0: Tensor, done: Tensor | None):
+    """Early-terminated alpha, exclusive transmittance T_i, weights w_i = alpha_i T_i (all [T, P, L]) and the [T, P]
+    mask of pixels that terminate in this block (None if none does).
+
+    alpha is modified in place. T0 [T, P] is the transmittance entering the block; done [T, P] pixels are finished.
+    """
+    if done is not None:
+        alpha.masked_fill_(done[:, :, None], 0.0)
+    oma = 1.0 - alpha
+    t_incl = torch.cumprod(oma, dim=-1).mul_(T0[:, :, None])
+    term = t_incl[:, :, -1] <= T_MIN
+    if bool(term.any()):
+        alpha.masked_fill_(t_incl <= T_MIN, 0.0)
+        oma = 1.0 - alpha
+    else:
+        term = None
+    t_excl = t_incl.div_(oma)
+    return alpha, t_excl, alpha * t_excl, term
+
+
+def _walk(bins: TileBins, means2d, conics, opac, feats, block: int, backward_state=None, saved=None):
+    """Shared block traversal of forward and backward.
+
+    Forward returns per-tile (accumulated [n_tiles, P, C], T_final [n_tiles, P], saved blocks or None); backward
+    returns the gradients of the four inputs. ``saved`` holds each block's (alpha, T_excl) when memory allowed.
+    """
     dtype, device = means2d.dtype, means2d.device
     n = means2d.shape[0]
     ts = bins.tile_size
     p = ts * ts
     ch = feats.shape[1]
-    gx, gy, basis = _tile_grid(ts, dtype, device)
+    grid, basis = _tile_grid(ts, dtype, device)
     # append the transparent dummy Gaussian (index n) that pads the lists
     m_ext = torch.cat([means2d, means2d.new_zeros(1, 2)])
     c_ext = torch.cat([conics, conics.new_tensor([[1.0, 0.0, 1.0]])])
@@ -82,13 +112,17 @@ def _walk(bins: TileBins, means2d, conics, opac, feats, block: int, backward_sta
     f_ext = torch.cat([feats, feats.new_zeros(1, ch)])
 
     is_bwd = backward_state is not None
+    keep_blocks = not is_bwd and sum(c.gauss.numel() for c in bins.chunks) * p <= SAVE_ELEMENTS
+    blocks_out: list | None = [] if keep_blocks else None
     if is_bwd:
         out_t, tfin_t, g_out_t, g_a_t = backward_state
         d_m = torch.zeros_like(m_ext)
         d_c = torch.zeros_like(c_ext)
         d_o = torch.zeros_like(o_ext)
         d_f = torch.zeros_like(f_ext)
+        saved_iter = iter(saved) if saved is not None else None
     else:
+        saved_iter = None
         out_t = means2d.new_zeros(bins.n_tiles, p, ch)
         tfin_t = means2d.new_ones(bins.n_tiles, p)
 
@@ -97,16 +131,20 @@ def _walk(bins: TileBins, means2d, conics, opac, feats, block: int, backward_sta
         tcx, tcy = _tile_centres(chunk.tile_ids, bins, dtype)
         T = means2d.new_ones(nt, p)
         done = torch.zeros(nt, p, dtype=torch.bool, device=device)
+        any_done = False
         acc = means2d.new_zeros(nt, p, ch)
         if is_bwd:
             g_out = g_out_t[chunk.tile_ids]  # [T, P, C]
-            total = (out_t[chunk.tile_ids] * g_out).sum(-1)  # out_p . g
-            g_a_tf = g_a_t[chunk.tile_ids] * tfin_t[chunk.tile_ids]  # g_A T_final
+            # S_i = out.g - sum_{j<=i} w_j f_j.g ; the alpha term adds g_A T_final
+            base = (out_t[chunk.tile_ids] * g_out).sum(-1) - g_a_t[chunk.tile_ids] * tfin_t[chunk.tile_ids]
             run = means2d.new_zeros(nt, p)  # running sum of w f.g
         act = torch.arange(nt, device=device)
         for start in range(0, length, block):
             if start > 0:
-                act = act[(chunk.counts[act] > start) & ~done[act].all(dim=1)]
+                keep = chunk.counts[act] > start
+                if any_done:
+                    keep &= ~done[act].all(dim=1)
+                act = act[keep]
                 if act.numel() == 0:
                     break
             gid = chunk.gauss[act, start : start + block]  # [Ta, Lb]
@@ -115,48 +153,48 @@ def _walk(bins: TileBins, means2d, conics, opac, feats, block: int, backward_sta
             con = c_ext[gid]
             op = o_ext[gid]
             fg = f_ext[gid]  # [Ta, Lb, C]
-            alpha, gauss, unclamped = _alpha_block(mx, my, con, op, gx, gy)
-            alpha = alpha * (~done[act])[:, :, None]
-            T0 = T[act]
-            t_incl = T0[:, :, None] * torch.cumprod(1.0 - alpha, dim=-1)
-            contrib = t_incl > T_MIN
-            alpha = alpha * contrib
-            t_excl = torch.cat([T0[:, :, None], t_incl[:, :, :-1]], dim=-1)
-            w = alpha * t_excl  # [Ta, P, Lb]
-            T[act] = T0 - w.sum(-1)
-            done[act] |= ~contrib[:, :, -1]
+            if is_bwd and saved_iter is not None:
+                alpha, t_excl, term = next(saved_iter)
+                w = alpha * t_excl
+            else:
+                alpha = _block_alpha(mx, my, con, op, grid)
+                alpha, t_excl, w, term = _block_weights(alpha, T[act], done[act] if any_done else None)
+            if blocks_out is not None:
+                blocks_out.append((alpha, t_excl, term))
+            T[act] = T[act] - w.sum(-1)
+            if term is not None:
+                done[act] |= term
+                any_done = True
             if not is_bwd:
                 acc[act] += torch.bmm(w, fg)
                 continue
             go = g_out[act]
             d_f.index_add_(0, gid.reshape(-1), torch.bmm(w.transpose(1, 2), go).reshape(-1, ch))
             fdotg = torch.bmm(go, fg.transpose(1, 2))  # [Ta, P, Lb]
-            wf = w * fdotg
-            incl = run[act][:, :, None] + torch.cumsum(wf, dim=-1)
+            incl = torch.cumsum(w.mul_(fdotg), dim=-1).add_(run[act][:, :, None])
             run[act] = incl[:, :, -1]
-            after = total[act][:, :, None] - incl
-            d_alpha = t_excl * fdotg - (after - g_a_tf[act][:, :, None]) / (1.0 - alpha)
-            d_alpha = torch.where((alpha > 0) & unclamped, d_alpha, torch.zeros_like(d_alpha))
-            d_o.index_add_(0, gid.reshape(-1), (d_alpha * gauss).sum(1).reshape(-1))
-            d_sig = -(d_alpha * alpha)  # [Ta, P, Lb]
-            mom = torch.matmul(basis.T, d_sig)  # [Ta, 6, Lb]
+            after = incl.neg_().add_(base[act][:, :, None])  # S_i - g_A T_final
+            d_alpha = fdotg.mul_(t_excl).sub_(after.div_(1.0 - alpha))
+            d_a = d_alpha.mul_(alpha)  # dL/dalpha * alpha = -dL/dsigma = o dL/do; 0 wherever alpha was dropped
+            if bool((op >= ALPHA_MAX).any()):
+                d_a.masked_fill_(alpha >= ALPHA_MAX, 0.0)
+            mom = torch.matmul(basis.T, d_a)  # [Ta, 6, Lb] moments of -dL/dsigma over the tile's pixels
             s0, sx, sy, sxx, sxy, syy = mom.unbind(1)
+            d_o.index_add_(0, gid.reshape(-1), (s0 / op.clamp_min(1e-30)).reshape(-1))
             sdx = sx - mx * s0
             sdy = sy - my * s0
+            a, b, c = con.unbind(-1)
+            d_m.index_add_(0, gid.reshape(-1), torch.stack([a * sdx + b * sdy, b * sdx + c * sdy], -1).reshape(-1, 2))
             sdxx = sxx - 2 * mx * sx + mx * mx * s0
             sdxy = sxy - mx * sy - my * sx + mx * my * s0
             sdyy = syy - 2 * my * sy + my * my * s0
-            a, b, c = con.unbind(-1)
-            dmx = -(a * sdx + b * sdy)
-            dmy = -(b * sdx + c * sdy)
-            d_m.index_add_(0, gid.reshape(-1), torch.stack([dmx, dmy], -1).reshape(-1, 2))
-            d_c.index_add_(0, gid.reshape(-1), torch.stack([0.5 * sdxx, sdxy, 0.5 * sdyy], -1).reshape(-1, 3))
+            d_c.index_add_(0, gid.reshape(-1), torch.stack([-0.5 * sdxx, -sdxy, -0.5 * sdyy], -1).reshape(-1, 3))
         if not is_bwd:
             out_t[chunk.tile_ids] = acc
             tfin_t[chunk.tile_ids] = T
     if is_bwd:
         return d_m[:n], d_c[:n], d_o[:n], d_f[:n]
-    return out_t, tfin_t
+    return out_t, tfin_t, blocks_out
 
 
 def _tiles_to_image(x: Tensor, bins: TileBins, width: int, height: int) -> Tensor:
@@ -182,9 +220,9 @@ class CompositeTiles(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, means2d, conics, opacities, feats, bins: TileBins, width: int, height: int, block: int):
-        out_t, tfin_t = _walk(bins, means2d, conics, opacities, feats, block)
+        out_t, tfin_t, blocks = _walk(bins, means2d, conics, opacities, feats, block)
         ctx.save_for_backward(means2d, conics, opacities, feats, out_t, tfin_t)
-        ctx.bins, ctx.block = bins, block
+        ctx.bins, ctx.block, ctx.blocks = bins, block, blocks
         return _tiles_to_image(out_t, bins, width, height), _tiles_to_image(1.0 - tfin_t, bins, width, height)
 
     @staticmethod
@@ -196,7 +234,9 @@ class CompositeTiles(torch.autograd.Function):
         if g_alpha is None:
             g_alpha = feats.new_zeros(g_out.shape[:2])
         state = (out_t, tfin_t, _image_to_tiles(g_out.contiguous(), bins), _image_to_tiles(g_alpha.contiguous(), bins))
-        d_m, d_c, d_o, d_f = _walk(bins, means2d, conics, opacities, feats, ctx.block, backward_state=state)
+        d_m, d_c, d_o, d_f = _walk(bins, means2d, conics, opacities, feats, ctx.block, backward_state=state,
+                                   saved=ctx.blocks)
+        ctx.blocks = None
         return d_m, d_c, d_o, d_f, None, None, None, None
 
 

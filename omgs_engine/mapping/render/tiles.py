@@ -44,17 +44,25 @@ def bin_gaussians(
     width: int,
     height: int,
     tile_size: int = 16,
+    subtile: int = 8,
     max_elements: int = 1 << 22,
     block: int = 128,
 ) -> TileBins:
-    """Per-tile depth-sorted lists of the Gaussians whose footprint touches the tile."""
+    """Per-tile depth-sorted lists of the Gaussians whose footprint touches the tile.
+
+    Binning and depth sort are per ``tile_size`` tile; compositing units are ``subtile`` squares (a divisor of
+    ``tile_size``; equal to it for no split). The returned bins describe the compositing units.
+    """
+    if tile_size % subtile:
+        raise ValueError(f"subtile ({subtile}) must divide tile_size ({tile_size})")
     n = means2d.shape[0]
     device = means2d.device
     tx_n = (width + tile_size - 1) // tile_size
     ty_n = (height + tile_size - 1) // tile_size
     ids = torch.nonzero(radii > 0).squeeze(1)
     if ids.numel() == 0:
-        return TileBins(tile_size, tx_n, ty_n, [], 0)
+        k = tile_size // subtile
+        return TileBins(subtile, tx_n * k, ty_n * k, [], 0)
     r = radii[ids].to(means2d.dtype)
     m = means2d[ids]
     x0 = torch.floor((m[:, 0] - r) / tile_size).clamp(0, tx_n - 1).long()
@@ -73,8 +81,30 @@ def bin_gaussians(
     depth_rank[torch.argsort(depths[ids])] = torch.arange(ids.numel(), device=device)
     key = tile * ids.numel() + depth_rank[owner]
     key, order = torch.sort(key)
-    sorted_gauss = ids[owner[order]]
+    owner = owner[order]
     sorted_tile = key // ids.numel()
+
+    # Split every tile's depth-sorted list into the sub-tiles its entries' boxes touch (a stable sort keeps the order).
+    k_sub = tile_size // subtile
+    sx_n, sy_n = tx_n * k_sub, ty_n * k_sub
+    if k_sub > 1:
+        lo_x = torch.floor((m[owner, 0] - r[owner]) / subtile).long()
+        hi_x = torch.floor((m[owner, 0] + r[owner]) / subtile).long()
+        lo_y = torch.floor((m[owner, 1] - r[owner]) / subtile).long()
+        hi_y = torch.floor((m[owner, 1] + r[owner]) / subtile).long()
+        base_x = (sorted_tile % tx_n) * k_sub
+        base_y = (sorted_tile // tx_n) * k_sub
+        q = torch.arange(k_sub, device=device)
+        in_x = (base_x[:, None] + q >= lo_x[:, None]) & (base_x[:, None] + q <= hi_x[:, None])  # [I, k]
+        in_y = (base_y[:, None] + q >= lo_y[:, None]) & (base_y[:, None] + q <= hi_y[:, None])
+        touch = (in_y[:, :, None] & in_x[:, None, :]).reshape(-1, k_sub * k_sub)  # [I, k*k] row-major sub-tiles
+        entry, sub = torch.nonzero(touch, as_tuple=True)
+        sub_tile = (base_y[entry] + sub // k_sub) * sx_n + base_x[entry] + sub % k_sub
+        sub_tile, order = torch.sort(sub_tile, stable=True)
+        owner, sorted_tile = owner[entry[order]], sub_tile
+    sorted_gauss = ids[owner]
+    total = sorted_gauss.numel()
+    tile_size, tx_n, ty_n = subtile, sx_n, sy_n
 
     counts = torch.bincount(sorted_tile, minlength=tx_n * ty_n)
     offsets = torch.cumsum(counts, 0) - counts
