@@ -44,7 +44,10 @@ class ClassicalTrackingConfig(_Cfg):
     init_reset_ratio: float = Field(0.3, ge=0, le=1, description="restart the init pair when fewer of the reference's "
                                     "tracks survive")
     pnp_reprojection_px: float = Field(2.0, gt=0, description="RANSAC threshold of PnP in pixels")
-    min_tracked_points: int = Field(30, ge=6, description="below this many PnP inliers the frame is lost")
+    min_tracked_points: int = Field(15, ge=6, description="below this many PnP inliers the frame is lost")
+    reacquire_below: int = Field(80, ge=0, description="search the local map by projection when fewer points are tracked")
+    reacquire_keyframes: int = Field(3, ge=1, description="keyframes (closest viewing direction) searched")
+    reacquire_radius_px: float = Field(8.0, gt=0, description="a reacquired point must lie this close to its projection")
     keyframe_min_tracked_ratio: float = Field(0.6, gt=0, le=1, description="new keyframe when tracked/ref falls below")
     keyframe_min_parallax_deg: float = Field(3.0, gt=0, description="new keyframe when the baseline subtends this")
     keyframe_max_interval: int = Field(20, ge=1, description="a keyframe at least every N frames")
@@ -67,24 +70,47 @@ class ClassicalTrackingConfig(_Cfg):
 
 
 class Mast3rTrackingConfig(_Cfg):
-    """The paper's tracking path (MASt3R-SLAM); needs the MASt3R checkpoint and, for speed, a GPU."""
+    """The paper's tracking path (MASt3R-SLAM); needs the MASt3R checkpoint and, for speed, a GPU.
+
+    Defaults are MASt3R-SLAM's (config/base.yaml): matching, tracking (sigma_ray 0.003, sigma_dist 10, Q > 1.5,
+    Huber 1.345), the global optimisation over keyframes and relocalisation.
+    """
 
     checkpoint: str | None = Field(None, description="path to MASt3R_ViTLarge_BaseDecoder_512_catmlpdpt_metric.pth; "
                                    "relative paths are resolved against the weights folder")
-    image_size: int = Field(512, description="long side of the network input (512 or 224)")
+    image_size: int = Field(512, ge=32, description="long side of the network input (512, or 224 for a square centre "
+                            "crop); the official weights are trained at 512; smaller multiples of 16 are for tests")
+    calibrated: bool = Field(True, description="use the known intrinsics: points are constrained to the calibrated "
+                             "pixel rays (MASt3R-SLAM's calibrated mode)")
     match_iterations: int = Field(10, ge=1, description="iterative projective matching steps")
     match_refine_radius: int = Field(3, ge=0, description="descriptor refinement window radius, pixels")
-    match_max_dist: float = Field(0.1, gt=0, description="3D distance beyond which a match is rejected (relative)")
+    match_dilation_max: int = Field(5, ge=1, description="descriptor refinement starts at this dilation, down to 1")
+    match_max_dist: float = Field(0.1, gt=0, description="3D distance beyond which a match is rejected")
     min_match_conf: float = Field(1.5, description="matches need Q > this")
+    min_point_conf: float = Field(0.0, description="matches need the average pointmap confidence C > this")
     min_valid_fraction: float = Field(0.05, description="under this fraction of valid matches: lost")
     keyframe_threshold: float = Field(0.333, description="new keyframe when min(match, unique fraction) < this")
     huber: float = Field(1.345, gt=0)
-    gn_iterations: int = Field(10, ge=1)
+    sigma_ray: float = Field(0.003, gt=0, description="ray residual standard deviation")
+    sigma_dist: float = Field(10.0, gt=0, description="distance residual standard deviation")
+    gn_iterations: int = Field(50, ge=1, description="tracking Gauss-Newton iterations (at most)")
     use_distance_residual: bool = True
-    retrieval_checkpoint: str | None = Field(None, description="optional retrieval model; default pooled encoder features")
-    loop_candidates: int = Field(3, ge=0)
-    loop_min_similarity: float = Field(0.5)
+    retrieval_checkpoint: str | None = Field(None, description="reserved for the MASt3R retrieval model; not supported "
+                                             "yet, retrieval uses pooled encoder features")
+    loop_candidates: int = Field(3, ge=0, description="retrieved loop candidates per new keyframe")
+    loop_min_similarity: float = Field(0.5, description="cosine similarity of pooled features for a loop candidate")
+    backend_min_match_fraction: float = Field(0.1, ge=0, le=1, description="a loop edge needs this match fraction")
     backend_iterations: int = Field(10, ge=1)
+    reloc_min_match_fraction: float = Field(0.3, ge=0, le=1, description="relocalisation needs this match fraction")
+
+    @model_validator(mode="after")
+    def _check_mast3r(self) -> "Mast3rTrackingConfig":
+        if self.image_size != 224 and self.image_size % 16:
+            raise ValueError(f"tracking.mast3r.image_size must be 224 or a multiple of 16, got {self.image_size}")
+        if self.retrieval_checkpoint is not None:
+            raise ValueError("tracking.mast3r.retrieval_checkpoint is not supported yet; leave it unset "
+                             "(retrieval uses the network's pooled encoder features)")
+        return self
 
 
 class TrackingConfig(_Cfg):
@@ -167,6 +193,11 @@ class SemanticsConfig(_Cfg):
     use_memory: bool = True
     scale_mode: Literal["multi", "coarse", "fine"] = "multi"
     closed_set_classes: int = Field(0, ge=0, description="> 0 adds a closed-set cross-entropy head on GT labels")
+    weight_closed_set: float = Field(0.05, ge=0, description="weight of the closed-set cross-entropy")
+    head_lr: float = Field(0.01, gt=0, description="Adam lr of W_proj (and the closed-set head)")
+    graph_max_side: int = Field(160, ge=32, description="the graph segmenter runs at most at this long side")
+    point_query_thresholds: tuple[float, float] = Field((0.9, 0.6), description="cosine threshold of a point query "
+                                                       "at the finest and the coarsest scale level")
 
 
 # --------------------------------------------------------------------------------------------------------------------
