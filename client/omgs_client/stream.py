@@ -134,14 +134,16 @@ class AsyncFrameStreamer:
     in the server's hello lowers it further: that is the server's flow control in upload mode. ``image_format`` /
     ``jpeg_quality`` say how arrays are encoded; bytes are sent as they are (JPEG or PNG). ``start_seq`` is the
     first seq :meth:`send` uses; ``None`` takes the hello's ``next_seq`` (0 for a new session, the next one to send
-    when resuming).
+    when resuming). :meth:`connect` retries for ``busy_timeout`` seconds while the server still holds an earlier
+    connection of the session (``session_busy``); a reconnect retries ``max_retries`` times with exponential
+    ``backoff`` (first, largest delay in seconds) before the stream fails with :class:`StreamError`.
     """
 
     def __init__(self, url: str, *, api_key: str | None = None, window: int = 32,
                  image_format: Literal["jpeg", "png"] = "jpeg", jpeg_quality: int = 90, start_seq: int | None = None,
                  reconnect: bool = True, max_retries: int = 12, backoff: tuple[float, float] = (0.1, 3.0),
                  open_timeout: float = 10.0, hello_timeout: float = 10.0, ping_interval: float | None = 20.0,
-                 ping_timeout: float | None = 60.0,
+                 ping_timeout: float | None = 60.0, busy_timeout: float = 10.0,
                  on_answer: Callable[[Answer], Any] | None = None,
                  on_reconnect: Callable[[int], Any] | None = None):
         if window < 1:
@@ -161,6 +163,7 @@ class AsyncFrameStreamer:
         self.backoff = backoff
         self.open_timeout = open_timeout
         self.hello_timeout = hello_timeout
+        self.busy_timeout = busy_timeout
         self.ping_interval = ping_interval
         self.ping_timeout = ping_timeout
         self._callbacks: list[Callable[[Answer], Any]] = [on_answer] if on_answer else []
@@ -215,7 +218,15 @@ class AsyncFrameStreamer:
             self._connected = asyncio.Event()
             self._answers = asyncio.Queue()
             self._done_fut = asyncio.get_running_loop().create_future()
-        ws, hello = await self._open()
+        deadline = asyncio.get_running_loop().time() + self.busy_timeout
+        while True:
+            try:
+                ws, hello = await self._open()
+                break
+            except SessionBusy:  # the server has not yet noticed an earlier connection go (a quick resume)
+                if asyncio.get_running_loop().time() > deadline:
+                    raise
+                await asyncio.sleep(0.2)
         if not await self._adopt(ws, hello):
             await self.wait_connected()
 
@@ -411,8 +422,9 @@ class AsyncFrameStreamer:
         assert self._cond is not None and self._answers is not None
         seq = int(msg.seq)
         if (isinstance(msg, wire.ErrorAnswer) and msg.code == "non_monotonic_seq" and seq in self._pending
-                and self._resend_tries.get(seq, 0) < _RESEND_MAX and self.stats.reconnects > 0):
-            # a re-sent frame the server still holds from the dead connection: ask again shortly
+                and self._resend_tries.get(seq, 0) < _RESEND_MAX):
+            # we never send a seq twice on one connection nor out of order, so the server still holds this frame
+            # from an earlier (dead) connection: ask again shortly
             self._resend_tries[seq] = self._resend_tries.get(seq, 0) + 1
             self._spawn(self._resend_later(gen, seq))
             return
@@ -700,6 +712,10 @@ class FrameStreamer:
     def end(self, timeout: float | None = None) -> wire.DoneMessage:
         return self._run(self._async.end(timeout))
 
+    def send_end(self, timeout: float | None = None) -> None:
+        """Send ``end``; the answers still to come and ``done`` arrive through :meth:`answers`."""
+        self._run(self._async.send_end(), timeout)
+
     def wait_answered(self, timeout: float | None = None) -> None:
         self._run(self._async.wait_answered(timeout))
 
@@ -747,7 +763,7 @@ class FrameStreamer:
                         self.send(f[0], f[1])
                     else:
                         self.send(f)
-                self._run(self._async.send_end())
+                self.send_end()
             except BaseException as e:  # surfaced in the consuming thread
                 failure.append(e)
                 self._queue.put(None)

@@ -1,0 +1,59 @@
+"""The client installs and runs without torch: its base dependencies hold no torch, and the whole package imports and
+works in a fresh interpreter where importing torch (or the engine / server) raises."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+
+_BLOCKED = ("torch", "torchvision", "omgs_engine", "omgs_server", "fastapi", "uvicorn", "transformers", "scipy")
+
+_CHILD = r"""
+import importlib, pkgutil, sys
+
+BLOCKED = %r
+
+class Block:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in BLOCKED:
+            raise ImportError(f"blocked in this test: {name}")
+        return None
+
+sys.meta_path.insert(0, Block())
+import numpy as np
+import omgs_client
+from omgs_client import OmgsClient, open_source, CameraIntrinsics
+names = [m.name for m in pkgutil.walk_packages(omgs_client.__path__, "omgs_client.")]
+for n in names:
+    importlib.import_module(n)
+from omgs_client.encoding import encode_jpeg, decode_image
+img = np.zeros((24, 32, 3), np.uint8); img[..., 1] = 180
+assert decode_image(encode_jpeg(img, 80)).shape == (24, 32, 3)
+from omgs_client.cli import main
+try:
+    main(["--help"])
+except SystemExit as e:
+    assert e.code == 0
+leaked = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED)
+assert not leaked, leaked
+print("imported", len(names), "modules without torch")
+"""
+
+
+def test_base_dependencies_have_no_torch():
+    meta = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    names = [re.split(r"[<>=!~\[; ]", d, maxsplit=1)[0].lower() for d in meta["dependencies"]]
+    assert names and not {"torch", "torchvision", "gsplat", "transformers"} & set(names)
+    assert meta["scripts"]["omgs-client"] == "omgs_client.cli:main"
+
+
+def test_client_imports_and_runs_with_torch_blocked():
+    out = subprocess.run([sys.executable, "-c", _CHILD % (_BLOCKED,)], capture_output=True, text=True, timeout=120,
+                         cwd=REPO / "client")
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "without torch" in out.stdout
