@@ -128,6 +128,17 @@ def label_metrics(ds, labels_dir: Path) -> dict:
     return {**segmentation_report(cm, ds.class_names), "n_label_maps": n}
 
 
+def _json_safe(x):
+    """Non-finite floats (a PSNR of identical images) become None so the report is strict JSON."""
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     gt_t, gt_T, ds = _load_gt(args.gt)
     est_t, est_T = read_tum(args.est)
@@ -143,6 +154,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             report["images"] = image_metrics(ds, Path(args.renders), _weights_dir())
         if args.labels:
             report["segmentation"] = label_metrics(ds, Path(args.labels))
+    report = _json_safe(report)
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)

@@ -157,3 +157,33 @@ def test_omgs_eval_dataset_spec_and_outputs(tum_rpy_path, tmp_path, rng, capsys)
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
     # a missing estimate is a clear user error (exit code 2), not a traceback
     assert main(["eval", "--gt", f"tum:{tum_rpy_path}", "--est", str(tmp_path / "nope.txt")]) == 2
+
+
+def test_omgs_eval_renders_and_labels_on_a_synthetic_scene(tmp_path, capsys, monkeypatch):
+    import cv2
+
+    from omgs_engine.cli import main
+    from omgs_engine.datasets.synthetic import render_sequence, write_tum as write_scene
+
+    seq = render_sequence(0, frames=4, width=64, height=48, n_objects=3)
+    write_scene(seq, tmp_path / "scene")
+    t, T = seq.gt_trajectory()
+    write_tum(tmp_path / "est.txt", t, T)
+    (tmp_path / "renders").mkdir()
+    (tmp_path / "labels").mkdir()
+    rng = np.random.default_rng(1)
+    for f, name in zip(seq, seq.frame_names()):
+        noisy = np.clip(f.image.astype(float) + rng.normal(0, 8, f.image.shape), 0, 255).astype(np.uint8)
+        cv2.imwrite(str(tmp_path / "renders" / name), noisy[:, :, ::-1])
+        pred = f.labels.copy()
+        pred[:, :8] = 0  # a strip predicted as floor
+        cv2.imwrite(str(tmp_path / "labels" / name), pred.astype(np.uint16))
+    monkeypatch.setenv("OMGS_WEIGHTS_DIR", str(tmp_path / "no-weights"))
+    assert main(["eval", "--gt", f"tum:{tmp_path / 'scene'}", "--est", str(tmp_path / "est.txt"), "--renders",
+                 str(tmp_path / "renders"), "--labels", str(tmp_path / "labels"), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["ate_rmse_m"] < 1e-6 and r["n_matched"] == 4
+    assert r["images"]["n_images"] == 4 and 25 < r["images"]["psnr"] < 40 and 0 < r["images"]["ssim"] < 1
+    assert r["images"]["lpips"] is None and "not found" in r["images"]["lpips_unavailable"]
+    seg = r["segmentation"]
+    assert seg["n_label_maps"] == 4 and 0.5 < seg["pixel_accuracy"] < 1.0 and seg["miou"] < 1.0
