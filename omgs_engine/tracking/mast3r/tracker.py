@@ -83,7 +83,7 @@ def solve_sim3_ray_dist(X_f: torch.Tensor, X_k: torch.Tensor, q: torch.Tensor, v
     """
     dt = torch.float64
     X_f, X_k, q = X_f.to(dt), X_k.to(dt), q.to(dt)
-    T = T_init.to(dt).clone()
+    T = T_init.to(dtype=dt, device=X_f.device).clone()
     m = valid.to(dt) * q.clamp_min(0).sqrt()
     sqrt_info = torch.stack([m / sigma_ray] * 3 + [m / sigma_dist * float(use_distance)], -1)  # [N, 4]
     keep = valid.nonzero().squeeze(-1)

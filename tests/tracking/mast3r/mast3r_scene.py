@@ -37,3 +37,42 @@ def two_views(seed: int = 3, i: int = 0, j: int = 4, width: int = 64, height: in
 
 def to_t(a: np.ndarray, dtype=torch.float32) -> torch.Tensor:
     return torch.as_tensor(np.ascontiguousarray(a), dtype=dtype)
+
+
+def tiny_architecture(**kw):
+    """A tiny configuration of the MASt3R architecture (2 encoder and 4 decoder blocks, width 32)."""
+    from omgs_engine.tracking.mast3r.model import Mast3rArchitecture
+
+    base = dict(enc_embed_dim=32, enc_depth=2, enc_num_heads=2, dec_embed_dim=32, dec_depth=4, dec_num_heads=2,
+                dpt_feature_dim=16, dpt_layer_dims=(8, 8, 16, 16), img_size=(64, 64))
+    base.update(kw)
+    return Mast3rArchitecture(**base)
+
+
+def tiny_net(seed: int = 0, plane_depth: float | None = None, desc_conf_logit: float = 1.0):
+    """A random tiny network. With ``plane_depth`` its DPT predicts the point (0, 0, plane_depth) at every pixel
+    (a fronto-parallel plane once constrained to the calibrated rays) and desc_conf = exp(desc_conf_logit)."""
+    import math
+
+    from omgs_engine.tracking.mast3r.model import Mast3rNet
+
+    torch.manual_seed(seed)
+    net = Mast3rNet(tiny_architecture())
+    with torch.no_grad():
+        for p in net.parameters():
+            p.normal_(0.0, 0.5 / p[0].numel() ** 0.5) if p.ndim > 1 else p.zero_()
+        for m in net.modules():
+            if isinstance(m, torch.nn.LayerNorm):
+                m.weight.fill_(1.0)
+        if plane_depth is not None:
+            for head in (net.downstream_head1, net.downstream_head2):
+                last = head.dpt.head[4]
+                last.weight.zero_()
+                last.bias.copy_(torch.tensor([0.0, 0.0, math.log1p(plane_depth), 1.0]))
+                fc2 = head.head_local_features.fc2
+                d = net.arch.desc_dim
+                # desc_conf channel (the last of every pixel's group) -> constant logit
+                w = fc2.weight.view(d + 1, -1, fc2.weight.shape[1])
+                w[d].zero_()
+                fc2.bias.view(d + 1, -1)[d].fill_(desc_conf_logit)
+    return net.eval()
