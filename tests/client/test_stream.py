@@ -124,3 +124,29 @@ def test_send_checks():
             with pytest.raises(ValueError, match="not above"):
                 st.send(_frames(1)[0], seq=5)
             st.end(timeout=10)
+
+
+def test_network_cut_through_proxy_loses_nothing():
+    """A loopback proxy between client and server resets the TCP link twice mid-stream."""
+    from live_server import CuttableProxy
+
+    with FakeStreamServer(window=4, delay_s=0.004) as srv:
+        proxy = CuttableProxy(srv.port)
+        try:
+            url = f"ws://127.0.0.1:{proxy.port}/v1/sessions/p/stream"
+            with FrameStreamer(url, backoff=(0.02, 0.1)) as st:
+                answers = []
+                for i, img in enumerate(_frames(30)):
+                    st.send(img, i / 30)
+                    answers += st.poll_answers()
+                    if i in (8, 20):
+                        proxy.cut()
+                st.send_end()
+                answers += list(st.answers(timeout=20))
+            cuts, accepted = proxy.cuts, proxy.accepted
+        finally:
+            proxy.close()
+        s = srv.sessions["p"]
+    assert sorted(a.seq for a in answers) == list(range(30)) and len(answers) == 30
+    assert sorted(s.processed) == list(range(30))
+    assert cuts == 2 and accepted >= 3 and st.stats.reconnects >= 2
