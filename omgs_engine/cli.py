@@ -59,6 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
     pf.add_argument("name")
     pf.add_argument("--url", default=None, help="override the download URL (mirrors)")
     pf.add_argument("--sha256", default=None, help="override the expected sha256")
+    pf.add_argument("--no-verify", action="store_true",
+                    help="for files with no public hash: download unchecked and print the sha256")
     pf.add_argument("--weights-dir", dest="weights_dir_fetch", default=None)
     p.set_defaults(_handler="omgs_engine.weights:cmd_weights")
 
