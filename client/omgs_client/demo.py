@@ -1,0 +1,123 @@
+"""End-to-end demo of the client on the embedded default: starts a CPU ``omgs-server`` on a free loopback port,
+writes a synthetic scene (``omgs synth``), uploads it with the ``omgs-client`` CLI, then queries, renders and exports
+with the SDK, and stops the server.
+
+    python -m omgs_client.demo [OUT_DIR] [--frames 60] [--size 320x240]
+
+Needs the server install (``pip install omgs[server]``) for ``omgs-server`` and ``omgs``; the client itself imports
+neither (they run as processes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import secrets
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+
+
+def _exe(name: str) -> list[str]:
+    local = Path(sys.executable).with_name(name)
+    if local.exists():
+        return [str(local)]
+    found = shutil.which(name)
+    if found:
+        return [found]
+    raise SystemExit(f"demo: '{name}' not found; install the server: pip install 'omgs[server]'")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m omgs_client.demo", description=__doc__.split("\n\n")[0])
+    p.add_argument("out", nargs="?", default="client_demo_out")
+    p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--size", default="320x240")
+    args = p.parse_args(argv)
+
+    from .cli import main as cli
+    from .client import OmgsClient
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    key = secrets.token_urlsafe(16)
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    data_dir = Path(tempfile.mkdtemp(prefix="omgs-demo-data-"))
+    log = open(out / "server.log", "wb")
+    print(f"demo: starting omgs-server (CPU, embedded default) on {url}, data in {data_dir}", flush=True)
+    server = subprocess.Popen([*_exe("omgs-server"), "--host", "127.0.0.1", "--port", str(port), "--device", "cpu",
+                               "--data-dir", str(data_dir), "--log-level", "warning"],
+                              stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "OMGS_API_KEYS": key})
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            if server.poll() is not None:
+                raise SystemExit(f"demo: omgs-server exited ({server.returncode}); see {out / 'server.log'}")
+            try:
+                if httpx.get(f"{url}/healthz", timeout=1, trust_env=False).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                raise SystemExit("demo: omgs-server did not become healthy in 120 s")
+            time.sleep(0.2)
+
+        scene = out / "scene"
+        print(f"demo: writing a {args.frames}-frame synthetic scene to {scene}", flush=True)
+        subprocess.run([*_exe("omgs"), "synth", "--seed", "0", "--frames", str(args.frames), "--size", args.size,
+                        "--out", str(scene)], check=True)
+
+        common = ["--server", url, "--api-key", key]
+        print("demo: omgs-client upload", flush=True)
+        rc = cli(["upload", str(scene), "--out", str(out / "session"), *common])
+        if rc != 0:
+            return rc
+        with OmgsClient(url, key) as c:
+            sid = c.list_sessions()[-1].session_id
+            traj = c.trajectory(sid)
+            T = traj.matrices()[-1]
+            k = c.get_session(sid).intrinsics
+            hit = c.query_point(sid, T, k.width // 2, k.height // 2, view=(T, k.width, k.height))
+            hit.save_mask(out / "point_mask.png")
+            print(f"demo: point query at the image centre of the last view: {hit.count} Gaussians, "
+                  f"centroid {None if hit.centroid is None else hit.centroid.round(3).tolist()}, "
+                  f"mask -> {out / 'point_mask.png'}")
+            for output in ("rgb", "depth", "features"):
+                png = c.render(sid, T, k.width, k.height, output=output, as_png=True)
+                (out / f"render_{output}.png").write_bytes(png)
+            print(f"demo: renders -> {out}/render_{{rgb,depth,features}}.png")
+            from .errors import TextQueriesUnavailable
+
+            try:
+                r = c.query_text(sid, "a chair", view=(T, k.width, k.height))
+                r.save_mask(out / "text_mask.png")
+                print(f"demo: text query 'a chair': {r.count} Gaussians -> {out / 'text_mask.png'}")
+            except TextQueriesUnavailable as e:
+                print(f"demo: text query refused as expected on the CPU default: {e.message}")
+        print(f"demo: done; trajectory and map in {out / 'session'}")
+        return 0
+    finally:
+        server.terminate()
+        try:
+            server.wait(15)
+        except subprocess.TimeoutExpired:
+            server.kill()
+        log.close()
+        shutil.rmtree(data_dir, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
