@@ -1,0 +1,128 @@
+"""The MASt3R frontend end to end on CPU with tiny models in the official format, on a short synthetic sequence."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mast3r_scene import tiny_net
+from omgs_engine.config import OmgsConfig
+from omgs_engine.datasets.synthetic import render_sequence
+from omgs_engine.lie import is_valid_pose
+from omgs_engine.state_io import load_state, save_state
+from omgs_engine.tracking import Frontend, TrackStatus, make_frontend
+from omgs_engine.tracking.mast3r.frontend import Mast3rFrontend
+from omgs_engine.tracking.mast3r.model import save_mast3r_checkpoint
+
+PLANE_DEPTH = 2.0
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return list(render_sequence(seed=2, frames=5, width=64, height=48))
+
+
+@pytest.fixture(scope="module")
+def plane_ckpt(tmp_path_factory):
+    p = tmp_path_factory.mktemp("w") / "MASt3R_ViTLarge_BaseDecoder_512_catmlpdpt_metric.pth"
+    save_mast3r_checkpoint(tiny_net(seed=3, plane_depth=PLANE_DEPTH), p)
+    return p
+
+
+@pytest.fixture(scope="module")
+def random_ckpt(tmp_path_factory):
+    p = tmp_path_factory.mktemp("w") / "random.pth"
+    save_mast3r_checkpoint(tiny_net(seed=4), p)
+    return p
+
+
+def _cfg(ckpt, **mast3r) -> OmgsConfig:
+    # the tiny models' descriptors are random, so descriptor refinement is off unless a test asks for it
+    mast3r = {"checkpoint": str(ckpt), "image_size": 64, "match_refine_radius": 0, **mast3r}
+    over = {"tracking": {"frontend": "mast3r", "mast3r": mast3r}}
+    return OmgsConfig().merged(over)
+
+
+def _json_or_array(x) -> bool:
+    if isinstance(x, dict):
+        return all(isinstance(k, str) and _json_or_array(v) for k, v in x.items())
+    if isinstance(x, list | tuple):
+        return all(_json_or_array(v) for v in x)
+    return x is None or isinstance(x, bool | int | float | str | np.ndarray)
+
+
+def test_selected_by_config_and_clear_errors(tmp_path, frames, plane_ckpt):
+    with pytest.raises(ValueError, match="checkpoint"):
+        make_frontend(OmgsConfig().merged({"tracking": {"frontend": "mast3r"}}), frames[0].intrinsics)
+    with pytest.raises(FileNotFoundError, match="not found"):
+        make_frontend(_cfg(tmp_path / "nope.pth"), frames[0].intrinsics)
+    fe = make_frontend(_cfg(plane_ckpt), frames[0].intrinsics)
+    assert isinstance(fe, Mast3rFrontend) and isinstance(fe, Frontend)
+
+
+def test_plane_model_tracks_end_to_end(frames, plane_ckpt):
+    fe = make_frontend(_cfg(plane_ckpt), frames[0].intrinsics)
+    results = [fe.track(f) for f in frames]
+    assert results[0].status == TrackStatus.INITIALIZING and results[0].is_keyframe
+    assert all(r.status == TrackStatus.TRACKING for r in results[1:])
+    for r in results:
+        assert r.T_wc is not None and is_valid_pose(r.T_wc)
+        # both views predict the same fronto-parallel plane: the relative motion is the identity
+        assert np.allclose(r.T_wc, np.eye(4), atol=1e-3)
+        assert r.info.get("valid_fraction", 1.0) > 0.5
+    kf = results[0].new_keyframe
+    assert kf.image.shape == (48, 64, 3) and kf.points.shape == (48, 64, 3) and kf.confidence.shape == (48, 64)
+    assert (kf.intrinsics.width, kf.intrinsics.height) == (64, 48)
+    assert kf.intrinsics == frames[0].intrinsics  # 64x48 needs no resize or crop
+    # calibrated ray model: every point sits on its pixel's ray, at the plane's depth
+    v, u = np.mgrid[0:48, 0:64]
+    K = kf.intrinsics.K
+    assert np.allclose(kf.points[..., 2], PLANE_DEPTH, rtol=1e-4)
+    assert np.allclose(kf.points[..., 0] / kf.points[..., 2], (u - K[0, 2]) / K[0, 0], atol=1e-5)
+    assert (kf.confidence >= 1.0).all()
+    traj = fe.trajectory()
+    assert [t[0] for t in traj] == [f.index for f in frames]
+    assert len(fe.keyframes()) == 1
+
+
+def test_keyframes_backend_and_state_roundtrip(tmp_path, frames, plane_ckpt):
+    cfg = _cfg(plane_ckpt, keyframe_threshold=1.01, loop_min_similarity=-1.0)  # a keyframe every frame
+    fe = make_frontend(cfg, frames[0].intrinsics)
+    results = [fe.track(f) for f in frames[:4]]
+    assert all(r.is_keyframe for r in results)
+    assert [k.id for k in fe.keyframes()] == [0, 1, 2, 3]
+    assert len(fe.graph.edges) >= 3 and all(e.i > e.j for e in fe.graph.edges)
+    for r in results[1:]:
+        assert all(k != r.new_keyframe.id and is_valid_pose(T) for k, T in r.moved_keyframes.items())
+    state = fe.state_dict()
+    assert _json_or_array(state)
+    save_state(tmp_path, "fe", state)
+    fe2 = make_frontend(cfg, frames[0].intrinsics)
+    fe2.load_state_dict(load_state(tmp_path, "fe"))
+    for (i1, t1, T1), (i2, t2, T2) in zip(fe.trajectory(), fe2.trajectory(), strict=True):
+        assert i1 == i2 and t1 == t2 and np.allclose(T1, T2)
+    for a, b in zip(fe.keyframes(), fe2.keyframes(), strict=True):
+        assert a.id == b.id and np.array_equal(a.points, b.points) and np.array_equal(a.image, b.image)
+    # the restored frontend continues exactly like the original
+    r1, r2 = fe.track(frames[4]), fe2.track(frames[4])
+    assert r1.status == r2.status and np.allclose(r1.T_wc, r2.T_wc)
+
+
+def test_lost_then_relocalised(frames, plane_ckpt):
+    cfg = _cfg(plane_ckpt, min_valid_fraction=1.01, loop_min_similarity=-1.0)  # every tracking attempt fails
+    fe = make_frontend(cfg, frames[0].intrinsics)
+    st = [fe.track(f) for f in frames[:4]]
+    assert [r.status for r in st] == [TrackStatus.INITIALIZING, TrackStatus.LOST, TrackStatus.RELOCALIZED,
+                                      TrackStatus.LOST]
+    assert st[1].T_wc is not None and not st[1].is_keyframe
+    assert st[2].is_keyframe and st[2].info["relocalisation_candidates"]
+    assert len(fe.trajectory()) == 4
+
+
+def test_random_model_runs_and_answers_every_frame(frames, random_ckpt):
+    fe = make_frontend(_cfg(random_ckpt, loop_min_similarity=-1.0, match_refine_radius=3), frames[0].intrinsics)
+    for f in frames:
+        r = fe.track(f)
+        assert r.index == f.index and r.T_wc is not None and np.all(np.isfinite(r.T_wc))
+        assert r.status in set(TrackStatus)
+    assert len(fe.trajectory()) == len(frames)
