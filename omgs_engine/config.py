@@ -149,7 +149,9 @@ class MappingConfig(_Cfg):
     exposure_compensation: bool = True
     confidence_threshold: float = Field(0.0, ge=0, description="pointmap pixels with confidence <= this are dropped")
     voxel_size: float = Field(0.0, ge=0, description="de-duplication voxel; 0 = from pixel footprint")
-    pixel_stride: int = Field(1, ge=1, description="keep one pointmap pixel in stride x stride")
+    pixel_stride: int = Field(1, ge=1, description="keep one pointmap pixel in stride x stride (at least the "
+                              "tracking-to-map resolution ratio, so one Gaussian per map pixel)")
+    init_opacity: float = Field(0.5, gt=0, lt=1, description="opacity of new Gaussians")
     prune_opacity: float = Field(0.005, ge=0, le=1)
     prune_screen_fraction: float = Field(0.1, gt=0, description="prune Gaussians larger than this fraction of the view")
     lr_means: float = 0.00016

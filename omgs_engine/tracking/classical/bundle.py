@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...lie import se3_exp
-from .geometry import projection_jacobian_point, projection_jacobian_pose
+from .geometry import orthonormalize, projection_jacobian_point, projection_jacobian_pose
 
 
 @dataclass
@@ -112,7 +112,7 @@ def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt
                 dX = -np.einsum("pkl,pl->pk", Hpp_inv, bp)
             new_poses = poses.copy()
             for c in np.flatnonzero(free):
-                new_poses[c] = se3_exp(dc[6 * col[c]: 6 * col[c] + 6]) @ poses[c]
+                new_poses[c] = orthonormalize(se3_exp(dc[6 * col[c]: 6 * col[c] + 6]) @ poses[c])
             new_points = points + dX
             nxt = cost(new_poses, new_points)
             if nxt < cur:

@@ -32,7 +32,7 @@ from ...lie import inv_pose
 from ..base import Keyframe, TrackResult, TrackStatus
 from .bundle import bundle_adjust
 from .features import KLTTracker, OrbMatcher, detect_corners, to_gray
-from .geometry import bearings, check_triangulated, project, rotation_between, solve_pnp, triangulate, two_view_init
+from .geometry import bearings, orthonormalize, check_triangulated, project, rotation_between, solve_pnp, triangulate, two_view_init
 from .map import KeyframeState, SparseMap
 from .pointmap import build_pointmap, dense_depth
 
@@ -287,7 +287,7 @@ class ClassicalFrontend:
         """Constant-velocity motion model: T_pred = T_last (T_prev^-1 T_last)."""
         if self.prev_T_wc is None:
             return self.last_T_wc.copy()
-        return self.last_T_wc @ (inv_pose(self.prev_T_wc) @ self.last_T_wc)
+        return orthonormalize(self.last_T_wc @ (inv_pose(self.prev_T_wc) @ self.last_T_wc))
 
     def _track_mapped(self, frame: Frame, image: np.ndarray, gray: np.ndarray, pyr: list[np.ndarray]) -> TrackResult:
         T_pred = self._predict()
@@ -295,10 +295,16 @@ class ClassicalFrontend:
         status = TrackStatus.TRACKING
         guess = self._klt_guess(T_pred)
         self._klt_step(pyr, guess)
-        T_wc = None
-        if not self.lost:
-            T_wc, n_inl = self._pose_from_tracks(T_pred)
-            info["inliers"] = n_inl
+        T_wc, n_inl = self._pose_from_tracks(T_pred)
+        if T_wc is None or (self.trk_mp >= 0).sum() < self.cfg.reacquire_below:
+            # few map points in view: bring back points of nearby keyframes by projection, then solve again
+            T_view = T_wc if T_wc is not None else (self._rotation_only_pose() if self.lost else T_pred)
+            if T_view is None:
+                T_view = T_pred
+            info["reacquired"] = self._reacquire(gray, T_view)
+            if info["reacquired"]:
+                T_wc, n_inl = self._pose_from_tracks(T_view)
+        info["inliers"] = n_inl
         if T_wc is None:
             if not self.lost:
                 self.lost, self.lost_since = True, frame.index
@@ -319,6 +325,9 @@ class ClassicalFrontend:
                 else:
                     T_wc = self.last_T_wc.copy()
                     info["pose_source"] = "hold_fallback"
+        elif self.lost:
+            status = TrackStatus.RELOCALIZED  # back on the map through the tracks / reacquired points
+            self.lost = False
         self.prev_T_wc, self.last_T_wc = self.last_T_wc, T_wc
         new_kf, moved = None, {}
         if status != TrackStatus.LOST and self._need_keyframe(frame.index, T_wc, status):
@@ -360,6 +369,41 @@ class ClassicalFrontend:
             (guess[:, 1] > 2 * h)
         guess[bad] = self.trk_uv[bad]
         return guess.astype(np.float32)
+
+    def _reacquire(self, gray: np.ndarray, T_wc: np.ndarray) -> int:
+        """Local-map tracking: map points of the keyframes that look most like ``T_wc`` which no track follows are
+        projected into the frame and searched there by KLT from the keyframe's image (seeded at the projection,
+        forward-backward checked, kept within ``reacquire_radius_px`` of it) -> number of points brought back."""
+        T_cw = inv_pose(T_wc)
+        h, w = self.intrinsics.height, self.intrinsics.width
+        z = T_wc[:3, 2]
+        order = sorted(self.kf_order, key=lambda k: -float(self.kfs[k].T_wc[:3, 2] @ z))[:self.cfg.reacquire_keyframes]
+        tracked = set(int(m) for m in self.trk_mp if m >= 0)
+        added = 0
+        for k in order:
+            kf = self.kfs[k]
+            pids = np.array([p for p, o in self.map.obs.items() if k in o and p not in tracked], np.int64)
+            if len(pids) < 5:
+                continue
+            X = self.map.points_of(pids)
+            uv, zc = project(T_cw, X, self.K)
+            inside = (zc > 0) & (uv[:, 0] >= 4) & (uv[:, 0] < w - 4) & (uv[:, 1] >= 4) & (uv[:, 1] < h - 4)
+            if inside.sum() < 5:
+                continue
+            pids, uv = pids[inside], uv[inside]
+            uv_kf = np.stack([self.map.obs[int(p)][k] for p in pids]).astype(np.float32)
+            found, ok = self.klt.track(kf.gray, gray, uv_kf, uv.astype(np.float32))
+            ok &= np.linalg.norm(found - uv, axis=1) < self.cfg.reacquire_radius_px
+            if not ok.any():
+                continue
+            n = int(ok.sum())
+            self.trk_uv = np.concatenate([self.trk_uv, found[ok]]).astype(np.float32)
+            self.trk_id = np.concatenate([self.trk_id, np.arange(self.next_track, self.next_track + n)])
+            self.trk_mp = np.concatenate([self.trk_mp, pids[ok]])
+            self.next_track += n
+            tracked.update(int(p) for p in pids[ok])
+            added += n
+        return added
 
     def _rotation_only_pose(self) -> np.ndarray | None:
         """Fallback pose while lost: the rotation from the previous frame by a trimmed Kabsch fit of the tracks' rays,
@@ -498,7 +542,7 @@ class ClassicalFrontend:
                 depth, conf = dense_depth(kf.gray, [(self.kfs[n].gray, self.kfs[n].T_cw @ kf.T_wc) for n in nbrs],
                                           self.K, z, self.cfg.dense_downscale, self.cfg.dense_depth_planes)
         kf.points, kf.confidence = build_pointmap(depth, conf, uv, z, self.K)
-        kf.rho = 1.0
+        kf.rho_pointmap = kf.rho
 
     def _stereo_neighbours(self, kf: KeyframeState, median_depth: float) -> list[int]:
         """Up to two other keyframes for the plane sweep, best baseline first, among the nearby keyframes whose viewing
@@ -621,7 +665,7 @@ class ClassicalFrontend:
         kf = self.kfs[f["kf"]]
         T_rel = f["T_rel"].copy()
         T_rel[:3, 3] *= kf.rho / f["rho"]  # the keyframe's local Sim(3) scale change since the frame was attached
-        return kf.T_wc @ T_rel
+        return orthonormalize(kf.T_wc @ T_rel)
 
     def _public_keyframe(self, kf: KeyframeState) -> Keyframe:
         h, w = self.intrinsics.height, self.intrinsics.width
@@ -652,7 +696,8 @@ class ClassicalFrontend:
             kf = self.kfs[k]
             for name in ("image", "gray", "T_wc", "points", "confidence", "orb_uv", "orb_desc", "orb_point"):
                 s[f"kf.{k}.{name}"] = getattr(kf, name)
-            s[f"kf.{k}.meta"] = json.dumps({"frame_index": kf.frame_index, "timestamp": kf.timestamp, "rho": kf.rho})
+            s[f"kf.{k}.meta"] = json.dumps({"frame_index": kf.frame_index, "timestamp": kf.timestamp, "rho": kf.rho,
+                                               "rho_pointmap": kf.rho_pointmap})
         idx = sorted(self.frames)
         s["frames.index"] = np.array(idx, np.int64)
         s["frames.timestamp"] = np.array([self.frames[i]["timestamp"] for i in idx], np.float64)
@@ -690,7 +735,7 @@ class ClassicalFrontend:
             km = json.loads(state[f"kf.{k}.meta"])
             kf = KeyframeState(k, int(km["frame_index"]), float(km["timestamp"]), np.asarray(state[f"kf.{k}.image"]),
                                np.asarray(state[f"kf.{k}.gray"]), np.asarray(state[f"kf.{k}.T_wc"], np.float64),
-                               float(km["rho"]))
+                               float(km["rho"]), float(km["rho_pointmap"]))
             for name in ("points", "confidence", "orb_uv", "orb_desc", "orb_point"):
                 setattr(kf, name, np.asarray(state[f"kf.{k}.{name}"]))
             self.kfs[k] = kf

@@ -14,6 +14,15 @@ import numpy as np
 from ...lie import hat, se3_exp
 
 
+def orthonormalize(T: np.ndarray) -> np.ndarray:
+    """The nearest SE(3) [4, 4] to T (rotation block projected onto SO(3) by SVD); stops round-off from compounding."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    out = np.eye(4)
+    out[:3, :3] = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    out[:3, 3] = T[:3, 3]
+    return out
+
+
 def project(T_cw: np.ndarray, X: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Project world points X [N, 3] with view matrix T_cw [4, 4] -> (pixels [N, 2], depth [N])."""
     p = X @ T_cw[:3, :3].T + T_cw[:3, 3]
@@ -147,6 +156,7 @@ def refine_pose(T_cw: np.ndarray, X: np.ndarray, uv: np.ndarray, K: np.ndarray, 
         T = se3_exp(delta) @ T
         if np.linalg.norm(delta) < 1e-8:
             break
+    T = orthonormalize(T)
     uvp, z = project(T, X, K)
     inl = (z > 0) & (np.linalg.norm(uvp - uv, axis=1) < inlier_px)
     return T, inl
@@ -223,5 +233,5 @@ def rotation_between(b1: np.ndarray, b2: np.ndarray) -> np.ndarray:
     return Vt.T @ D @ U.T
 
 
-__all__ = ["project", "bearings", "triangulate", "parallax_deg", "check_triangulated", "TwoViewResult",
+__all__ = ["orthonormalize", "project", "bearings", "triangulate", "parallax_deg", "check_triangulated", "TwoViewResult",
            "two_view_init", "refine_pose", "solve_pnp", "rotation_between", "hat"]

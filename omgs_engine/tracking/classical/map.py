@@ -13,9 +13,9 @@ from ...lie import inv_pose
 class KeyframeState:
     """A keyframe inside the frontend.
 
-    T_wc: [4, 4] SE(3) pose kept up to date by bundle adjustment. rho: the scale of the keyframe's local structure
-    relative to the moment its pointmap was built (bundle adjustment can stretch or shrink a window; the pointmap and
-    the frames attached to this keyframe follow that Sim(3) correction). gray: [H, W] uint8. image: [H, W, 3] uint8.
+    T_wc: [4, 4] SE(3) pose kept up to date by bundle adjustment. rho: the accumulated scale change of the keyframe's
+    local structure under bundle adjustment (a window can stretch or shrink); rho_pointmap: its value when the pointmap
+    was built. The pointmap and the frames attached to the keyframe follow that Sim(3) correction. gray: [H, W] uint8. image: [H, W, 3] uint8.
     points: [H, W, 3] float32 camera frame; confidence: [H, W] float32. orb_uv: [N, 2]; orb_desc: [N, 32] uint8;
     orb_point: [N] map-point id or -1.
     """
@@ -27,6 +27,7 @@ class KeyframeState:
     gray: np.ndarray
     T_wc: np.ndarray
     rho: float = 1.0
+    rho_pointmap: float = 1.0
     points: np.ndarray | None = None
     confidence: np.ndarray | None = None
     orb_uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
@@ -40,7 +41,7 @@ class KeyframeState:
     def sim3_T_wc(self) -> np.ndarray:
         """[4, 4] Sim(3) camera-to-world under which the keyframe's pointmap lands in the current map."""
         T = self.T_wc.copy()
-        T[:3, :3] *= self.rho
+        T[:3, :3] *= self.rho / self.rho_pointmap
         return T
 
 
