@@ -2,7 +2,7 @@
 procedural synthetic scenes, all behind :func:`open_dataset` and the :class:`Dataset` interface.
 
 Spec strings: ``tum:PATH | 7scenes:PATH | replica:PATH | scannet:PATH | video:FILE | images:DIR | synthetic:SEED``;
-synthetic takes options ``synthetic:3?frames=100&size=160x120&objects=6``. A bare path is recognised by its content
+synthetic takes options ``synthetic:3?frames=100&size=160x120&objects=6&aa=3`` (aa: odd supersampling). A bare path is recognised by its content
 (``rgb.txt`` -> TUM, a video extension -> video, a folder of images -> images).
 """
 
@@ -32,8 +32,10 @@ def _parse_synthetic(rest: str) -> dict:
             opts["width"], opts["height"] = parse_size(value)
         elif key == "objects":
             opts["n_objects"] = int(value)
+        elif key == "aa":
+            opts["supersample"] = int(value)
         else:
-            raise ValueError(f"unknown synthetic option {key!r} (frames, size, objects)")
+            raise ValueError(f"unknown synthetic option {key!r} (frames, size, objects, aa)")
     return opts
 
 

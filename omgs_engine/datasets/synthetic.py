@@ -424,9 +424,27 @@ def synthetic_intrinsics(width: int, height: int, hfov_deg: float = 62.0) -> Int
     return Intrinsics.from_fov(width, height, hfov_deg)
 
 
+def render_view_antialiased(scene: Scene, T_wc: np.ndarray, intrinsics: Intrinsics, supersample: int) -> RenderedView:
+    """RGB averaged over ``supersample`` x ``supersample`` rays per pixel (odd, so the middle ray is the pixel centre);
+    depth, labels and instances are those of the middle ray (exact at the pixel centre)."""
+    if supersample == 1:
+        return render_view(scene, T_wc, intrinsics)
+    if supersample < 1 or supersample % 2 == 0:
+        raise ValueError(f"supersample must be an odd number >= 1, got {supersample}")
+    s, k = supersample, intrinsics
+    hi = render_view(scene, T_wc, k.scaled(k.width * s, k.height * s))
+    rgb = hi.image.astype(np.float64).reshape(k.height, s, k.width, s, 3).mean(axis=(1, 3))
+    c = s // 2
+    return RenderedView(np.round(rgb).astype(np.uint8), hi.depth[c::s, c::s].copy(), hi.labels[c::s, c::s].copy(),
+                        hi.instances[c::s, c::s].copy())
+
+
 def render_sequence(seed: int, frames: int = 60, width: int = 320, height: int = 240,
-                    n_objects: int = 6) -> SyntheticSequence:
-    """Render ``frames`` views of the scene of ``seed`` at ``width x height``."""
+                    n_objects: int = 6, *, supersample: int = 1) -> SyntheticSequence:
+    """Render ``frames`` views of the scene of ``seed`` at ``width x height``.
+
+    ``supersample`` (odd) antialiases the RGB with that many rays per pixel side (cost grows with its square).
+    """
     if frames < 1:
         raise ValueError(f"frames must be >= 1, got {frames}")
     if width < 8 or height < 8:
@@ -434,7 +452,7 @@ def render_sequence(seed: int, frames: int = 60, width: int = 320, height: int =
     scene = make_scene(seed, n_objects)
     K = synthetic_intrinsics(width, height)
     poses = camera_path(seed, frames, scene)
-    views = [render_view(scene, T, K) for T in poses]
+    views = [render_view_antialiased(scene, T, K, supersample) for T in poses]
     return SyntheticSequence(seed, scene, K, poses, views)
 
 
@@ -505,7 +523,7 @@ def write_video(seq: Dataset, path: str | Path, fps: float = 30.0) -> Path:
 def cmd_synth(args: argparse.Namespace) -> int:
     """``omgs synth``: render a sequence and write it in the TUM layout."""
     w, h = parse_size(args.size)
-    seq = render_sequence(args.seed, args.frames, w, h, args.objects)
+    seq = render_sequence(args.seed, args.frames, w, h, args.objects, supersample=getattr(args, "supersample", 1))
     out = write_tum(seq, args.out)
     print(f"wrote {len(seq)} frames {w}x{h} of synthetic scene {args.seed} ({args.objects} objects) to {out}")
     return 0

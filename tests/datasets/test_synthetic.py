@@ -130,3 +130,15 @@ def test_cmd_synth(tmp_path):
                  "--out", str(tmp_path / "s")]) == 0
     assert len(list((tmp_path / "s" / "rgb").glob("*.png"))) == 3
     assert len(list((tmp_path / "s" / "labels").glob("*.png"))) == 3
+
+
+def test_supersampling_keeps_exact_geometry():
+    plain = render_sequence(2, frames=2, width=48, height=36, n_objects=3)
+    aa = open_dataset("synthetic:2?frames=2&size=48x36&objects=3&aa=3")
+    for a, b in zip(plain, aa):
+        np.testing.assert_allclose(a.depth, b.depth, rtol=1e-6)  # middle ray = pixel centre
+        np.testing.assert_array_equal(a.labels, b.labels)
+        diff = np.abs(a.image.astype(int) - b.image.astype(int))
+        assert 0 < diff.mean() < 20  # smoother, same picture
+    with pytest.raises(ValueError, match="odd"):
+        render_sequence(0, frames=1, width=16, height=16, supersample=2)
