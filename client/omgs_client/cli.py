@@ -26,7 +26,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from .client import OmgsClient, QueryResult, make_view
-from .errors import OmgsError
+from .errors import ConnectionFailed, OmgsError, StreamError
 from .sources import open_source
 from .stream import FrameError, Pose, Skipped
 
@@ -167,7 +167,11 @@ def cmd_upload(args, argv: Sequence[str]) -> int:
 
         bar = None
         st = None
+        start = 0
         t0 = time.monotonic()
+        if args.resume and info.state in ("ready", "finalizing"):
+            _log(f"session {sid} is already {info.state}: nothing left to stream")
+            return _finish_upload(args, c, info, out_dir, k, {"answers": counts, "done": None})
         try:
             st = c.stream(sid, window=args.window, jpeg_quality=args.jpeg_quality)
             start = st.next_seq or 0
@@ -206,43 +210,55 @@ def cmd_upload(args, argv: Sequence[str]) -> int:
             _log(f"stream done: {done.frames_received} frames answered ({done.frames_tracked} tracked, "
                  f"{done.frames_skipped} skipped, {done.frames_rejected} rejected), {done.keyframes} keyframes, "
                  f"{elapsed:.1f} s")
-        except KeyboardInterrupt:
+        except (KeyboardInterrupt, StreamError, ConnectionFailed) as exc:
             if bar is not None:
                 bar.close()
+                bar = None
             answered = None
             if st is not None:
-                answered = (st.next_seq or 0) - len(st.pending_seqs)
+                answered = start + st.stats.answered
                 st.close()
-            _log(f"\ninterrupted: session {sid} is kept on the server"
-                 + (f" (frames up to seq {answered - 1} sent and answered)" if answered else ""))
-            _log(f"resume with:\n  {_resume_command(argv, sid)}")
-            _emit(args, {"session_id": sid, "interrupted": True, "resume": _resume_command(argv, sid)})
-            return EXIT_INTERRUPTED
+                st = None
+            resume = _resume_command(argv, sid)
+            why = "interrupted" if isinstance(exc, KeyboardInterrupt) else f"stream failed: {exc}"
+            _log(f"\n{why}\nsession {sid} is kept on the server"
+                 + (f" ({answered} frames answered so far)" if answered is not None else "")
+                 + f"; resume with:\n  {resume}")
+            _emit(args, {"session_id": sid, "interrupted": True, "reason": why, "resume": resume})
+            return EXIT_INTERRUPTED if isinstance(exc, KeyboardInterrupt) else EXIT_ERROR
         finally:
             if bar is not None:
                 bar.close()
             if st is not None:
                 st.close()
 
-        result: dict[str, Any] = {"session_id": sid, "source": str(args.path), "intrinsics": k.to_dict(),
-                                  "intrinsics_guessed": k.guessed, "answers": counts, "tracking_status": status_hist,
-                                  "frame_errors": errors, "done": done.model_dump()}
-        if args.no_finalize:
-            _emit(args, result, f"session {sid}: {done.frames_received} frames answered (not finalized)")
-            return EXIT_OK
+        result: dict[str, Any] = {"answers": counts, "tracking_status": status_hist, "frame_errors": errors,
+                                  "done": done.model_dump()}
+        return _finish_upload(args, c, info, out_dir, k, result)
+
+
+def _finish_upload(args, c: OmgsClient, info, out_dir: Path, k, result: dict) -> int:
+    """Finalize (unless told not to) and download the trajectory and the map into ``out_dir``."""
+    sid = info.session_id
+    result = {"session_id": sid, "source": str(args.path), "intrinsics": k.to_dict(), "intrinsics_guessed": k.guessed,
+              **result}
+    if args.no_finalize:
+        _emit(args, result, f"session {sid}: streamed, not finalized")
+        return EXIT_OK
+    if info.state != "ready":
         _log("finalizing (final map refinement)...")
         info = c.finalize(sid, timeout=args.finalize_timeout)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        traj_path = c.save_trajectory(sid, out_dir / "trajectory.txt")
-        map_path = c.export_map(sid, out_dir / "map.ply")
-        session_json = out_dir / "session.json"
-        result.update({"state": info.state, "keyframes": info.keyframes, "gaussians": info.gaussians,
-                       "trajectory": str(traj_path), "map": str(map_path), "map_bytes": map_path.stat().st_size})
-        session_json.write_text(json.dumps({**result, "session": info.model_dump(mode="json")}, indent=2,
-                                           default=_json_default))
-        _emit(args, result, f"session {sid} ready: {info.keyframes} keyframes, {info.gaussians} Gaussians\n"
-                            f"  trajectory: {traj_path}\n  map:        {map_path}\n  summary:    {session_json}")
-        return EXIT_OK
+    out_dir.mkdir(parents=True, exist_ok=True)
+    traj_path = c.save_trajectory(sid, out_dir / "trajectory.txt")
+    map_path = c.export_map(sid, out_dir / "map.ply")
+    session_json = out_dir / "session.json"
+    result.update({"state": info.state, "keyframes": info.keyframes, "gaussians": info.gaussians,
+                   "trajectory": str(traj_path), "map": str(map_path), "map_bytes": map_path.stat().st_size})
+    session_json.write_text(json.dumps({**result, "session": info.model_dump(mode="json")}, indent=2,
+                                       default=_json_default))
+    _emit(args, result, f"session {sid} ready: {info.keyframes} keyframes, {info.gaussians} Gaussians\n"
+                        f"  trajectory: {traj_path}\n  map:        {map_path}\n  summary:    {session_json}")
+    return EXIT_OK
 
 
 # --------------------------------------------------------------------------------------------- other commands
