@@ -383,6 +383,46 @@ class AsyncFrameStreamer:
     def __aiter__(self) -> AsyncIterator[Answer]:
         return self._iter_answers()
 
+    async def stream(self, frames) -> AsyncIterator[Answer]:
+        """Send ``frames`` (an iterable or async iterable of arrays, bytes, ``(image, timestamp)`` pairs or
+        :class:`~omgs_client.sources.SourceFrame` s) from a task, end the stream after the last one, and yield the
+        answers as they come, until ``done``."""
+
+        async def _send_one(f):
+            if hasattr(f, "image"):
+                await self.send(f.image, getattr(f, "timestamp", None))
+            elif isinstance(f, tuple):
+                await self.send(f[0], f[1])
+            else:
+                await self.send(f)
+
+        async def _send_all():
+            if hasattr(frames, "__aiter__"):
+                async for f in frames:
+                    await _send_one(f)
+            else:
+                for f in frames:
+                    await _send_one(f)
+            await self.send_end()
+
+        sender = asyncio.ensure_future(_send_all())
+        it = self._iter_answers().__aiter__()
+        try:
+            while True:
+                nxt = asyncio.ensure_future(it.__anext__())
+                await asyncio.wait({nxt, sender}, return_when=asyncio.FIRST_COMPLETED)
+                if sender.done() and sender.exception() is not None and not nxt.done():
+                    nxt.cancel()
+                    raise sender.exception()
+                try:
+                    yield await nxt
+                except StopAsyncIteration:
+                    break
+            await sender
+        finally:
+            if not sender.done():
+                sender.cancel()
+
     async def _iter_answers(self) -> AsyncIterator[Answer]:
         assert self._answers is not None
         while True:

@@ -150,3 +150,19 @@ def test_network_cut_through_proxy_loses_nothing():
     assert sorted(a.seq for a in answers) == list(range(30)) and len(answers) == 30
     assert sorted(s.processed) == list(range(30))
     assert cuts == 2 and accepted >= 3 and st.stats.reconnects >= 2
+
+
+def test_async_stream_iterates_answers_until_done():
+    async def frames():
+        for i, img in enumerate(_frames(12)):
+            yield img, i * 0.1
+
+    async def main():
+        with FakeStreamServer(window=3, delay_s=0.002) as srv:
+            async with AsyncFrameStreamer(srv.url("it")) as st:
+                got = [a async for a in st.stream(frames())]
+                return got, st.done
+
+    got, done = asyncio.run(main())
+    assert [a.seq for a in got] == list(range(12)) and done.next_seq == 12
+    assert got[5].timestamp == pytest.approx(0.5)
