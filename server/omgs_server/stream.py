@@ -115,11 +115,11 @@ class _Connection:
     async def _tracker(self) -> None:
         """live: give the engine the newest waiting frame, one at a time."""
         while True:
-            await self.slot_event.wait()
-            self.slot_event.clear()
             if self.slot is None:
                 if self.ending:
                     return
+                self.slot_event.clear()  # no await between the check and the clear: no lost wake-up
+                await self.slot_event.wait()
                 continue
             seq, raw, received, msg = self.slot
             self.slot = None
@@ -129,8 +129,6 @@ class _Connection:
                 await asyncio.shield(fut)
             except Exception:
                 pass
-            if self.slot is not None:
-                self.slot_event.set()
 
     def _live_frame(self, seq: int, raw: bytes, received: float, msg: P.FrameMessage) -> None:
         now = received
