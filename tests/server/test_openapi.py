@@ -1,0 +1,24 @@
+"""openapi/openapi.json must match the app (regenerate with ``python -m omgs_server.openapi``)."""
+
+from __future__ import annotations
+
+import json
+
+from omgs_server.openapi import DEFAULT_PATH, document
+
+
+def test_openapi_file_is_up_to_date():
+    assert DEFAULT_PATH.is_file(), "openapi/openapi.json missing: run python -m omgs_server.openapi"
+    assert DEFAULT_PATH.read_text() == document(), "openapi/openapi.json is out of date: run " \
+                                                   "python -m omgs_server.openapi"
+
+
+def test_openapi_covers_the_contract():
+    doc = json.loads(document())
+    paths = doc["paths"]
+    for p in ("/v1/sessions", "/v1/sessions/{session_id}", "/v1/sessions/{session_id}/render",
+              "/v1/sessions/{session_id}/query", "/v1/sessions/{session_id}/map",
+              "/v1/sessions/{session_id}/trajectory", "/v1/sessions/{session_id}/finalize", "/healthz", "/metrics"):
+        assert p in paths, p
+    assert "HTTPBearer" in doc["components"]["securitySchemes"]
+    assert "ErrorResponse" in doc["components"]["schemas"]
