@@ -114,6 +114,22 @@ def two_view_init(uv1: np.ndarray, uv2: np.ndarray, K: np.ndarray, min_inliers: 
     good = check_triangulated(np.eye(4), T21, X, uv1[idx], uv2[idx], K, max_err_px, 0.0)
     if good.sum() < min_inliers:
         return None
+    # refine the pair by a two-view bundle adjustment (RANSAC's minimal-sample model is only a start)
+    from .bundle import bundle_adjust
+
+    n = int(good.sum())
+    uv_obs = np.concatenate([uv1[idx[good]], uv2[idx[good]]])
+    ba = bundle_adjust(np.stack([np.eye(4), T21]), X[good], np.repeat([0, 1], n), np.tile(np.arange(n), 2), uv_obs,
+                       K, np.array([True, False]), huber_px=max_err_px, iterations=10, outlier_px=max_err_px)
+    T21 = ba.poses[1]
+    Xg = ba.points
+    keep = ba.inlier[:n] & ba.inlier[n:]
+    keep &= check_triangulated(np.eye(4), T21, Xg, uv1[idx[good]], uv2[idx[good]], K, max_err_px, 0.0)
+    X = np.zeros_like(X)
+    X[good] = Xg
+    good[good] = keep
+    if good.sum() < min_inliers:
+        return None
     par = parallax_deg(np.eye(4), T21, X[good])
     med = float(np.median(par))
     if med < min_parallax_deg:
@@ -121,6 +137,7 @@ def two_view_init(uv1: np.ndarray, uv2: np.ndarray, K: np.ndarray, min_inliers: 
     # drop the near-parallel rays (their depth is unreliable) but keep the pair
     good[good] = par >= 0.25 * min_parallax_deg
     scale = 1.0 / float(np.median(X[good, 2]))
+    T21 = T21.copy()
     T21[:3, 3] *= scale
     return TwoViewResult(T21, X[good] * scale, idx[good], med, int(inl.sum()))
 

@@ -1,0 +1,144 @@
+"""The classical frontend end to end on rendered synthetic scenes (exact ground truth)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from omgs_engine.camera import Intrinsics
+from omgs_engine.config import ClassicalTrackingConfig
+from omgs_engine.datasets.synthetic import make_scene, render_sequence, render_view, synthetic_intrinsics
+from omgs_engine.eval.trajectory import ate
+from omgs_engine.frame import Frame
+from omgs_engine.lie import make_pose, so3_exp
+from omgs_engine.tracking.base import Frontend, TrackStatus
+from omgs_engine.tracking.classical import ClassicalFrontend
+
+N_FRAMES = 45
+
+
+@pytest.fixture(scope="module")
+def sequence() -> list[Frame]:
+    return list(render_sequence(0, N_FRAMES, 320, 240))
+
+
+@pytest.fixture(scope="module")
+def tracked(sequence):
+    fe = ClassicalFrontend(ClassicalTrackingConfig(), sequence[0].intrinsics)
+    results = [fe.track(f) for f in sequence]
+    return fe, results
+
+
+def _ate(fe, frames):
+    traj = fe.trajectory()
+    ts = np.array([t for _, t, _ in traj])
+    Ts = np.stack([T for _, _, T in traj])
+    return ate(ts, Ts, np.array([f.timestamp for f in frames]), np.stack([f.gt_T_wc for f in frames]))
+
+
+def test_protocol_and_every_frame_posed(tracked, sequence):
+    fe, results = tracked
+    assert isinstance(fe, Frontend)
+    n_init = fe.init_frames
+    assert n_init is not None and 2 <= n_init <= 20
+    # the live answer while initialising has no pose; every later frame has one
+    for r in results[: n_init - 1]:
+        assert r.status == TrackStatus.INITIALIZING and r.T_wc is None
+    for r in results[n_init - 1:]:
+        assert r.T_wc is not None and r.status != TrackStatus.INITIALIZING
+    assert results[n_init - 1].is_keyframe
+    assert len(results[n_init - 1].info["new_keyframes"]) == 2  # the pair that made the map
+    # the trajectory covers every frame, the pre-initialisation ones included
+    traj = fe.trajectory()
+    assert [i for i, _, _ in traj] == list(range(N_FRAMES))
+    for _, _, T in traj:
+        np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
+
+
+def test_ate_under_one_percent_of_path(tracked, sequence):
+    fe, results = tracked
+    res = _ate(fe, sequence)
+    gt = np.stack([f.gt_T_wc[:3, 3] for f in sequence])
+    path = np.linalg.norm(np.diff(gt, axis=0), axis=1).sum()
+    assert res.n_matched == N_FRAMES
+    assert res.ate_rmse_m < 0.01 * path, (res.ate_rmse_m, path)
+    assert sum(r.status == TrackStatus.TRACKING for r in results) >= N_FRAMES - fe.init_frames - 2
+
+
+def test_keyframes_and_pointmaps(tracked, sequence):
+    fe, results = tracked
+    kfs = fe.keyframes()
+    assert len(kfs) >= 3
+    ids = [k.id for k in kfs]
+    assert ids == sorted(set(ids))
+    for r in results:
+        assert set(r.moved_keyframes) <= set(ids)
+    res = _ate(fe, sequence)
+    for kf in kfs:
+        assert kf.points.shape == (240, 320, 3) and kf.confidence.shape == (240, 320)
+        assert kf.image.shape == (240, 320, 3)
+        valid = kf.confidence > 0
+        assert valid.sum() >= 50
+        assert (kf.points[valid][:, 2] > 0).all()
+        # pointmap depth (scale from the trajectory alignment, the keyframe's Sim(3) scale folded in) vs GT depth
+        gt = sequence[kf.frame_index].depth
+        s = res.scale * np.cbrt(np.linalg.det(kf.T_wc[:3, :3]))
+        rel = np.abs(kf.points[..., 2][valid] * s - gt[valid]) / gt[valid]
+        assert np.median(rel) < 0.05, (kf.id, np.median(rel))
+    # at least one keyframe got a dense pointmap beyond its sparse points
+    assert max(((k.confidence > 0) & (k.confidence < 1)).sum() for k in kfs) > 1000
+
+
+def test_state_dict_round_trip(sequence):
+    cfg = ClassicalTrackingConfig(dense=False)
+    a = ClassicalFrontend(cfg, sequence[0].intrinsics)
+    for f in sequence[:25]:
+        a.track(f)
+    state = a.state_dict()
+    for k, v in state.items():
+        assert isinstance(v, (np.ndarray, str, int, float)), k
+    b = ClassicalFrontend(cfg, sequence[0].intrinsics)
+    b.load_state_dict(state)
+    for f in sequence[25:32]:
+        ra, rb = a.track(f), b.track(f)
+        assert ra.status == rb.status
+        np.testing.assert_allclose(ra.T_wc, rb.T_wc, atol=1e-9)
+    assert [i for i, _, _ in a.trajectory()] == [i for i, _, _ in b.trajectory()]
+    other = ClassicalFrontend(cfg, Intrinsics(100, 100, 50, 50, 320, 240))
+    with pytest.raises(ValueError):
+        other.load_state_dict(state)
+
+
+def test_pure_rotation_does_not_initialise():
+    scene = make_scene(1)
+    K = synthetic_intrinsics(160, 120)
+    T0 = render_sequence(1, 1, 160, 120)[0].gt_T_wc
+    fe = ClassicalFrontend(ClassicalTrackingConfig(), K)
+    for i in range(20):  # 0.6 degrees per frame about the camera centre, no translation
+        T = T0.copy()
+        T[:3, :3] = T0[:3, :3] @ so3_exp(np.array([0.3, 1.0, 0.1]) / np.linalg.norm([0.3, 1.0, 0.1]) * 0.0105 * i)
+        v = render_view(scene, T, K)
+        r = fe.track(Frame(i, i / 30.0, v.image, K))
+        assert r.status == TrackStatus.INITIALIZING and r.T_wc is None
+    assert fe.trajectory() == []
+
+
+def test_bad_frames_are_refused(sequence):
+    fe = ClassicalFrontend(ClassicalTrackingConfig(), sequence[0].intrinsics)
+    small = Intrinsics(100, 100, 40, 30, 80, 60)
+    with pytest.raises(ValueError):
+        fe.track(Frame(0, 0.0, np.zeros((60, 80, 3), np.uint8), small))
+    with pytest.raises(ValueError):
+        ClassicalFrontend(ClassicalTrackingConfig(), "not intrinsics")
+
+
+def test_distorted_input_is_undistorted(sequence):
+    """A frame whose intrinsics carry distortion goes through the undistortion remap before tracking."""
+    k = sequence[0].intrinsics
+    kd = Intrinsics(k.fx, k.fy, k.cx, k.cy, k.width, k.height, (0.05, 0.0, 0.0, 0.0, 0.0))
+    fe = ClassicalFrontend(ClassicalTrackingConfig(), kd)
+    assert fe.intrinsics.has_distortion is False
+    f = Frame(0, 0.0, sequence[0].image, kd)
+    img = fe._prepare(f)
+    assert img.shape == f.image.shape and not np.array_equal(img, f.image)
+    assert np.array_equal(fe._prepare(sequence[0]), sequence[0].image)  # already pinhole: untouched
