@@ -3,11 +3,14 @@ works in a fresh interpreter where importing torch (or the engine / server) rais
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
 import tomllib
 from pathlib import Path
+
+import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -57,3 +60,22 @@ def test_client_imports_and_runs_with_torch_blocked():
                          cwd=REPO / "client")
     assert out.returncode == 0, out.stderr[-3000:]
     assert "without torch" in out.stdout
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("OMGS_CLIENT_INSTALL_TEST") != "1",
+                    reason="a real install into a fresh venv from the package index (about a minute); "
+                           "set OMGS_CLIENT_INSTALL_TEST=1 to run it (CI)")
+def test_fresh_venv_install_has_no_torch(tmp_path):
+    """``pip install .`` (the base install, no extras) into a venv without system site packages: the client imports
+    and runs, and torch is not installed."""
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=300)
+    py = venv / "bin" / "python"
+    subprocess.run([str(py), "-m", "pip", "install", "-q", str(REPO)], check=True, timeout=900)
+    code = ("import importlib.util as u, omgs_client; from omgs_client import OmgsClient, open_source; "
+            "assert u.find_spec('torch') is None, 'torch got installed'; print('ok')")
+    out = subprocess.run([str(py), "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr
+    cli = subprocess.run([str(venv / "bin" / "omgs-client"), "--help"], capture_output=True, text=True, timeout=60)
+    assert cli.returncode == 0 and "upload" in cli.stdout
