@@ -8,7 +8,7 @@ import json
 import httpx
 import numpy as np
 import pytest
-from fake_stream_server import FakeStreamServer
+from client_fake_server import FakeStreamServer
 
 from omgs_client import OmgsClient, cli
 from omgs_client.sources import write_video

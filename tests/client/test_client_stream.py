@@ -7,7 +7,7 @@ import asyncio
 
 import numpy as np
 import pytest
-from fake_stream_server import FakeStreamServer
+from client_fake_server import FakeStreamServer
 
 from omgs_client.errors import AuthError, NotFound
 from omgs_client.stream import AsyncFrameStreamer, FrameError, FrameStreamer, Pose, stream_url
@@ -128,7 +128,7 @@ def test_send_checks():
 
 def test_network_cut_through_proxy_loses_nothing():
     """A loopback proxy between client and server resets the TCP link twice mid-stream."""
-    from live_server import CuttableProxy
+    from client_live_server import CuttableProxy
 
     with FakeStreamServer(window=4, delay_s=0.004) as srv:
         proxy = CuttableProxy(srv.port)
