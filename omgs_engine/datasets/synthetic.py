@@ -22,6 +22,7 @@ import argparse
 import json
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
@@ -290,11 +291,19 @@ class RenderedView:
     instances: np.ndarray  # [H, W] int32 instance ids
 
 
+@lru_cache(maxsize=4)
+def _camera_rays(k: Intrinsics) -> np.ndarray:
+    """[H*W, 3] rays through the pixel centres with unit z (row-major pixels)."""
+    u, v = np.meshgrid(np.arange(k.width, dtype=np.float64), np.arange(k.height, dtype=np.float64))
+    d = np.stack([(u.ravel() - k.cx) / k.fx, (v.ravel() - k.cy) / k.fy, np.ones(u.size)], axis=1)
+    d.setflags(write=False)
+    return d
+
+
 def render_view(scene: Scene, T_wc: np.ndarray, intrinsics: Intrinsics) -> RenderedView:
     """Ray-cast one view. T_wc [4, 4] camera-to-world (x right, y down, z forward)."""
     k = intrinsics
-    u, v = np.meshgrid(np.arange(k.width, dtype=np.float64), np.arange(k.height, dtype=np.float64))
-    d_cam = np.stack([(u.ravel() - k.cx) / k.fx, (v.ravel() - k.cy) / k.fy, np.ones(u.size)], axis=1)
+    d_cam = _camera_rays(k)
     R, o = T_wc[:3, :3], T_wc[:3, 3].astype(np.float64)
     d = d_cam @ R.T  # z component in camera = 1, so the ray parameter t is the z-depth
     best_t, inst, normal = _hit_room(o, d, scene)
@@ -317,29 +326,34 @@ def render_view(scene: Scene, T_wc: np.ndarray, intrinsics: Intrinsics) -> Rende
             full = np.zeros(len(d), dtype=aux.dtype)
             full[rows] = aux
             extra[obj.instance_id] = full
-    p = o + best_t[:, None] * d
     by_id = {obj.instance_id: obj for obj in scene.objects}
     class_of = np.array([_CLS["floor"], _CLS["ceiling"]] + [_CLS["wall"]] * 4
                         + [obj.class_id for obj in scene.objects], dtype=np.int32)
-    rgb = np.zeros_like(p)
+    # shade surface by surface on contiguous slices of the rays sorted by instance
     order = np.argsort(inst, kind="stable")
     ids, starts = np.unique(inst[order], return_index=True)
-    for iid, m in zip(ids.tolist(), np.split(order, starts[1:])):
+    ends = np.r_[starts[1:], len(order)]
+    d_s, t_s, n_s = d[order], best_t[order], normal[order]
+    p_s = o + t_s[:, None] * d_s
+    rgb_s = np.empty_like(p_s)
+    for iid, a, b in zip(ids.tolist(), starts.tolist(), ends.tolist()):
         if iid >= 6:
             obj = by_id[iid]
+            aux = extra[iid][order[a:b]] if iid in extra else None
             if obj.shape == "box":
-                normal[m] = _box_normal(d[m], extra[iid][m], obj)
+                n_s[a:b] = _box_normal(d_s[a:b], aux, obj)
             elif obj.shape == "sphere":
-                normal[m] = (p[m] - obj.center) / obj.half[0]
+                n_s[a:b] = (p_s[a:b] - obj.center) / obj.half[0]
             else:
-                rel = p[m] - obj.center
+                rel = p_s[a:b] - obj.center
                 nm = np.zeros_like(rel)
                 nm[:, :2] = rel[:, :2] / obj.half[0]
-                cap = extra[iid][m]
-                nm[cap] = np.array([0.0, 0.0, 1.0]) * np.sign(rel[cap, 2:3])
-                normal[m] = nm
-        shade = scene.ambient + (1 - scene.ambient) * np.clip(normal[m] @ scene.light_dir, 0, None)
-        rgb[m] = _albedo(scene.textures[iid], p[m]) * shade[:, None]
+                nm[aux] = np.array([0.0, 0.0, 1.0]) * np.sign(rel[aux, 2:3])
+                n_s[a:b] = nm
+        shade = scene.ambient + (1 - scene.ambient) * np.clip(n_s[a:b] @ scene.light_dir, 0, None)
+        rgb_s[a:b] = _albedo(scene.textures[iid], p_s[a:b]) * shade[:, None]
+    rgb = np.empty_like(rgb_s)
+    rgb[order] = rgb_s
     shape = (k.height, k.width)
     return RenderedView(
         image=np.clip(np.round(rgb * 255), 0, 255).astype(np.uint8).reshape(*shape, 3),
