@@ -26,6 +26,7 @@ class CameraIntrinsics:
     height: int
     guessed: bool = False
     source: str = ""
+    distortion: tuple[float, ...] = ()  # OpenCV k1 k2 p1 p2 [k3...]; sources undistort frames when it is set
 
     def __post_init__(self) -> None:
         vals = (self.fx, self.fy, self.cx, self.cy)
@@ -35,6 +36,9 @@ class CameraIntrinsics:
             raise ValueError(f"focal lengths must be positive, got fx={self.fx} fy={self.fy}")
         if int(self.width) != self.width or int(self.height) != self.height or self.width <= 0 or self.height <= 0:
             raise ValueError(f"image size must be positive integers, got {self.width}x{self.height}")
+        if not all(isinstance(d, (int, float)) and math.isfinite(d) for d in self.distortion):
+            raise ValueError(f"distortion coefficients must be finite numbers, got {self.distortion}")
+        object.__setattr__(self, "distortion", tuple(float(d) for d in self.distortion))
         object.__setattr__(self, "width", int(self.width))
         object.__setattr__(self, "height", int(self.height))
         for k in ("fx", "fy", "cx", "cy"):
@@ -51,7 +55,8 @@ class CameraIntrinsics:
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "CameraIntrinsics":
-        """Read ``fx fy cx cy width height`` (top level, or under an ``intrinsics:`` / ``camera:`` key)."""
+        """Read ``fx fy cx cy width height`` and optional ``distortion`` (top level, or under an ``intrinsics:`` /
+        ``camera:`` key)."""
         import yaml
 
         path = Path(path)
@@ -71,14 +76,27 @@ class CameraIntrinsics:
         missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in data]
         if missing:
             raise ValueError(f"intrinsics file {path} lacks {', '.join(missing)}")
+        dist = data.get("distortion") or ()
+        if not isinstance(dist, (list, tuple)):
+            raise ValueError(f"intrinsics file {path}: distortion must be a list [k1, k2, p1, p2, k3]")
         try:
             return cls(float(data["fx"]), float(data["fy"]), float(data["cx"]), float(data["cy"]),
-                       int(data["width"]), int(data["height"]), guessed=False, source=f"read from {path}")
+                       int(data["width"]), int(data["height"]), guessed=False, source=f"read from {path}",
+                       distortion=tuple(float(d) for d in dist))
         except (TypeError, ValueError) as e:
             raise ValueError(f"intrinsics file {path}: {e}") from None
 
+    @property
+    def has_distortion(self) -> bool:
+        return any(d != 0 for d in self.distortion)
+
+    def undistorted(self) -> "CameraIntrinsics":
+        """The pinhole camera of undistorted frames (same K, no distortion)."""
+        return replace(self, distortion=())
+
     def scaled(self, width: int, height: int) -> "CameraIntrinsics":
-        """The same camera with its images resized to ``width x height`` (pixel-centre convention preserved)."""
+        """The same camera with its images resized to ``width x height`` (pixel-centre convention preserved;
+        distortion coefficients are resolution independent)."""
         if (width, height) == (self.width, self.height):
             return self
         sx, sy = width / self.width, height / self.height
@@ -91,4 +109,4 @@ class CameraIntrinsics:
 
     def describe(self) -> str:
         return (f"fx={self.fx:.1f} fy={self.fy:.1f} cx={self.cx:.1f} cy={self.cy:.1f} {self.width}x{self.height}"
-                + (f" ({self.source})" if self.source else ""))
+                + (" distorted" if self.has_distortion else "") + (f" ({self.source})" if self.source else ""))

@@ -75,20 +75,21 @@ class FrameSubsampler:
         return False
 
 
-def _resolve_intrinsics(intrinsics: CameraIntrinsics | str | Path | None, native: tuple[int, int],
-                        out: tuple[int, int], hfov_deg: float) -> CameraIntrinsics:
+def _native_intrinsics(intrinsics: CameraIntrinsics | str | Path | None, native: tuple[int, int],
+                       hfov_deg: float) -> CameraIntrinsics:
+    """The camera at the frames' own resolution: the calibration (scaled if it was made at another resolution of
+    the same aspect ratio) or a field-of-view guess."""
     if intrinsics is None:
-        return CameraIntrinsics.from_fov(out[0], out[1], hfov_deg)
+        return CameraIntrinsics.from_fov(native[0], native[1], hfov_deg)
     if not isinstance(intrinsics, CameraIntrinsics):
         intrinsics = CameraIntrinsics.from_yaml(intrinsics)
     if (intrinsics.width, intrinsics.height) != native:
-        # a calibration at another resolution of the same camera: accept it when the aspect ratio agrees
         a_cal, a_img = intrinsics.width / intrinsics.height, native[0] / native[1]
         if abs(a_cal - a_img) > 0.01 * a_img:
             raise ValueError(f"intrinsics are for {intrinsics.width}x{intrinsics.height} but the frames are "
                              f"{native[0]}x{native[1]} (different aspect ratio)")
         intrinsics = intrinsics.scaled(*native)
-    return intrinsics.scaled(*out)
+    return intrinsics
 
 
 class FrameSource:
@@ -104,7 +105,16 @@ class FrameSource:
         self.fps = fps
         self.resize = resize
         self.size = output_size(*self.native_size, resize)
-        self.intrinsics = _resolve_intrinsics(intrinsics, self.native_size, self.size, hfov_deg)
+        native_k = _native_intrinsics(intrinsics, self.native_size, hfov_deg)
+        self._undistort_maps = None
+        if native_k.has_distortion:  # frames are undistorted at their own resolution, then resized
+            import cv2
+
+            K = np.array([[native_k.fx, 0, native_k.cx], [0, native_k.fy, native_k.cy], [0, 0, 1]])
+            self._undistort_maps = cv2.initUndistortRectifyMap(K, np.array(native_k.distortion), None, K,
+                                                               self.native_size, cv2.CV_32FC1)
+        #: intrinsics of the frames this source yields (pinhole: undistorted, resized)
+        self.intrinsics = native_k.undistorted().scaled(*self.size)
 
     @property
     def intrinsics_guessed(self) -> bool:
@@ -133,6 +143,8 @@ class FrameSource:
                 rgb = cv2.cvtColor(bgr, cv2.COLOR_BGRA2RGB)
             else:
                 rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            if self._undistort_maps is not None:
+                rgb = cv2.remap(rgb, *self._undistort_maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
             if (rgb.shape[1], rgb.shape[0]) != self.size:
                 shrink = self.size[0] < rgb.shape[1]
                 rgb = cv2.resize(rgb, self.size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)

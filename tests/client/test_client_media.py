@@ -131,3 +131,25 @@ def test_image_folder_source_names_and_tum_list(tmp_path):
     assert src.native_fps == pytest.approx(20) and [f.source_index for f in out] == [0, 2, 4]
     assert out[1].timestamp == pytest.approx(100.1)
     assert src.estimated_length() == 3
+
+
+def test_distortion_from_yaml_is_undistorted_by_the_source(tmp_path):
+    img = _smooth_image(120, 160)
+    cv2.imwrite(str(tmp_path / "0001.png"), img[..., ::-1])
+    y = tmp_path / "cam.yaml"
+    y.write_text("width: 160\nheight: 120\nfx: 150\nfy: 150\ncx: 79.5\ncy: 59.5\ndistortion: [0.2, -0.3, 0, 0, 0]\n")
+    src = ImageFolderSource(tmp_path, intrinsics=y, resize=80)
+    assert not src.intrinsics.has_distortion and src.intrinsics.fx == pytest.approx(75.0)  # pinhole, resized
+    out = next(iter(src)).image
+    K = np.array([[150, 0, 79.5], [0, 150, 59.5], [0, 0, 1]])
+    ref = cv2.resize(cv2.undistort(img, K, np.array([0.2, -0.3, 0, 0, 0])), (80, 60), interpolation=cv2.INTER_AREA)
+    assert np.abs(out.astype(int) - ref.astype(int)).mean() < 2.0
+    plain = next(iter(ImageFolderSource(tmp_path, resize=80))).image
+    assert np.abs(out.astype(int) - plain.astype(int)).mean() > 2.0  # the undistortion did something
+
+
+def test_shared_tum_folder_as_a_source(tum_rpy_path):
+    src = open_source(tum_rpy_path, fps=2, resize=320)  # picks up its intrinsics.yaml (with distortion)
+    assert not src.intrinsics_guessed and src.size == (320, 240) and src.intrinsics.fx == pytest.approx(517.3 / 2)
+    first = next(iter(src))
+    assert first.image.shape == (240, 320, 3) and first.timestamp > 1e9
