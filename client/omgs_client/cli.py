@@ -135,6 +135,34 @@ def _resume_command(argv: Sequence[str], session_id: str) -> str:
     return shlex.join([*out, "--resume", session_id])
 
 
+def _load_config(spec: str | None, sets: Sequence[str] = ()) -> dict | None:
+    """``--config`` (a YAML / JSON file or inline JSON of engine config overrides, nested sections) merged with
+    ``--set section.key=value`` pairs (value parsed as YAML)."""
+    import yaml
+
+    data: dict = {}
+    if spec is not None:
+        p = Path(spec)
+        try:
+            data = yaml.safe_load(p.read_text() if p.is_file() else spec)
+        except yaml.YAMLError as e:
+            raise CliError(f"--config {spec!r} is neither a YAML/JSON file nor inline JSON: {e}") from None
+        if not isinstance(data, dict):
+            raise CliError(f"--config must hold a mapping of config sections, got {type(data).__name__}")
+    for item in sets:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise CliError(f"--set {item!r}: expected section.key=value")
+        node = data
+        *parents, leaf = key.strip().split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise CliError(f"--set {item!r}: {part} is not a section")
+        node[leaf] = yaml.safe_load(value)
+    return data or None
+
+
 def cmd_upload(args, argv: Sequence[str]) -> int:
     src = open_source(args.path, fps=args.fps, resize=_parse_resize(args.resize), intrinsics=args.intrinsics,
                       hfov_deg=args.hfov)
@@ -150,7 +178,8 @@ def cmd_upload(args, argv: Sequence[str]) -> int:
             info = c.get_session(args.resume)
             _log(f"resuming session {info.session_id} ({info.state}, {info.next_seq} frames answered so far)")
         else:
-            info = c.create_session(name=args.name or Path(args.path).name, mode=args.mode, intrinsics=k)
+            info = c.create_session(name=args.name or Path(args.path).name, mode=args.mode, intrinsics=k,
+                                    config=_load_config(args.config, args.set))
             _log(f"session {info.session_id} created ({info.mode} mode)")
         sid = info.session_id
         out_dir = Path(args.out) if args.out else Path("omgs_out") / sid
@@ -414,6 +443,9 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--out", help="folder for trajectory.txt, map.ply, session.json (default omgs_out/SESSION)")
     u.add_argument("--name", help="session name (default: the file name)")
     u.add_argument("--mode", choices=["upload", "live"], default="upload")
+    u.add_argument("--config", help="engine config overrides for the session: YAML/JSON file or inline JSON")
+    u.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="one engine config override, e.g. mapping.final_iterations=50 (repeatable)")
     u.add_argument("--jpeg-quality", type=int, default=90)
     u.add_argument("--window", type=int, default=32, help="most frames in flight (the server may lower it)")
     u.add_argument("--resume", metavar="SESSION", help="go on with an interrupted upload of the same source")

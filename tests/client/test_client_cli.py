@@ -139,3 +139,15 @@ def test_errors_are_reported_with_code(monkeypatch, capsys):
     assert "no such session" in cap.err
     assert cli.main(["query", "s", "--json"]) == cli.EXIT_ERROR  # neither text nor --point
     assert json.loads(capsys.readouterr().out)["error"]["code"] == "usage"
+
+
+def test_config_overrides(tmp_path):
+    f = tmp_path / "cfg.yaml"
+    f.write_text("mapping:\n  final_iterations: 10\n")
+    got = cli._load_config(str(f), ["mapping.iterations_per_keyframe=5", "tracking.frontend=classical"])
+    assert got == {"mapping": {"final_iterations": 10, "iterations_per_keyframe": 5},
+                   "tracking": {"frontend": "classical"}}
+    assert cli._load_config(None, []) is None
+    assert cli._load_config('{"system": {"synchronous": true}}') == {"system": {"synchronous": True}}
+    with pytest.raises(cli.CliError):
+        cli._load_config(None, ["novalue"])
