@@ -17,6 +17,19 @@ def pointmap(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.stack([x, y, depth], -1)
 
 
+def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """T_wc of a camera at ``eye`` looking at ``target`` (z forward, world z up, x right, y down)."""
+    f = target - eye
+    f = f / np.linalg.norm(f)
+    x = np.cross(f, np.array([0.0, 0.0, 1.0]))
+    x /= np.linalg.norm(x)
+    y = np.cross(f, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, f], axis=1)
+    T[:3, 3] = eye
+    return T
+
+
 def world_descriptors(Xw: np.ndarray, dim: int = 24, seed: int = 0) -> np.ndarray:
     """View-independent unit descriptors from world positions (random Fourier features)."""
     rng = np.random.default_rng(seed)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from mast3r_scene import pointmap, to_t, world_descriptors
-from omgs_engine.datasets.synthetic import _look_at, camera_path, make_scene, render_view, synthetic_intrinsics
+from mast3r_scene import look_at, pointmap, to_t, world_descriptors
+from omgs_engine.datasets.synthetic import camera_path, make_scene, render_view, synthetic_intrinsics
 from omgs_engine.lie import inv_pose, se3_exp, so3_log
 from omgs_engine.tracking.mast3r.backend import Edge, KeyframeGraph, pooled_descriptor, retrieve
 from omgs_engine.tracking.mast3r.matching import match_pointmaps
@@ -24,7 +24,7 @@ def _loop_keyframes(seed: int = 5, w: int = 64, h: int = 48):
     poses, X, D = [], [], []
     for th in np.linspace(0, 2 * np.pi, N_KF, endpoint=False):
         eye = eye0 + 0.25 * (np.cos(th) * ax + np.sin(th) * ay)
-        T = _look_at(eye, target, 0.0)
+        T = look_at(eye, target)
         v = render_view(scene, T, K)
         Xc = pointmap(v.depth.astype(np.float64), K.K)
         poses.append(T)

@@ -126,3 +126,16 @@ def test_random_model_runs_and_answers_every_frame(frames, random_ckpt):
         assert r.index == f.index and r.T_wc is not None and np.all(np.isfinite(r.T_wc))
         assert r.status in set(TrackStatus)
     assert len(fe.trajectory()) == len(frames)
+
+
+def test_keyframe_intrinsics_follow_the_network_resize_and_crop(plane_ckpt):
+    frames = list(render_sequence(seed=2, frames=2, width=100, height=60))
+    fe = make_frontend(_cfg(plane_ckpt), frames[0].intrinsics)
+    kf = fe.track(frames[0]).new_keyframe
+    # long side 100 -> 64 (60 -> 38), then a centred crop to 64 x 32
+    assert kf.image.shape == (32, 64, 3) and kf.points.shape == (32, 64, 3)
+    k0, k = frames[0].intrinsics, kf.intrinsics
+    assert (k.width, k.height) == (64, 32)
+    assert k.fx == pytest.approx(k0.fx * 64 / 100) and k.fy == pytest.approx(k0.fy * 38 / 60)
+    assert k.cy == pytest.approx((k0.cy + 0.5) * 38 / 60 - 0.5 - 3)
+    assert fe.track(frames[1]).status == TrackStatus.TRACKING

@@ -108,3 +108,31 @@ def test_match_fractions_and_fusion():
     Xn, Cn = torch.ones(2, 3), torch.tensor([3.0, 1.0])
     Xf, Cf = fuse_pointmap(X, C, Xn, Cn)
     assert torch.allclose(Xf[:, 0], torch.tensor([0.75, 0.25])) and torch.allclose(Cf, torch.tensor([4.0, 4.0]))
+
+
+def test_matcher_indices_feed_gauss_newton_as_the_frontend_does(views, rng):
+    """Frame f = view j (its own pointmap, unknown scale 1.3), keyframe k = view i. The network's second output is the
+    keyframe's points in the frame's camera; matching gives, per keyframe pixel, a frame pixel; GN on
+    (X_f[idx], X_k) recovers T_kf."""
+    fi, fj, Xi, Xj, Xj_in_i, T_ij, K = views
+    h, w = Xi.shape[:2]
+    s = 1.3
+    T_ji = inv_pose(T_ij)
+    X_ff = Xj * s  # frame pointmap, frame camera, scaled
+    X_kf = (Xi @ T_ji[:3, :3].T + T_ji[:3, 3]) * s  # keyframe points in the frame camera
+    X_kf = X_kf * (1 + 0.002 * rng.normal(size=(h, w, 1)))
+    D = world_descriptors(np.zeros((h, w, 3)))  # uninformative descriptors: refinement off
+    m = match_pointmaps(to_t(X_ff)[None], to_t(X_kf)[None], to_t(D)[None], to_t(D)[None], radius=0)
+    idx, valid = m.idx[0], m.valid[0]
+    assert valid.float().mean() > 0.5
+    q = torch.full((h * w,), 2.0, dtype=torch.float64)
+    X_k = to_t(Xi.reshape(-1, 3), torch.float64)
+    X_f = to_t(X_ff.reshape(-1, 3), torch.float64)[idx]
+    sol = solve_sim3_ray_dist(X_f, X_k, q, valid, torch.eye(4, dtype=torch.float64), iterations=50)
+    T_true = T_ij.copy()
+    T_true[:3, :3] /= s  # X_k = T_ij (X_ff / s)
+    T = sol.T.numpy()
+    assert abs(np.cbrt(np.linalg.det(T[:3, :3])) - 1 / s) < 0.02
+    assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.02
+    match, unique = match_fractions(idx, valid)
+    assert 0.5 < match <= 1 and 0.3 < unique <= 1
