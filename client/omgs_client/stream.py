@@ -793,10 +793,13 @@ class FrameStreamer:
         RGB array, JPEG/PNG bytes, an ``(image, timestamp)`` pair or anything with ``.image`` and ``.timestamp``
         (a :class:`~omgs_client.sources.SourceFrame`)."""
         failure: list[BaseException] = []
+        stop = threading.Event()
 
         def _send_all():
             try:
                 for f in frames:
+                    if stop.is_set():  # the consumer stopped iterating
+                        return
                     if hasattr(f, "image"):
                         self.send(f.image, getattr(f, "timestamp", None))
                     elif isinstance(f, tuple):
@@ -810,10 +813,13 @@ class FrameStreamer:
 
         t = threading.Thread(target=_send_all, name="omgs-send", daemon=True)
         t.start()
-        for a in self.answers(timeout):
-            if failure:
-                break
-            yield a
+        try:
+            for a in self.answers(timeout):
+                if failure:
+                    break
+                yield a
+        finally:
+            stop.set()
         t.join()
         if failure:
             raise failure[0]
