@@ -9,8 +9,16 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
 
-from omgs_engine.weights import (MAST3R_FILE, REGISTRY, Expected, FetchError, download, fetch_model,
-                                 resolve_weights_dir, status)
+from omgs_engine.weights import (
+    MAST3R_FILE,
+    REGISTRY,
+    Expected,
+    FetchError,
+    download,
+    fetch_model,
+    resolve_weights_dir,
+    status,
+)
 
 PAYLOAD = bytes(range(256)) * 400  # 102400 bytes
 SHA = hashlib.sha256(PAYLOAD).hexdigest()

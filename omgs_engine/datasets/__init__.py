@@ -13,7 +13,7 @@ from urllib.parse import parse_qsl
 
 from .base import Dataset, RawFrame, parse_size
 
-__all__ = ["Dataset", "RawFrame", "open_dataset", "parse_size", "KINDS"]
+__all__ = ["KINDS", "Dataset", "RawFrame", "open_dataset", "parse_size"]
 
 KINDS = ("tum", "7scenes", "replica", "scannet", "video", "images", "synthetic")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")

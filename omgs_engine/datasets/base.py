@@ -82,7 +82,7 @@ class Dataset:
         self._n_raw = n_raw
         self.select(max_frames=max_frames, stride=stride)
 
-    def select(self, *, max_frames: int | None = None, stride: int = 1) -> "Dataset":
+    def select(self, *, max_frames: int | None = None, stride: int = 1) -> Dataset:
         """Use every ``stride``-th raw frame, at most ``max_frames`` of them (in place; returns self)."""
         if stride < 1:
             raise ValueError(f"stride must be >= 1, got {stride}")

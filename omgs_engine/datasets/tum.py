@@ -18,8 +18,15 @@ import numpy as np
 from ..camera import Intrinsics
 from ..eval.trajectory import associate, read_tum
 from .base import Dataset, RawFrame
-from .io import (nearest_within, read_class_names, read_image_rgb, read_intrinsics_yaml, read_label_png, read_list,
-                 read_png_uint16)
+from .io import (
+    nearest_within,
+    read_class_names,
+    read_image_rgb,
+    read_intrinsics_yaml,
+    read_label_png,
+    read_list,
+    read_png_uint16,
+)
 
 # Published calibrations of the TUM RGB-D benchmark (640x480, OpenCV k1 k2 p1 p2 k3); depth PNGs are value / 5000 m.
 TUM_CALIBRATIONS: dict[str, Intrinsics] = {

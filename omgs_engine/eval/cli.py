@@ -143,8 +143,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     gt_t, gt_T, ds = _load_gt(args.gt)
     est_t, est_T = read_tum(args.est)
     res = ate(est_t, est_T, gt_t, gt_T, align=args.align, max_dt=args.max_dt)
-    report: dict = {**res.to_dict(), "gt": str(args.gt), "est": str(args.est), "n_estimated": int(len(est_t)),
-                    "n_gt": int(len(gt_t))}
+    report: dict = {**res.to_dict(), "gt": str(args.gt), "est": str(args.est), "n_estimated": len(est_t),
+                    "n_gt": len(gt_t)}
     if res.n_matched > 1:
         report["rpe"] = rpe(est_t, est_T, gt_t, gt_T, delta=1, align=args.align, max_dt=args.max_dt).to_dict()
     if args.renders or args.labels:

@@ -195,7 +195,7 @@ def ate(est_t: np.ndarray, est_T: np.ndarray, gt_t: np.ndarray, gt_T: np.ndarray
     aligned = s * ep @ R.T + t
     err = np.linalg.norm(aligned - gp, axis=1)
     return AteResult(float(np.sqrt(np.mean(err**2))), float(err.mean()), float(np.median(err)), float(err.max()),
-                     float(err.std()), int(len(err)), float(s), align, R, t, ts, aligned, gp, err)
+                     float(err.std()), len(err), float(s), align, R, t, ts, aligned, gp, err)
 
 
 @dataclass

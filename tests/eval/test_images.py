@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from omgs_engine.eval.images import (ALEX_CONVS, LPIPS_BACKBONE_FILE, LPIPS_LINEAR_FILE, load_lpips, psnr, ssim)
+from omgs_engine.eval.images import ALEX_CONVS, LPIPS_BACKBONE_FILE, LPIPS_LINEAR_FILE, load_lpips, psnr, ssim
 
 
 def test_psnr_known_answer(rng):

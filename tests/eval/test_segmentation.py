@@ -5,8 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from omgs_engine.eval.segmentation import (confusion_matrix, fwiou, miou, per_class_iou, pixel_accuracy,
-                                           segmentation_report)
+from omgs_engine.eval.segmentation import (
+    confusion_matrix,
+    fwiou,
+    miou,
+    per_class_iou,
+    pixel_accuracy,
+    segmentation_report,
+)
 
 GT = np.array([[0, 0, 1], [1, 2, -1]])
 PRED = np.array([[0, 1, 1], [1, 0, 2]])

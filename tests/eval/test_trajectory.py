@@ -163,7 +163,8 @@ def test_omgs_eval_renders_and_labels_on_a_synthetic_scene(tmp_path, capsys, mon
     import cv2
 
     from omgs_engine.cli import main
-    from omgs_engine.datasets.synthetic import render_sequence, write_tum as write_scene
+    from omgs_engine.datasets.synthetic import render_sequence
+    from omgs_engine.datasets.synthetic import write_tum as write_scene
 
     seq = render_sequence(0, frames=4, width=64, height=48, n_objects=3)
     write_scene(seq, tmp_path / "scene")
