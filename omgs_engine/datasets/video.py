@@ -32,13 +32,15 @@ class VideoDataset(Dataset):
             raise ValueError(f"OpenCV cannot open the video {path}")
         fps = cap.get(cv2.CAP_PROP_FPS)
         self.fps = float(fps) if fps and np.isfinite(fps) and fps > 0 else 30.0
-        w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
-        n = 0
+        ok, first = cap.read()  # the decoded size, not the container's claim
+        if not ok:
+            cap.release()
+            raise ValueError(f"{path}: no decodable frames")
+        h, w = first.shape[:2]
+        n = 1
         while cap.grab():
             n += 1
         cap.release()
-        if n == 0:
-            raise ValueError(f"{path}: no decodable frames")
         yaml_path = next((p for p in (path.with_suffix(".yaml"), path.parent / "intrinsics.yaml") if p.is_file()), None)
         if yaml_path is not None:
             native = read_intrinsics_yaml(yaml_path)[0]

@@ -153,3 +153,25 @@ def test_resize_nearest_and_indexing():
         ds[2]
     with pytest.raises(ValueError, match="stride"):
         _Distorted(stride=0)
+
+
+def test_open_dataset_recognises_bare_paths_and_rejects_bad_specs(tmp_path):
+    from omgs_engine.datasets import _guess_kind
+
+    (tmp_path / "replica" / "results").mkdir(parents=True)
+    (tmp_path / "replica" / "traj.txt").write_text("")
+    (tmp_path / "scannet" / "color").mkdir(parents=True)
+    (tmp_path / "scannet" / "pose").mkdir()
+    (tmp_path / "seven").mkdir()
+    (tmp_path / "seven" / "frame-000000.color.png").write_bytes(b"")
+    (tmp_path / "clip.mp4").write_bytes(b"")
+    assert _guess_kind(tmp_path / "replica") == "replica"
+    assert _guess_kind(tmp_path / "scannet") == "scannet"
+    assert _guess_kind(tmp_path / "seven") == "7scenes"
+    assert _guess_kind(tmp_path / "clip.mp4") == "video"
+    with pytest.raises(ValueError, match="cannot tell"):
+        open_dataset(str(tmp_path / "missing"))
+    with pytest.raises(ValueError, match="needs a path"):
+        open_dataset("tum:")
+    with pytest.raises(ValueError, match="OpenCV cannot open|no decodable"):
+        open_dataset(f"video:{tmp_path / 'clip.mp4'}")
