@@ -20,7 +20,7 @@ import torch
 from ...lie import sim3_exp_t
 from .tracker import huber_weight, point_jacobian, ray_dist, transform_points
 
-__all__ = ["Edge", "KeyframeGraph", "retrieve", "pooled_descriptor"]
+__all__ = ["Edge", "KeyframeGraph", "pooled_descriptor", "retrieve"]
 
 
 @dataclass
@@ -52,7 +52,7 @@ class Edge:
                 "q_i": self.q_i.cpu().numpy().astype(np.float32)}
 
     @classmethod
-    def from_arrays(cls, d: dict[str, np.ndarray], device: str | torch.device = "cpu") -> "Edge":
+    def from_arrays(cls, d: dict[str, np.ndarray], device: str | torch.device = "cpu") -> Edge:
         t = {k: torch.as_tensor(np.asarray(v), device=device) for k, v in d.items() if k != "ij"}
         return cls(int(d["ij"][0]), int(d["ij"][1]), t["idx_j2i"].long(), t["valid_j"].bool(), t["q_j"].float(),
                    t["idx_i2j"].long(), t["valid_i"].bool(), t["q_i"].float())

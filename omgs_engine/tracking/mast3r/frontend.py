@@ -24,7 +24,14 @@ from .backend import Edge, KeyframeGraph, pooled_descriptor, retrieve
 from .inference import Mast3rInference, image_tensor, prepare_image, stack_encoded
 from .matching import match_pointmaps
 from .model import Encoded, PairOutput, load_mast3r
-from .tracker import constrain_to_rays, fuse_pointmap, match_fractions, pixel_rays, solve_sim3_ray_dist, transform_points
+from .tracker import (
+    constrain_to_rays,
+    fuse_pointmap,
+    match_fractions,
+    pixel_rays,
+    solve_sim3_ray_dist,
+    transform_points,
+)
 
 __all__ = ["Mast3rFrontend"]
 
@@ -156,7 +163,8 @@ class Mast3rFrontend:
             Xk_new = constrain_to_rays(Xk_new, self._rays)
         kf.X, kf.C = fuse_pointmap(kf.X, kf.C, Xk_new, ok.conf.reshape(-1).float())
         kf.n += 1
-        match_frac, unique_frac = match_fractions(idx, valid_kf)
+        match_frac = float(valid_kf.float().mean())
+        unique_frac = match_fractions(idx, valid)[1]  # distinct frame pixels among the geometric matches
         info.update(match_fraction=match_frac, unique_fraction=unique_frac, gn_iterations=sol.iterations)
         T_wf = kf.T_wc @ T_kf.cpu().numpy()
         if min(match_frac, unique_frac) >= cfg.keyframe_threshold:

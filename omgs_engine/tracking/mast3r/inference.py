@@ -10,7 +10,7 @@ import torch
 from ...camera import Intrinsics, Undistorter, resize_image
 from .model import Encoded, Mast3rNet, PairOutput
 
-__all__ = ["NetworkImage", "network_geometry", "prepare_image", "Mast3rInference"]
+__all__ = ["Mast3rInference", "NetworkImage", "network_geometry", "prepare_image"]
 
 
 @dataclass

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-__all__ = ["MatchResult", "iterative_projective_match", "refine_by_descriptors", "match_pointmaps"]
+__all__ = ["MatchResult", "iterative_projective_match", "match_pointmaps", "refine_by_descriptors"]
 
 
 @dataclass

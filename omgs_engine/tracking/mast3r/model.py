@@ -27,19 +27,19 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
+from torch import nn
 
 Mode = tuple[str, float, float]
 
 __all__ = [
+    "CheckpointMismatchError",
     "Mast3rArchitecture",
     "Mast3rNet",
     "PairOutput",
     "load_mast3r",
-    "save_mast3r_checkpoint",
     "parse_model_string",
-    "CheckpointMismatchError",
+    "save_mast3r_checkpoint",
 ]
 
 
@@ -152,17 +152,18 @@ def parse_model_string(model: str) -> Mast3rArchitecture:
         raise ValueError(f"cannot parse checkpoint model string {model!r}: {e}") from None
     call = tree.body
     if not isinstance(call, ast.Call) or not isinstance(call.func, ast.Name):
-        raise ValueError(f"checkpoint model string is not a constructor call: {model!r}")
+        raise ValueError(f"checkpoint model string is not a constructor call: {model!r}")  # noqa: TRY004
     if call.func.id != "AsymmetricMASt3R":
         raise ValueError(f"expected an AsymmetricMASt3R checkpoint, got {call.func.id}")
     if call.args:
         raise ValueError("positional arguments in the model string are not supported")
     kw = {k.arg: _literal(k.value) for k in call.keywords}
     # CroCoNet / AsymmetricCroCo3DStereo / AsymmetricMASt3R constructor defaults where a keyword is absent.
-    out: dict[str, Any] = dict(enc_embed_dim=768, enc_depth=12, enc_num_heads=12, dec_embed_dim=512, dec_depth=8,
-                               dec_num_heads=16, patch_size=16, mlp_ratio=4.0, img_size=(224, 224), two_confs=False,
-                               depth_mode=("exp", -math.inf, math.inf), conf_mode=("exp", 1.0, math.inf),
-                               norm_im2_in_dec=True)
+    out: dict[str, Any] = {
+        "enc_embed_dim": 768, "enc_depth": 12, "enc_num_heads": 12, "dec_embed_dim": 512, "dec_depth": 8,
+        "dec_num_heads": 16, "patch_size": 16, "mlp_ratio": 4.0, "img_size": (224, 224), "two_confs": False,
+        "depth_mode": ("exp", -math.inf, math.inf), "conf_mode": ("exp", 1.0, math.inf), "norm_im2_in_dec": True,
+    }
     pos_embed = kw.pop("pos_embed", "cosine")
     if not str(pos_embed).startswith("RoPE"):
         raise ValueError(f"only RoPE positional embeddings are supported, got pos_embed={pos_embed!r}")
@@ -308,7 +309,7 @@ class PatchEmbed(nn.Module):
 
     def forward(self, img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """img [B, 3, H, W] -> tokens [B, N, C], positions [B, N, 2] (row, column), row-major."""
-        B, _, H, W = img.shape
+        B = img.shape[0]
         x = self.proj(img)
         h, w = x.shape[-2:]
         rows = torch.arange(h, device=img.device).repeat_interleave(w)
@@ -463,7 +464,7 @@ class Encoded:
     pos: torch.Tensor
     hw: tuple[int, int]
 
-    def __getitem__(self, idx) -> "Encoded":
+    def __getitem__(self, idx) -> Encoded:
         return Encoded(self.feat[idx], self.pos[idx], self.hw)
 
 
@@ -551,7 +552,7 @@ def _read_checkpoint(path: Path) -> dict[str, Any]:
     try:
         with torch.serialization.safe_globals([argparse.Namespace]):
             ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # pickle refused (an unexpected global) or a corrupt file
+    except Exception as e:  # noqa: BLE001 -- refused pickle (an unexpected global) or a corrupt file
         raise ValueError(f"cannot read MASt3R checkpoint {path} with weights_only=True: {e}") from None
     if not isinstance(ckpt, dict) or "model" not in ckpt or "args" not in ckpt:
         raise ValueError(f"{path} is not a MASt3R checkpoint (expected a dict with 'model' and 'args')")
@@ -568,13 +569,13 @@ def load_mast3r(path: str | Path, device: str | torch.device = "cpu") -> Mast3rN
     model_str = args.model if isinstance(args, argparse.Namespace) else (args.get("model") if isinstance(args, dict)
                                                                           else None)
     if not isinstance(model_str, str):
-        raise ValueError(f"{path}: checkpoint args carry no model string")
+        raise ValueError(f"{path}: checkpoint args carry no model string")  # noqa: TRY004
     arch = parse_model_string(model_str)
     with torch.device("meta"):
         shapes = Mast3rNet(arch).state_dict()
     state = ckpt["model"]
     if not isinstance(state, dict):
-        raise ValueError(f"{path}: 'model' is not a state dict")
+        raise ValueError(f"{path}: 'model' is not a state dict")  # noqa: TRY004
     # Older DUSt3R checkpoints have no second decoder and duplicate the first (as the reference loader does).
     if not any(k.startswith("dec_blocks2.") for k in state):
         state = dict(state)

@@ -15,15 +15,15 @@ import torch
 from ...lie import sim3_exp_t
 
 __all__ = [
-    "ray_dist",
-    "transform_points",
-    "huber_weight",
-    "solve_sim3_ray_dist",
     "Sim3Solution",
-    "match_fractions",
-    "fuse_pointmap",
     "constrain_to_rays",
+    "fuse_pointmap",
+    "huber_weight",
+    "match_fractions",
     "pixel_rays",
+    "ray_dist",
+    "solve_sim3_ray_dist",
+    "transform_points",
 ]
 
 

@@ -56,8 +56,8 @@ def tiny_architecture(**kw):
     """A tiny configuration of the MASt3R architecture (2 encoder and 4 decoder blocks, width 32)."""
     from omgs_engine.tracking.mast3r.model import Mast3rArchitecture
 
-    base = dict(enc_embed_dim=32, enc_depth=2, enc_num_heads=2, dec_embed_dim=32, dec_depth=4, dec_num_heads=2,
-                dpt_feature_dim=16, dpt_layer_dims=(8, 8, 16, 16), img_size=(64, 64))
+    base = {"enc_embed_dim": 32, "enc_depth": 2, "enc_num_heads": 2, "dec_embed_dim": 32, "dec_depth": 4,
+            "dec_num_heads": 2, "dpt_feature_dim": 16, "dpt_layer_dims": (8, 8, 16, 16), "img_size": (64, 64)}
     base.update(kw)
     return Mast3rArchitecture(**base)
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-
 from mast3r_scene import look_at, pointmap, to_t, world_descriptors
+
 from omgs_engine.datasets.synthetic import camera_path, make_scene, render_view, synthetic_intrinsics
 from omgs_engine.lie import inv_pose, se3_exp, so3_log
 from omgs_engine.tracking.mast3r.backend import Edge, KeyframeGraph, pooled_descriptor, retrieve

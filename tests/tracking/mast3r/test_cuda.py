@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
 from mast3r_scene import tiny_net
+
 from omgs_engine.config import OmgsConfig
 from omgs_engine.datasets.synthetic import render_sequence
 from omgs_engine.tracking import TrackStatus, make_frontend

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from mast3r_scene import tiny_net
+
 from omgs_engine.config import OmgsConfig
 from omgs_engine.datasets.synthetic import render_sequence
 from omgs_engine.lie import is_valid_pose
@@ -75,7 +75,7 @@ def test_plane_model_tracks_end_to_end(frames, plane_ckpt):
     assert (kf.intrinsics.width, kf.intrinsics.height) == (64, 48)
     assert kf.intrinsics == frames[0].intrinsics  # 64x48 needs no resize or crop
     # calibrated ray model: every point sits on its pixel's ray, at the plane's depth
-    v, u = np.mgrid[0:48, 0:64]
+    u = np.mgrid[0:48, 0:64][1]
     K = kf.intrinsics.K
     assert np.allclose(kf.points[..., 2], PLANE_DEPTH, rtol=1e-4)
     assert np.allclose(kf.points[..., 0] / kf.points[..., 2], (u - K[0, 2]) / K[0, 0], atol=1e-5)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from mast3r_scene import to_t, two_views, world_descriptors
 
-from mast3r_scene import pointmap, to_t, two_views, world_descriptors
 from omgs_engine.lie import inv_pose, se3_exp
 from omgs_engine.tracking.mast3r.matching import iterative_projective_match, match_pointmaps
 from omgs_engine.tracking.mast3r.tracker import fuse_pointmap, match_fractions, solve_sim3_ray_dist, transform_points
@@ -30,7 +30,7 @@ def views():
 
 
 def test_projective_match_recovers_true_correspondences(views):
-    fi, fj, Xi, Xj, Xj_in_i, T_ij, K = views
+    _, _, Xi, _, Xj_in_i, _, K = views
     h, w = Xi.shape[:2]
     uv, inside = _true_matches(Xj_in_i, K, h, w)
     # visible and not occluded in view i
@@ -48,7 +48,7 @@ def test_projective_match_recovers_true_correspondences(views):
 
 
 def test_full_matcher_with_noise_outliers_and_descriptors(views, rng):
-    fi, fj, Xi, Xj, Xj_in_i, T_ij, K = views
+    fi, fj, Xi, Xj, Xj_in_i, _, K = views
     h, w = Xi.shape[:2]
     uv, inside = _true_matches(Xj_in_i, K, h, w)
     Xw_i = Xi @ fi.gt_T_wc[:3, :3].T + fi.gt_T_wc[:3, 3]
@@ -75,7 +75,7 @@ def _sim3(R_xi: np.ndarray, s: float) -> np.ndarray:
 
 
 def test_gauss_newton_recovers_known_sim3(views, rng):
-    fi, fj, Xi, Xj, Xj_in_i, T_ij, K = views
+    _, _, _, Xj, Xj_in_i, T_ij, _ = views
     # keyframe k = view i; frame f = view j expressed with an unknown scale 0.7 (monocular)
     s_true = 0.7
     T_kf_true = T_ij.copy()
@@ -114,7 +114,7 @@ def test_matcher_indices_feed_gauss_newton_as_the_frontend_does(views, rng):
     """Frame f = view j (its own pointmap, unknown scale 1.3), keyframe k = view i. The network's second output is the
     keyframe's points in the frame's camera; matching gives, per keyframe pixel, a frame pixel; GN on
     (X_f[idx], X_k) recovers T_kf."""
-    fi, fj, Xi, Xj, Xj_in_i, T_ij, K = views
+    _, _, Xi, Xj, _, T_ij, _ = views
     h, w = Xi.shape[:2]
     s = 1.3
     T_ji = inv_pose(T_ij)

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 import torch
-
 from mast3r_scene import tiny_architecture, tiny_net
+
 from omgs_engine.camera import Intrinsics
 from omgs_engine.tracking.mast3r.inference import network_geometry, prepare_image
 from omgs_engine.tracking.mast3r.model import (
@@ -52,7 +52,7 @@ def test_official_architecture_key_layout():
     }
     for k, shape in expect.items():
         assert tuple(sd[k].shape) == shape, k
-    assert not any(k.startswith("enc_blocks.24") or k.startswith("dec_blocks.12") for k in sd)
+    assert not any(k.startswith(("enc_blocks.24", "dec_blocks.12")) for k in sd)
     # the DPT projections are stored under both names, like the checkpoint
     assert sum(k.endswith("_rn.weight") for k in sd) == 8
     n_params = sum(v.numel() for k, v in sd.items() if ".layer_rn." not in k)
