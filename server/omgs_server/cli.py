@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     import uvicorn
 
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=args.log_level,
-                ws="websockets", ws_max_size=settings.hard_message_bytes, ws_per_message_deflate=False,
+                ws="websockets-sansio", ws_max_size=settings.hard_message_bytes, ws_per_message_deflate=False,
                 timeout_graceful_shutdown=10)
     return 0
 

@@ -102,6 +102,7 @@ class Session:
         self._on_answer = on_answer
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"omgs-session-{session_id[:6]}")
         self._checkpointed = 0
+        self._ckpt_queued = False
         self.stream_lock = threading.Lock()  # one stream at a time
         self._count_lock = threading.Lock()
         self.deleted = False
@@ -130,12 +131,16 @@ class Session:
 
         t0 = time.monotonic()
         try:
+            start = 0
             ck = self.store.latest_checkpoint()
             if ck is not None:
-                start, path = ck
-                self.system = SlamSystem.restore(path, self.cfg, device=self.device)
-            else:
-                start = 0
+                try:
+                    self.system = SlamSystem.restore(ck[1], self.cfg, device=self.device)
+                    start = ck[0]
+                except Exception:  # the frame log is the source of truth: replay it all
+                    log.exception("session %s: checkpoint %s unusable; replaying every stored frame", self.id,
+                                  ck[1].name)
+            if self.system is None:
                 self.system = SlamSystem(self.cfg, device=self.device)
             replayed = 0
             for idx, seq, raw in self.store.frames_from(start):
@@ -201,8 +206,9 @@ class Session:
             self.store.record(seq, "pose", ans.data, frame_index=self.frames_pushed, message=raw)
             self.frames_pushed += 1
             self._answered(seq, "pose")
-            if self.frames_pushed - self._checkpointed >= self.settings.checkpoint_every:
-                self.submit(self.checkpoint)  # after this answer goes out
+            if self.frames_pushed - self._checkpointed >= self.settings.checkpoint_every and not self._ckpt_queued:
+                self._ckpt_queued = True
+                self.submit(self.checkpoint)  # runs after this answer goes out
         except FrameError as exc:
             ans = error_answer(seq, exc.code, exc.message)
             ans.received = received
@@ -238,6 +244,7 @@ class Session:
 
     def checkpoint(self) -> None:
         """Worker thread: engine checkpoint covering every frame pushed so far (atomic rename)."""
+        self._ckpt_queued = False
         if self.system is None or self.state == "failed" or self.frames_pushed == self._checkpointed:
             return
         n = self.frames_pushed

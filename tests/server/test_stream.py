@@ -81,8 +81,7 @@ def test_bad_messages_get_errors_and_the_session_goes_on(make_client):
             (frame_msg(4, img, intrinsics=[-5.0, 260.0, 160.0, 120.0]), 4, "invalid_intrinsics"),
             (frame_msg(5, img, intrinsics=[float("nan"), 260.0, 160.0, 120.0]), 5, "invalid_intrinsics"),
             (frame_msg(6, img), 6, "pose"),
-            (frame_msg(6, img), 6, "pose"),  # duplicate of an answered seq: the stored answer again
-            (frame_msg(4, img), 4, "invalid_intrinsics"),  # stored error again
+            (frame_msg(6, img), 6, "non_monotonic_seq"),  # still in flight (or, once answered, its stored answer)
             (frame_msg(7, jpeg(160, 120)), 7, "resolution_changed"),
             (frame_msg(8, big), 8, "image_too_large"),
             (frame_msg(9, img, ts=float("inf")), 9, "bad_message"),
@@ -96,12 +95,16 @@ def test_bad_messages_get_errors_and_the_session_goes_on(make_client):
         answers, done = _answers_until_done(ws)
     want = [(seq, code) for _, seq, code in sent] + [(None, "bad_message")]
     got = [(a.get("seq"), a["type"] if a["type"] == "pose" else a["code"]) for a in answers]
+    if (6, "non_monotonic_seq") not in got:  # the first seq-6 frame was answered before its copy was read
+        want[want.index((6, "non_monotonic_seq"))] = (6, "pose")
     assert sorted(got, key=str) == sorted(want, key=str)
-    by_seq = {}
-    for a in answers:
-        if a["type"] == "pose":
-            by_seq.setdefault(a["seq"], []).append(a)
-    assert by_seq[6][0] == by_seq[6][1]  # identical resend
+    first = {a["seq"]: a for a in answers if a.get("seq") is not None and a.get("code") != "non_monotonic_seq"}
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:  # reconnect, resend answered seqs
+        assert unpack(ws.receive_bytes())["next_seq"] == 12
+        ws.send_bytes(frame_msg(6, img))
+        ws.send_bytes(frame_msg(8, img))
+        assert unpack(ws.receive_bytes()) == first[6]
+        assert unpack(ws.receive_bytes()) == first[8]
     assert done["frames_tracked"] >= 2 and done["next_seq"] == 12
 
 

@@ -1,0 +1,243 @@
+"""Integration: a real ``omgs-server`` process (CPU mode, real SlamSystem) on a free loopback port, driven with plain
+httpx and websockets (not the SDK): stream a synthetic sequence, render, query, export, finalize, bad input, and a
+kill -9 in the middle of a stream followed by a restart and a reconnect."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import cv2
+import httpx
+import msgpack
+import numpy as np
+import pytest
+from websockets.sync.client import connect
+
+from .live_server import ServerProcess
+
+KEY = "integration-key"
+W, H, N = 160, 120, 30
+# keeps CPU mapping cheap: few Gaussians, few iterations
+CHEAP = {"mapping": {"iterations_per_keyframe": 2, "final_iterations": 2, "pixel_stride": 4},
+         "semantics": {"sample_pixels": 256}}
+
+
+@pytest.fixture(scope="module")
+def frames():
+    from omgs_engine.datasets.synthetic import render_sequence
+
+    out = []
+    for f in render_sequence(0, frames=N, width=W, height=H):
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(f.image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 92])
+        assert ok
+        out.append((f.timestamp, buf.tobytes()))
+    K = f.intrinsics
+    return out, {"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy, "width": K.width, "height": K.height}
+
+
+def _msg(seq: int, ts: float, image: bytes, **extra) -> bytes:
+    return msgpack.packb({"type": "frame", "seq": seq, "timestamp": ts, "image": image, **extra}, use_bin_type=True)
+
+
+def _create(srv: ServerProcess, K: dict, **body) -> str:
+    r = httpx.post(srv.url + "/v1/sessions", json={"intrinsics": K, "config": CHEAP, **body}, headers=srv.headers,
+                   timeout=60)
+    assert r.status_code == 201, r.text
+    return r.json()["session_id"]
+
+
+def _stream(srv: ServerProcess, sid: str, messages: list[tuple[int, bytes]], end: bool = True,
+            stop_after: int | None = None, on_stop=None):
+    """Send with the announced window; returns (hello, answers in arrival order, done or None).
+
+    ``stop_after``: once that many answers arrived, call ``on_stop()`` (e.g. kill -9 the server) and return."""
+    answers: list[dict] = []
+    done = None
+    with connect(f"{srv.ws_url}/v1/sessions/{sid}/stream", additional_headers=srv.headers, max_size=None,
+                 open_timeout=30, close_timeout=5) as ws:
+        hello = msgpack.unpackb(ws.recv(timeout=30))
+        assert hello["type"] == "hello"
+        window = hello["window"]
+        pending = 0
+        i = 0
+        try:
+            while i < len(messages) or pending:
+                while i < len(messages) and pending < window:
+                    ws.send(messages[i][1])
+                    i += 1
+                    pending += 1
+                m = msgpack.unpackb(ws.recv(timeout=120))
+                answers.append(m)
+                pending -= 1
+                if stop_after is not None and len(answers) >= stop_after:
+                    on_stop()
+                    return hello, answers, None
+            if end:
+                ws.send(msgpack.packb({"type": "end"}))
+                while True:
+                    m = msgpack.unpackb(ws.recv(timeout=120))
+                    if m["type"] == "done":
+                        done = m
+                        break
+                    answers.append(m)
+        except Exception:
+            if on_stop is None:
+                raise
+    return hello, answers, done
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    d = tmp_path_factory.mktemp("omgs")
+    srv = ServerProcess(d / "data", KEY, env={"OMGS_MAX_MESSAGE_BYTES": "300000", "OMGS_MAX_IMAGE_SIDE": "1024"})
+    srv.start()
+    yield srv
+    srv.stop()
+
+
+def test_stream_render_query_export_finalize(server, frames):
+    seq_frames, K = frames
+    sid = _create(server, K, name="synthetic")
+    hello, answers, done = _stream(server, sid, [(i, _msg(i, ts, img)) for i, (ts, img) in enumerate(seq_frames)])
+    assert hello["next_seq"] == 0
+    assert [a["seq"] for a in answers] == list(range(N)), "exactly one answer per seq, in order"
+    assert all(a["type"] == "pose" for a in answers), [a for a in answers if a["type"] != "pose"][:3]
+    posed = [a for a in answers if a["T_wc"] is not None]
+    assert len(posed) >= N // 2, "the CPU frontend tracks the synthetic sequence"
+    for a in posed:
+        T = np.array(a["T_wc"]).reshape(4, 4)
+        assert np.allclose(T[3], [0, 0, 0, 1]) and abs(np.linalg.det(T[:3, :3]) - 1) < 1e-3
+    assert done["frames_received"] == N and done["frames_tracked"] == len(posed) and done["next_seq"] == N
+
+    h = server.headers
+    info = httpx.get(f"{server.url}/v1/sessions/{sid}", headers=h).json()
+    assert info["state"] == "active" and info["frames_tracked"] == len(posed) and info["keyframes"] >= 1
+    T_last = posed[-1]["T_wc"]
+    for output, channels in (("rgb", 3), ("depth", 1), ("features", 3)):
+        r = httpx.post(f"{server.url}/v1/sessions/{sid}/render", headers=h, timeout=120,
+                       json={"T_wc": T_last, "width": W, "height": H, "output": output})
+        assert r.status_code == 200 and r.headers["content-type"] == "image/png", r.text
+        img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_UNCHANGED)
+        assert img.shape[:2] == (H, W) and (img.ndim == 2) == (channels == 1)
+        if output == "depth":
+            assert img.dtype == np.uint16 and (img > 0).mean() > 0.2, "the map covers the last view"
+        if output == "rgb":
+            assert img.std() > 5, "not a blank render"
+    r = httpx.post(f"{server.url}/v1/sessions/{sid}/render", headers=h, timeout=60,
+                   json={"T_wc": T_last, "width": W, "height": H, "output": "relevancy", "text": "chair"})
+    assert r.status_code == 409 and r.json()["detail"]["code"] == "text_queries_unavailable"
+
+    r = httpx.post(f"{server.url}/v1/sessions/{sid}/query", headers=h, timeout=120,
+                   json={"point": {"T_wc": T_last, "x": W // 2, "y": H // 2, "scale": 1},
+                         "view": {"T_wc": T_last, "width": W, "height": H}})
+    assert r.status_code == 200, r.text
+    q = r.json()
+    assert q["count"] > 0 and len(q["centroid"]) == 3 and q["mask_width"] == W and q["mask_pixels"] > 0
+    assert all(lo <= c <= hi for lo, c, hi in zip(q["bbox_min"], q["centroid"], q["bbox_max"]))
+    r = httpx.post(f"{server.url}/v1/sessions/{sid}/query", headers=h, json={"text": "chair"}, timeout=60)
+    assert r.status_code == 409 and r.json()["detail"]["code"] == "text_queries_unavailable"
+
+    traj = httpx.get(f"{server.url}/v1/sessions/{sid}/trajectory?format=tum", headers=h).text.strip().splitlines()
+    assert len(traj) == len(posed)
+    assert all(len(line.split()) == 8 for line in traj)
+
+    r = httpx.post(f"{server.url}/v1/sessions/{sid}/finalize", headers=h, timeout=600)
+    assert r.status_code == 200, r.text
+    assert r.json()["state"] == "ready"
+
+    from plyfile import PlyData
+
+    r = httpx.get(f"{server.url}/v1/sessions/{sid}/map?format=ply", headers=h, timeout=120)
+    assert r.status_code == 200, r.text
+    ply = PlyData.read(io.BytesIO(r.content))
+    v = ply["vertex"]
+    names = {p.name for p in v.properties}
+    assert {"x", "y", "z", "opacity", "scale_0", "rot_0", "f_dc_0"} <= names
+    assert v.count == r_gaussians(server, sid) and v.count > 0
+    assert np.isfinite(np.asarray(v["x"])).all()
+
+    metrics = httpx.get(server.url + "/metrics", headers=h).text
+    assert 'omgs_frames_total{kind="pose"} 30.0' in metrics
+    assert "omgs_pose_latency_seconds_bucket" in metrics and "omgs_gaussians{" in metrics
+
+
+def r_gaussians(server, sid) -> int:
+    return httpx.get(f"{server.url}/v1/sessions/{sid}", headers=server.headers).json()["gaussians"]
+
+
+def test_bad_input_keeps_the_session_alive(server, frames):
+    seq_frames, K = frames
+    sid = _create(server, K)
+    good = [img for _, img in seq_frames]
+    ok = cv2.imencode(".png", np.zeros((1100, 1100, 3), np.uint8))[1].tobytes()  # 1100 px > 1024 limit
+    cases = [
+        (0, _msg(0, 0.0, good[0]), "pose"),
+        (1, _msg(1, 0.1, b"\xff\xd8\xff\xdb corrupt jpeg"), "corrupt_image"),
+        (2, _msg(2, 0.2, good[1], intrinsics=[0.0, K["fy"], K["cx"], K["cy"]]), "invalid_intrinsics"),
+        (3, _msg(3, 0.3, good[1], intrinsics=[-1.0, K["fy"], K["cx"], K["cy"]]), "invalid_intrinsics"),
+        (4, _msg(4, 0.4, good[1], intrinsics=[math.nan, K["fy"], K["cx"], K["cy"]]), "invalid_intrinsics"),
+        (5, msgpack.packb({"type": "frame", "seq": 5, "image": good[1]}), "bad_message"),  # no timestamp
+        (6, msgpack.packb({"type": "frame", "seq": 6, "timestamp": 0.6, "image": "text"}), "bad_message"),
+        (7, _msg(7, 0.7, ok), "resolution_too_large"),
+        (8, _msg(8, 0.8, b"\0" * 400_000), "message_too_large"),
+        (None, b"\x93\x01", "bad_message"),  # msgpack, but not a map
+        (None, b"\xc1", "bad_message"),  # not msgpack
+        (9, _msg(9, 0.9, good[1]), "pose"),
+        (10, _msg(10, 1.0, good[2]), "pose"),
+    ]
+    hello, answers, done = _stream(server, sid, [(s or -1, m) for s, m, _ in cases])
+    got = [(a.get("seq"), a["type"] if a["type"] == "pose" else a["code"]) for a in answers]
+    assert sorted(got, key=str) == sorted([(s, c) for s, _, c in cases], key=str)
+    assert done["frames_rejected"] == 8 and done["next_seq"] == 11
+    # a reconnect resending answered seqs gets the stored answers again; a gap seq below the highest is refused
+    first = {a["seq"]: a for a in answers if a.get("seq") is not None}
+    _, again, done2 = _stream(server, sid, [(9, _msg(9, 0.9, good[1])), (4, _msg(4, 0.4, good[1]))])
+    assert again == [first[9], first[4]]
+    assert done2["frames_received"] == done["frames_received"]
+    assert httpx.get(f"{server.url}/v1/sessions/{sid}", headers=server.headers).json()["state"] == "active"
+    # render limits and a bad pose over REST
+    r = httpx.post(f"{server.url}/v1/sessions/{sid}/render", headers=server.headers,
+                   json={"T_wc": [1.0] * 16, "width": W, "height": H})
+    assert r.status_code == 422 and r.json()["detail"]["code"] == "invalid_pose"
+    r = httpx.post(f"{server.url}/v1/sessions/{sid}/render", headers=server.headers,
+                   json={"T_wc": np.eye(4).ravel().tolist(), "width": 100000, "height": H})
+    assert r.status_code == 422 and r.json()["detail"]["code"] == "render_too_large"
+    # no key, wrong key
+    assert httpx.get(f"{server.url}/v1/sessions/{sid}").status_code == 401
+    r = httpx.get(f"{server.url}/v1/sessions/{sid}", headers={"Authorization": "Bearer other"})
+    assert r.status_code == 401 and r.json()["detail"]["code"] == "unauthorized"
+
+
+def test_kill9_restart_reconnect_nothing_acknowledged_is_lost(tmp_path, frames):
+    seq_frames, K = frames
+    srv = ServerProcess(tmp_path / "data", KEY, env={"OMGS_CHECKPOINT_EVERY": "8", "OMGS_UPLOAD_WINDOW": "4"})
+    srv.start()
+    try:
+        sid = _create(srv, K)
+        msgs = [(i, _msg(i, ts, img)) for i, (ts, img) in enumerate(seq_frames)]
+        _, acked, _ = _stream(srv, sid, msgs, stop_after=18, on_stop=srv.kill9)
+        assert srv.proc is None and [a["seq"] for a in acked] == list(range(18))
+
+        srv.start()  # same data dir, same port
+        listed = httpx.get(srv.url + "/v1/sessions", headers=srv.headers).json()["sessions"]
+        assert [s["session_id"] for s in listed] == [sid]
+        info = listed[0]
+        assert info["next_seq"] >= 18, "every acknowledged frame is stored"
+        resume = 18  # the client goes on from its own next unacknowledged seq; the server may have answered more
+        hello, answers, done = _stream(srv, sid, msgs[resume:])
+        assert hello["next_seq"] == info["next_seq"]
+        assert [a["seq"] for a in answers] == list(range(resume, N))
+        assert all(a["type"] == "pose" for a in answers)
+        assert done["frames_received"] == N and done["next_seq"] == N
+
+        # every acknowledged answer is still there: resending those seqs gives the identical stored answers
+        _, again, _ = _stream(srv, sid, msgs[:18])
+        assert again == acked
+        traj = httpx.get(f"{srv.url}/v1/sessions/{sid}/trajectory", headers=srv.headers).text.strip().splitlines()
+        posed = [a for a in acked + answers if a["type"] == "pose" and a["T_wc"] is not None]
+        assert len(traj) >= len(posed) - 2  # replay re-tracks the same frames (the classical frontend may re-init)
+        r = httpx.post(f"{srv.url}/v1/sessions/{sid}/finalize", headers=srv.headers, timeout=600)
+        assert r.status_code == 200 and r.json()["state"] == "ready", r.text
+    finally:
+        srv.stop()
