@@ -142,3 +142,38 @@ def test_supersampling_keeps_exact_geometry():
         assert 0 < diff.mean() < 20  # smoother, same picture
     with pytest.raises(ValueError, match="odd"):
         render_sequence(0, frames=1, width=16, height=16, supersample=2)
+
+
+def test_depth_back_projects_onto_the_analytic_surfaces(seq):
+    """Known answer: back-projected floor pixels lie at z = 0, ceiling at the room height, walls on their planes,
+    spheres on their surface."""
+    f, T, k = seq[5], seq.poses[5], seq.intrinsics
+    h, w = f.depth.shape
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    z = f.depth.astype(np.float64)
+    pc = np.stack([(u - k.cx) / k.fx * z, (v - k.cy) / k.fy * z, z], -1).reshape(-1, 3)
+    pw = pc @ T[:3, :3].T + T[:3, 3]
+    inst = f.instances.ravel()
+    sc = seq.scene
+    tol = 1e-4 * z.max()  # float32 depth
+    assert np.abs(pw[inst == 0, 2]).max() < tol
+    if (inst == 1).any():
+        assert np.abs(pw[inst == 1, 2] - sc.room_height).max() < tol
+    for wall, (axis, sign) in {2: (0, -1), 3: (0, 1), 4: (1, -1), 5: (1, 1)}.items():
+        if (inst == wall).any():
+            assert np.abs(pw[inst == wall, axis] - sign * sc.room_half[axis]).max() < tol
+    for obj in sc.objects:
+        m = inst == obj.instance_id
+        if not m.any():
+            continue
+        rel = pw[m] - obj.center
+        if obj.shape == "sphere":
+            assert np.abs(np.linalg.norm(rel, axis=1) - obj.half[0]).max() < tol
+        elif obj.shape == "box":  # on a face: the largest normalised local coordinate is 1
+            c, s_ = np.cos(obj.yaw), np.sin(obj.yaw)
+            local = rel @ np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]])
+            assert np.abs(np.abs(local / obj.half).max(axis=1) - 1).max() < tol / obj.half.min()
+        else:  # on the side (radius r) or a cap (|z| = half height)
+            side = np.abs(np.hypot(rel[:, 0], rel[:, 1]) - obj.half[0])
+            cap = np.abs(np.abs(rel[:, 2]) - obj.half[2])
+            assert np.minimum(side, cap).max() < tol
