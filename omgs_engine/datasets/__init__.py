@@ -13,7 +13,16 @@ from urllib.parse import parse_qsl
 
 from .base import Dataset, RawFrame, parse_size
 
-__all__ = ["KINDS", "Dataset", "RawFrame", "open_dataset", "parse_size"]
+__all__ = ["LICENCES", "KINDS", "Dataset", "RawFrame", "open_dataset", "parse_size"]
+
+# Terms under which the public datasets are distributed (summaries; read the originals before use).
+LICENCES: dict[str, str] = {
+    "tum": "TUM RGB-D: Creative Commons Attribution 4.0 (CC BY 4.0)",
+    "7scenes": "Microsoft 7-Scenes: Microsoft Research licence, non-commercial research use",
+    "replica": "Replica (Meta): Replica dataset research terms, non-commercial; NICE-SLAM renders follow them",
+    "scannet": "ScanNet: ScanNet Terms of Use, non-commercial research, requires a signed agreement",
+    "synthetic": "omgs synthetic scenes: generated locally, no third-party content",
+}
 
 KINDS = ("tum", "7scenes", "replica", "scannet", "video", "images", "synthetic")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")

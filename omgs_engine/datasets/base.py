@@ -59,6 +59,8 @@ class Dataset:
     name: str = "dataset"
     class_names: list[str] | None = None
     has_depth: bool = False
+    intrinsics_guessed: bool = False  # True when no calibration was found (image folders, videos)
+    intrinsics_note: str = ""
 
     def __init__(
         self,
