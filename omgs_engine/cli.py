@@ -48,6 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=60)
     p.add_argument("--size", default="320x240", help="WxH")
     p.add_argument("--objects", type=int, default=6)
+    p.add_argument("--supersample", type=int, default=1, help="odd rays per pixel side for antialiased RGB")
     p.add_argument("--out", required=True)
     p.set_defaults(_handler="omgs_engine.datasets.synthetic:cmd_synth")
 
