@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from collections import OrderedDict
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -408,20 +409,45 @@ def camera_path(seed: int, frames: int, scene: Scene, fps: float = 30.0) -> np.n
 
 
 class SyntheticSequence(Dataset):
-    """A rendered synthetic sequence held in memory; every frame has depth, labels, instances and GT pose."""
+    """A rendered synthetic sequence; every frame has depth, labels, instances and GT pose.
+
+    Frames are rendered once and held in memory: all up front when the sequence has at most ``EAGER_PIXELS`` pixels
+    in total, otherwise on first access with the ``CACHE_FRAMES`` most recently used kept (same pixels either way).
+    """
 
     has_depth = True
+    EAGER_PIXELS = 24_000_000  # e.g. 300 frames at 320x240
+    CACHE_FRAMES = 64
 
-    def __init__(self, seed: int, scene: Scene, intrinsics: Intrinsics, poses: np.ndarray,
-                 views: list[RenderedView], fps: float = 30.0):
-        super().__init__(intrinsics, len(views))
+    def __init__(self, seed: int, scene: Scene, intrinsics: Intrinsics, poses: np.ndarray, *, supersample: int = 1,
+                 fps: float = 30.0, eager: bool | None = None):
+        super().__init__(intrinsics, len(poses))
         self.name = f"synthetic:{seed}"
         self.seed = seed
         self.scene = scene
         self.fps = fps
+        self.supersample = supersample
         self.class_names = list(CLASS_NAMES)
         self.poses = poses
-        self._views = views
+        self.eager = eager if eager is not None else len(poses) * intrinsics.width * intrinsics.height <= self.EAGER_PIXELS
+        self._views: OrderedDict[int, RenderedView] = OrderedDict()
+        if self.eager:
+            for r in range(len(poses)):
+                self._views[r] = self._render(r)
+
+    def _render(self, r: int) -> RenderedView:
+        return render_view_antialiased(self.scene, self.poses[r], self.native_intrinsics, self.supersample)
+
+    def view(self, r: int) -> RenderedView:
+        """The rendered view of raw frame ``r`` (rendered now if not held)."""
+        v = self._views.get(r)
+        if v is None:
+            v = self._views[r] = self._render(r)
+            if not self.eager and len(self._views) > self.CACHE_FRAMES:
+                self._views.popitem(last=False)
+        elif not self.eager:
+            self._views.move_to_end(r)
+        return v
 
     def _raw_timestamp(self, r: int) -> float:
         return r / self.fps
@@ -430,7 +456,7 @@ class SyntheticSequence(Dataset):
         return self.poses[r]
 
     def _raw_read(self, r: int) -> RawFrame:
-        v = self._views[r]
+        v = self.view(r)
         return RawFrame(v.image, v.depth, v.labels, v.instances)
 
 
@@ -466,8 +492,9 @@ def render_sequence(seed: int, frames: int = 60, width: int = 320, height: int =
     scene = make_scene(seed, n_objects)
     K = synthetic_intrinsics(width, height)
     poses = camera_path(seed, frames, scene)
-    views = [render_view_antialiased(scene, T, K, supersample) for T in poses]
-    return SyntheticSequence(seed, scene, K, poses, views)
+    if supersample < 1 or supersample % 2 == 0:
+        raise ValueError(f"supersample must be an odd number >= 1, got {supersample}")
+    return SyntheticSequence(seed, scene, K, poses, supersample=supersample)
 
 
 def write_tum(seq: Dataset, out_dir: str | Path) -> Path:

@@ -177,3 +177,17 @@ def test_depth_back_projects_onto_the_analytic_surfaces(seq):
             side = np.abs(np.hypot(rel[:, 0], rel[:, 1]) - obj.half[0])
             cap = np.abs(np.abs(rel[:, 2]) - obj.half[2])
             assert np.minimum(side, cap).max() < tol
+
+
+def test_lazy_rendering_gives_the_same_frames(monkeypatch):
+    from omgs_engine.datasets.synthetic import SyntheticSequence
+
+    eager = render_sequence(6, frames=5, width=40, height=30, n_objects=2)
+    monkeypatch.setattr(SyntheticSequence, "EAGER_PIXELS", 0)
+    monkeypatch.setattr(SyntheticSequence, "CACHE_FRAMES", 2)
+    lazy = render_sequence(6, frames=5, width=40, height=30, n_objects=2)
+    assert eager.eager and not lazy.eager and len(lazy._views) == 0
+    for i in (4, 0, 2, 4):
+        np.testing.assert_array_equal(lazy[i].image, eager[i].image)
+        np.testing.assert_array_equal(lazy[i].labels, eager[i].labels)
+    assert len(lazy._views) == 2
