@@ -191,3 +191,25 @@ def test_lazy_rendering_gives_the_same_frames(monkeypatch):
         np.testing.assert_array_equal(lazy[i].image, eager[i].image)
         np.testing.assert_array_equal(lazy[i].labels, eager[i].labels)
     assert len(lazy._views) == 2
+
+
+def test_klt_flow_agrees_with_ground_truth_motion(seq):
+    """The texture carries trackable signal: pyramidal KLT between consecutive frames follows the GT flow."""
+    import cv2
+
+    a, b = seq[10], seq[11]
+    g0 = cv2.cvtColor(a.image, cv2.COLOR_RGB2GRAY)
+    g1 = cv2.cvtColor(b.image, cv2.COLOR_RGB2GRAY)
+    pts = cv2.goodFeaturesToTrack(g0, 300, 0.01, 5).reshape(-1, 2)
+    nxt, st, _ = cv2.calcOpticalFlowPyrLK(g0, g1, pts.astype(np.float32), None, winSize=(15, 15), maxLevel=2)
+    k = seq.intrinsics
+    ui, vi = np.round(pts[:, 0]).astype(int), np.round(pts[:, 1]).astype(int)
+    z = a.depth[vi, ui].astype(np.float64)
+    pc = np.stack([(pts[:, 0] - k.cx) / k.fx * z, (pts[:, 1] - k.cy) / k.fy * z, z, np.ones_like(z)], axis=1)
+    pj = (inv_pose(seq.poses[11]) @ seq.poses[10] @ pc.T).T
+    gt = np.stack([k.fx * pj[:, 0] / pj[:, 2] + k.cx, k.fy * pj[:, 1] / pj[:, 2] + k.cy], axis=1)
+    ok = st.ravel() == 1
+    assert ok.mean() > 0.8
+    err = np.linalg.norm(nxt[ok] - gt[ok], axis=1)
+    assert np.median(err) < 0.5, np.median(err)  # measured ~0.1 px at 160x120
+    assert np.median(np.linalg.norm(gt - pts, axis=1)) > 0.3  # the camera really moves between frames
