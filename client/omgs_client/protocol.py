@@ -151,9 +151,13 @@ class SessionCreate(_Wire):
 
 
 class StageTiming(BaseModel):
+    """Engine stage timings in milliseconds (p50 / p95 over a recent window, when the engine gives them)."""
+
     count: int
     mean: float
     last: float
+    p50: Optional[float] = None
+    p95: Optional[float] = None
 
 
 class SessionInfo(BaseModel):

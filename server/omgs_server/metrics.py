@@ -49,6 +49,9 @@ class Metrics:
                               ["kind"], registry=self.registry)
         self.latency = Histogram("omgs_pose_latency_seconds", "frame received -> pose answer sent",
                                  buckets=LATENCY_BUCKETS, registry=self.registry)
+        self.push = Histogram("omgs_engine_push_seconds", "time inside SlamSystem.push per tracked frame (the rest "
+                              "of the pose latency is the server: queueing, decoding, storage, sending)",
+                              buckets=LATENCY_BUCKETS, registry=self.registry)
         self.streams = Gauge("omgs_streams", "connected WebSocket streams", registry=self.registry)
 
     def watch(self, manager: "SessionManager") -> None:
@@ -60,3 +63,5 @@ class Metrics:
         self.frames.labels(ans.kind).inc()
         if ans.kind == "pose" and ans.received is not None:
             self.latency.observe(time.monotonic() - ans.received)
+            if ans.push_seconds is not None:
+                self.push.observe(ans.push_seconds)

@@ -47,6 +47,7 @@ class Answer:
     kind: str
     data: bytes
     received: float | None = None
+    push_seconds: float | None = None  # time inside SlamSystem.push (pose answers)
 
 
 def pack(msg: P.BaseModel) -> bytes:
@@ -103,6 +104,7 @@ class Session:
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"omgs-session-{session_id[:6]}")
         self._checkpointed = 0
         self._ckpt_queued = False
+        self._next_ckpt_try = 0
         self.stream_lock = threading.Lock()  # one stream at a time
         self._count_lock = threading.Lock()
         self.deleted = False
@@ -186,14 +188,16 @@ class Session:
                 raise FrameError("session_finalized", "the session is finalized and takes no more frames")
             assert self.system is not None
             frame = self._to_frame(msg, self.frames_pushed)
+            t_push = time.perf_counter()
             try:
                 result = self.system.push(frame)
             except ValueError as exc:
                 raise FrameError("frame_rejected", str(exc)) from None
+            t_push = time.perf_counter() - t_push
             T = None if result.T_wc is None else [float(v) for v in np.asarray(result.T_wc, np.float64).reshape(-1)]
             ans = Answer(seq, "pose", pack(P.PoseAnswer(seq=seq, timestamp=msg.timestamp, T_wc=T,
                                                         status=result.status.value, keyframe=result.is_keyframe)),
-                         received)
+                         received, t_push)
             if self.first_size is None:
                 self.first_size = (frame.intrinsics.width, frame.intrinsics.height)
                 k = frame.intrinsics
@@ -206,7 +210,8 @@ class Session:
             self.store.record(seq, "pose", ans.data, frame_index=self.frames_pushed, message=raw)
             self.frames_pushed += 1
             self._answered(seq, "pose")
-            if self.frames_pushed - self._checkpointed >= self.settings.checkpoint_every and not self._ckpt_queued:
+            if (self.frames_pushed - self._checkpointed >= self.settings.checkpoint_every
+                    and self.frames_pushed >= self._next_ckpt_try and not self._ckpt_queued):
                 self._ckpt_queued = True
                 self.submit(self.checkpoint)  # runs after this answer goes out
         except FrameError as exc:
@@ -242,10 +247,17 @@ class Session:
         self._answered(seq, "skipped")
         return ans
 
-    def checkpoint(self) -> None:
-        """Worker thread: engine checkpoint covering every frame pushed so far (atomic rename)."""
+    def checkpoint(self, force: bool = False) -> None:
+        """Worker thread: engine checkpoint covering every frame pushed so far (atomic rename).
+
+        The engine's checkpoint waits for its mapping queue to drain, which on a CPU can take long; unless ``force``d,
+        a checkpoint is postponed while the mapper is busy (tracking must not stall; the frame log already holds
+        everything acknowledged, a restore replays what no checkpoint covers)."""
         self._ckpt_queued = False
-        if self.system is None or self.state == "failed" or self.frames_pushed == self._checkpointed:
+        if self.system is None or self.state == "failed" or self.deleted or self.frames_pushed == self._checkpointed:
+            return
+        if not force and not self.system.wait_idle(timeout=0.0):
+            self._next_ckpt_try = self.frames_pushed + max(1, self.settings.checkpoint_every // 10)
             return
         n = self.frames_pushed
         t0 = time.monotonic()
@@ -270,8 +282,8 @@ class Session:
             self._finalized = True
             self.state = "ready"
             self.store.set_meta(state="ready")
-        self._checkpointed = -1  # force a checkpoint holding the refined map
-        self.checkpoint()
+        self._checkpointed = -1  # a checkpoint holding the refined map (the engine is idle after finish)
+        self.checkpoint(force=True)
 
     def close(self, remove: bool = False) -> None:
         """Stop the engine threads and close the store (on the worker, after queued work)."""
@@ -298,8 +310,8 @@ class Session:
 
     def info(self) -> P.SessionInfo:
         st = self.engine_status()
-        timings = {k: P.StageTiming(count=int(v.get("count", 0)), mean=float(v.get("mean", 0.0)),
-                                    last=float(v.get("last", 0.0))) for k, v in st.get("timings_ms", {}).items()}
+        timings = {k: P.StageTiming(**{f: v[f] for f in ("count", "mean", "last", "p50", "p95") if f in v})
+                   for k, v in st.get("timings_ms", {}).items()}
         return P.SessionInfo(
             session_id=self.id, name=self.name, mode=self.mode, state=self.state, created_at=self.created_at,
             intrinsics=self.intrinsics, window=self.settings.upload_window, next_seq=self.last_answered + 1,

@@ -98,5 +98,8 @@ class FakeSlamSystem:
         s.K = None if data["K"] is None else Intrinsics.from_dict(data["K"])
         return s
 
+    def wait_idle(self, timeout=None):
+        return True
+
     def close(self):
         self.closed = True

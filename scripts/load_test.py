@@ -1,0 +1,240 @@
+"""Load test of the mapping server (prints, does not assert).
+
+K concurrent sessions stream 320x240 JPEGs at a fixed frame rate for T seconds over loopback; prints pose latency
+(client-measured: frame sent -> answer received) p50 / p99, frames skipped, errors, and the server's RSS.
+
+    .venv/bin/python scripts/load_test.py --sessions 1 --seconds 20 --fps 30 --mode live
+    .venv/bin/python scripts/load_test.py --url http://127.0.0.1:8000 --key KEY --sessions 4
+
+Without ``--url`` it starts its own ``omgs-server`` (CPU) on a free loopback port with a temporary data directory
+and stops it at the end. Frames come from the synthetic scene (``omgs_engine.datasets.synthetic``), played forward
+and backward so the camera path stays continuous however long the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import httpx
+import msgpack
+import numpy as np
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _rss_mb(pid: int) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+def _frames(n: int, width: int, height: int, quality: int) -> tuple[list[bytes], list[float]]:
+    from omgs_engine.datasets.synthetic import render_sequence
+
+    seq = list(render_sequence(0, frames=n, width=width, height=height))
+    jpgs = []
+    for f in seq:
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(f.image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+        jpgs.append(buf.tobytes())
+    K = seq[0].intrinsics
+    return jpgs, [K.fx, K.fy, K.cx, K.cy]
+
+
+async def _session(url: str, key: str, args, jpgs: list[bytes], K: list[float], stats: dict) -> None:
+    from websockets.asyncio.client import connect
+
+    headers = {"Authorization": f"Bearer {key}"}
+    body = {"name": "load", "mode": args.mode, "config": json.loads(args.config) if args.config else None,
+            "intrinsics": {"fx": K[0], "fy": K[1], "cx": K[2], "cy": K[3], "width": args.width,
+                           "height": args.height}}
+    async with httpx.AsyncClient(base_url=url, headers=headers, timeout=120) as http:
+        r = await http.post("/v1/sessions", json=body)
+        r.raise_for_status()
+        sid = r.json()["session_id"]
+    order = list(range(len(jpgs))) + list(range(len(jpgs) - 2, 0, -1))  # ping-pong
+    sent: dict[int, float] = {}
+    total = int(args.seconds * args.fps)
+    ws_url = url.replace("http", "ws", 1) + f"/v1/sessions/{sid}/stream"
+    async with connect(ws_url, additional_headers=headers, max_size=None) as ws:
+        hello = msgpack.unpackb(await ws.recv())
+        window = asyncio.Semaphore(hello["window"]) if args.mode == "upload" else None
+        got_done = asyncio.Event()
+
+        async def receive():
+            async for data in ws:
+                m = msgpack.unpackb(data)
+                now = time.perf_counter()
+                if m["type"] == "done":
+                    stats["done"].append(m)
+                    got_done.set()
+                    return
+                if window is not None:
+                    window.release()
+                stats[m["type"]] += 1
+                if m["type"] == "pose":
+                    stats["latency"].append(now - sent.pop(m["seq"]))
+                else:
+                    sent.pop(m.get("seq"), None)
+                    if m["type"] == "error":
+                        stats["error_codes"].append(m["code"])
+
+        rx = asyncio.create_task(receive())
+        t0 = time.perf_counter()
+        for seq in range(total):
+            if window is not None:
+                await window.acquire()
+            else:
+                delay = t0 + seq / args.fps - time.perf_counter()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+            i = order[seq % len(order)]
+            sent[seq] = time.perf_counter()
+            await ws.send(msgpack.packb({"type": "frame", "seq": seq, "timestamp": seq / args.fps,
+                                         "image": jpgs[i]}, use_bin_type=True))
+            stats["sent"] += 1
+        stats["send_seconds"].append(time.perf_counter() - t0)
+        await ws.send(msgpack.packb({"type": "end"}))
+        await asyncio.wait_for(got_done.wait(), timeout=600)
+        await rx
+    if not args.keep:
+        async with httpx.AsyncClient(base_url=url, headers=headers, timeout=120) as http:
+            await http.delete(f"/v1/sessions/{sid}")
+
+
+async def _run(url: str, key: str, args, jpgs, K, pid: int | None) -> dict:
+    stats = {"sent": 0, "pose": 0, "skipped": 0, "error": 0, "latency": [], "error_codes": [], "done": [],
+             "send_seconds": [], "rss_mb": []}
+
+    async def sample_rss():
+        while True:
+            if pid is not None:
+                r = _rss_mb(pid)
+                if r is not None:
+                    stats["rss_mb"].append(r)
+            await asyncio.sleep(0.5)
+
+    sampler = asyncio.create_task(sample_rss())
+    try:
+        await asyncio.gather(*[_session(url, key, args, jpgs, K, stats) for _ in range(args.sessions)])
+    finally:
+        sampler.cancel()
+    async with httpx.AsyncClient(base_url=url, headers={"Authorization": f"Bearer {key}"}) as http:
+        text = (await http.get("/metrics")).text
+    for line in text.splitlines():
+        for name in ("omgs_pose_latency_seconds", "omgs_engine_push_seconds"):
+            for part in ("sum", "count"):
+                if line.startswith(f"{name}_{part} "):
+                    stats[f"{name}_{part}"] = float(line.split()[1])
+    return stats
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--url", help="a running server (default: start one)")
+    p.add_argument("--key", help="API key for --url")
+    p.add_argument("--sessions", type=int, default=1)
+    p.add_argument("--seconds", type=float, default=20.0)
+    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--width", type=int, default=320)
+    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--mode", choices=["live", "upload"], default="live")
+    p.add_argument("--quality", type=int, default=90, help="JPEG quality")
+    p.add_argument("--unique-frames", type=int, default=90, help="synthetic frames rendered (played ping-pong)")
+    p.add_argument("--config", default=None, help="engine config overrides for each session, JSON")
+    p.add_argument("--keep", action="store_true", help="do not delete the sessions at the end")
+    args = p.parse_args(argv)
+
+    print(f"rendering {args.unique_frames} synthetic {args.width}x{args.height} frames ...", flush=True)
+    jpgs, K = _frames(args.unique_frames, args.width, args.height, args.quality)
+    print(f"mean JPEG {np.mean([len(j) for j in jpgs]) / 1024:.1f} KiB", flush=True)
+
+    proc = None
+    tmp = None
+    url, key = args.url, args.key
+    if url is None:
+        tmp = tempfile.TemporaryDirectory(prefix="omgs-load-")
+        key = "load-test-key"
+        port = _free_port()
+        exe = Path(sys.executable).with_name("omgs-server")
+        cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "omgs_server.cli"]
+        log = open(Path(tmp.name) / "server.log", "wb")
+        proc = subprocess.Popen(cmd + ["--host", "127.0.0.1", "--port", str(port), "--device", "cpu",
+                                       "--data-dir", str(Path(tmp.name) / "data"), "--log-level", "warning"],
+                                env={**os.environ, "OMGS_API_KEYS": key,
+                                     "OMGS_MAX_SESSIONS": str(max(8, args.sessions))},
+                                stdout=log, stderr=subprocess.STDOUT)
+        url = f"http://127.0.0.1:{port}"
+        for _ in range(300):
+            try:
+                if httpx.get(url + "/healthz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.2)
+        else:
+            print("server did not start", file=sys.stderr)
+            proc.kill()
+            return 1
+    try:
+        pid = proc.pid if proc is not None else None
+        print(f"{args.sessions} session(s), {args.mode}, {args.fps:g} fps for {args.seconds:g} s -> {url}", flush=True)
+        stats = asyncio.run(_run(url, key, args, jpgs, K, pid))
+        if pid is not None:
+            r = _rss_mb(pid)
+            if r is not None:
+                stats["rss_mb"].append(r)
+    finally:
+        if proc is not None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        if tmp is not None:
+            tmp.cleanup()
+
+    lat = np.array(stats["latency"]) * 1000.0
+    print("\n== results ==")
+    print(f"frames sent {stats['sent']}  poses {stats['pose']}  skipped {stats['skipped']}  errors {stats['error']}"
+          + (f" {sorted(set(stats['error_codes']))}" if stats["error_codes"] else ""))
+    if stats["send_seconds"]:
+        print(f"achieved send rate per session: {stats['sent'] / args.sessions / max(stats['send_seconds']):.1f} fps")
+    if len(lat):
+        print(f"pose latency ms: p50 {np.percentile(lat, 50):.1f}  p90 {np.percentile(lat, 90):.1f}  "
+              f"p99 {np.percentile(lat, 99):.1f}  max {lat.max():.1f}  (n={len(lat)})")
+    if stats.get("omgs_pose_latency_seconds_count"):
+        n = stats["omgs_pose_latency_seconds_count"]
+        lat_mean = 1000 * stats["omgs_pose_latency_seconds_sum"] / n
+        push_mean = 1000 * stats.get("omgs_engine_push_seconds_sum", 0.0) / max(1.0, stats.get(
+            "omgs_engine_push_seconds_count", 1.0))
+        print(f"server side (means): frame received -> pose sent {lat_mean:.1f} ms, of which SlamSystem.push "
+              f"{push_mean:.1f} ms, server {lat_mean - push_mean:.1f} ms (queueing, decoding, storage, sending)")
+    if stats["rss_mb"]:
+        print(f"server RSS MiB: peak {max(stats['rss_mb']):.0f}  end {stats['rss_mb'][-1]:.0f}")
+    else:
+        print("server RSS: unknown (server not started by this script)")
+    for d in stats["done"]:
+        print(f"done: tracked {d['frames_tracked']}  keyframes {d['keyframes']}  gaussians {d['gaussians']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
