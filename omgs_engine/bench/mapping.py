@@ -1,0 +1,128 @@
+"""Mapping quality with ground-truth poses and GT-depth initialisation: held-out PSNR / SSIM.
+
+    python -m omgs_engine.bench.mapping --data synthetic:0 --size 160x120 --frames 60
+    python -m omgs_engine.bench.mapping --data tum:../shared/data/tum_fr1_rpy_200 --size 160x120 --frames 100
+
+Every ``--keyframe-every``-th frame is a keyframe (its GT depth back-projected is its pointmap, GT pose its pose);
+every ``--mapping-every``-th of the others is a mapping frame; all remaining frames are held out and only evaluated
+(rendered without exposure compensation, compared with the real image). Prints one JSON object; asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+import torch
+
+from ..camera import Intrinsics
+from ..config import MappingConfig, apply_overrides, OmgsConfig
+from ..frame import Frame
+from ..mapping.losses import psnr, ssim
+from ..mapping.mapper import Mapper
+from ..tracking.base import Keyframe
+
+
+def depth_to_points(depth: np.ndarray, intr: Intrinsics) -> np.ndarray:
+    """[H, W] z-depth -> [H, W, 3] camera-frame points (OpenCV pixel centres)."""
+    h, w = depth.shape
+    u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    x = (u - intr.cx) / intr.fx * depth
+    y = (v - intr.cy) / intr.fy * depth
+    return np.stack([x, y, depth], axis=-1).astype(np.float32)
+
+
+def keyframe_from_frame(kf_id: int, frame: Frame) -> Keyframe:
+    if frame.depth is None or frame.gt_T_wc is None:
+        raise ValueError(f"frame {frame.index} needs depth and a GT pose")
+    depth = np.nan_to_num(frame.depth.astype(np.float32), nan=0.0)
+    return Keyframe(id=kf_id, frame_index=frame.index, timestamp=frame.timestamp, image=frame.image,
+                    intrinsics=frame.intrinsics, T_wc=frame.gt_T_wc, points=depth_to_points(depth, frame.intrinsics),
+                    confidence=(depth > 0).astype(np.float32))
+
+
+def run(data: str, size: tuple[int, int], frames: int, keyframe_every: int, mapping_every: int,
+        cfg: MappingConfig, threads: int = 0, log=None) -> dict:
+    from ..datasets import open_dataset
+
+    if threads:
+        torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    ds = open_dataset(data, size=size, max_frames=frames)
+    mapper = Mapper(cfg, feature_dim=0)
+    held_out: list[Frame] = []
+    t0 = time.perf_counter()
+    n_kf = 0
+    since_kf = 0
+    for frame in ds:
+        if frame.gt_T_wc is None:
+            continue
+        if frame.index % keyframe_every == 0 and frame.depth is not None:
+            mapper.add_keyframe(keyframe_from_frame(n_kf, frame))
+            n_kf += 1
+            since_kf = 0
+            st = mapper.optimize()
+            if log:
+                log(f"keyframe {n_kf - 1} (frame {frame.index}): {st}")
+            continue
+        since_kf += 1
+        if mapping_every > 0 and since_kf % mapping_every == 0:
+            mapper.add_mapping_frame(frame.index, frame.image, frame.gt_T_wc, frame.intrinsics)
+        else:
+            held_out.append(frame)
+    t_online = time.perf_counter() - t0
+    fin = mapper.final_refine()
+    if log:
+        log(f"final refinement: {fin}")
+    t_total = time.perf_counter() - t0
+
+    psnrs, ssims = [], []
+    with torch.no_grad():
+        for frame in held_out:
+            img = torch.as_tensor(frame.image).float() / 255.0
+            view_intr = frame.intrinsics
+            out = mapper.gmap.render(frame.gt_T_wc, view_intr, features=False)
+            pred = out.color.clamp(0, 1)
+            if pred.shape != img.shape:  # the map renders at the evaluation resolution directly
+                raise RuntimeError("render size mismatch")
+            psnrs.append(psnr(pred, img))
+            ssims.append(float(ssim(pred, img)))
+    return {
+        "data": data, "size": f"{size[0]}x{size[1]}", "frames": len(ds), "keyframes": n_kf,
+        "mapping_frames": sum(v.kind == "mapping" for v in mapper.views.values()), "held_out": len(held_out),
+        "gaussians": len(mapper.gmap), "iterations_per_keyframe": cfg.iterations_per_keyframe,
+        "final_iterations": cfg.final_iterations, "map_resolution": cfg.map_resolution,
+        "psnr": round(float(np.mean(psnrs)), 2) if psnrs else None,
+        "ssim": round(float(np.mean(ssims)), 4) if ssims else None,
+        "psnr_min": round(float(np.min(psnrs)), 2) if psnrs else None,
+        "online_s": round(t_online, 1), "total_s": round(t_total, 1), "threads": torch.get_num_threads(),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", default="synthetic:0")
+    p.add_argument("--size", default="160x120")
+    p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--keyframe-every", type=int, default=5)
+    p.add_argument("--mapping-every", type=int, default=0, help="0: every non-keyframe is held out")
+    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="mapping config override, e.g. --set iterations_per_keyframe=50")
+    p.add_argument("--verbose", action="store_true")
+    args = p.parse_args(argv)
+    w, h = (int(x) for x in args.size.lower().split("x"))
+    cfg = apply_overrides(OmgsConfig(), [f"mapping.{s}" for s in args.set]).mapping
+    if not any(s.startswith("map_resolution=") for s in args.set):
+        cfg = cfg.model_copy(update={"map_resolution": max(w, h)})
+    log = (lambda m: print(m, file=sys.stderr, flush=True)) if args.verbose else None
+    print(json.dumps(run(args.data, (w, h), args.frames, args.keyframe_every, args.mapping_every, cfg,
+                         args.threads, log)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

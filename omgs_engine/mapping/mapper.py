@@ -1,0 +1,292 @@
+"""The photometric mapper: keyframes (and mapping frames) in, an optimised Gaussian map out.
+
+Views. Keyframes keep their ids (ints >= 0, from the frontend). Mapping frames (every ``mapping_frame_every``-th frame
+when no keyframe was made) get the id ``-(frame_index + 1)``, negative so they never collide with keyframe ids.
+Images are stored at the map resolution (``map_resolution`` = long side), float [0, 1].
+
+Each ``optimize`` call runs ``iterations_per_keyframe`` iterations (unless told otherwise). One iteration renders one
+view drawn from the window: the ``window_keyframes`` most recent keyframes, ``random_past_keyframes`` older keyframes
+drawn at random for this call, and the mapping frames at least as recent as the oldest window keyframe. The loss is
+    L = L_rgb(exposure(render), image) + isotropic_weight * L_iso + sum of the registered extra losses
+with L_rgb = (1 - ssim_lambda) L1 + ssim_lambda (1 - SSIM) and exposure(c) = exp(a) c + b, one (a, b) per view
+(identity for views not in the map, e.g. held-out evaluation). After each call, Gaussians that became transparent or
+too large on screen are pruned; with density control on, the 3DGS clone / split / prune runs every ``interval``
+iterations.
+"""
+
+from __future__ import annotations
+
+import random
+import time
+from dataclasses import dataclass
+from typing import Iterable, Literal, Protocol, runtime_checkable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..camera import Intrinsics, resize_image
+from ..config import MappingConfig
+from ..tracking.base import Keyframe
+from .densify import DensityControl
+from .gaussians import GaussianMap
+from .losses import isotropic_loss, psnr, rgb_loss
+from .render import RenderOutput
+
+
+@dataclass
+class MapView:
+    """One training view at the map resolution."""
+
+    id: int
+    kind: Literal["keyframe", "mapping"]
+    image: Tensor  # [H, W, 3] float in [0, 1]
+    T_wc: np.ndarray  # [4, 4]
+    intrinsics: Intrinsics
+    frame_index: int = -1
+
+
+@runtime_checkable
+class ExtraLoss(Protocol):
+    """A loss term the mapper adds without knowing what it is (e.g. the semantic losses)."""
+
+    name: str
+
+    def parameters(self) -> Iterable[torch.nn.Parameter]: ...
+
+    def __call__(self, out: RenderOutput, view: MapView, gmap: GaussianMap) -> Tensor: ...
+
+
+def mapping_view_id(frame_index: int) -> int:
+    """The view id of the mapping frame of ``frame_index`` (negative)."""
+    return -(int(frame_index) + 1)
+
+
+def _to_map_resolution(image: np.ndarray, intrinsics: Intrinsics, long_side: int) -> tuple[np.ndarray, Intrinsics]:
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"image must be [H, W, 3] uint8, got {image.shape} {image.dtype}")
+    if (image.shape[1], image.shape[0]) != (intrinsics.width, intrinsics.height):
+        raise ValueError(f"image is {image.shape[1]}x{image.shape[0]}, intrinsics {intrinsics.width}x{intrinsics.height}")
+    target = intrinsics.fit_long_side(long_side) if max(intrinsics.width, intrinsics.height) > long_side else intrinsics
+    return resize_image(image, target.width, target.height, "area"), target
+
+
+class Mapper:
+    def __init__(self, cfg: MappingConfig, gmap: GaussianMap | None = None, device: str | torch.device = "cpu",
+                 feature_dim: int = 16, densify: bool | None = None, seed: int = 0):
+        """``densify`` decides density control when ``cfg.densify.enabled`` is None (default off)."""
+        self.cfg = cfg
+        self.device = torch.device(device)
+        self.gmap = gmap if gmap is not None else GaussianMap(feature_dim, self.device)
+        self.gmap.renderer = cfg.renderer
+        self.views: dict[int, MapView] = {}
+        self.keyframe_order: list[int] = []
+        self.exposure: dict[int, torch.nn.Parameter] = {}
+        self.extra_losses: list[ExtraLoss] = []
+        self.densify_enabled = bool(cfg.densify.enabled if cfg.densify.enabled is not None else densify)
+        self.density = DensityControl(cfg.densify)
+        self.iteration = 0
+        self.rng = random.Random(seed)
+        self._optimizer: torch.optim.Optimizer | None = None
+
+    # ---------------------------------------------------------------------------------------------------------------
+    # views
+    def _register(self, view: MapView) -> MapView:
+        self.views[view.id] = view
+        if self.cfg.exposure_compensation and view.id not in self.exposure:
+            p = torch.nn.Parameter(torch.zeros(2, device=self.device))
+            self.exposure[view.id] = p
+            if self._optimizer is not None:
+                self._optimizer.add_param_group({"params": [p], "lr": self.cfg.lr_exposure, "name": f"exposure{view.id}"})
+        return view
+
+    def add_keyframe(self, kf: Keyframe) -> MapView:
+        """Lift the keyframe's pointmap into Gaussians (one per pixel at the map resolution) and register its view."""
+        img, intr = _to_map_resolution(kf.image, kf.intrinsics, self.cfg.map_resolution)
+        T = np.asarray(kf.T_wc, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError(f"keyframe {kf.id}: T_wc must be a finite 4x4 matrix")
+        h, w = kf.points.shape[:2]
+        if (w, h) != (kf.intrinsics.width, kf.intrinsics.height) or kf.confidence.shape != (h, w):
+            raise ValueError(f"keyframe {kf.id}: points {kf.points.shape} / confidence {kf.confidence.shape} do not "
+                             f"match the {kf.intrinsics.width}x{kf.intrinsics.height} image")
+        stride = max(self.cfg.pixel_stride, int(round(kf.intrinsics.width / intr.width)))
+        pts = kf.points[::stride, ::stride].reshape(-1, 3).astype(np.float64)
+        col = kf.image[::stride, ::stride].reshape(-1, 3).astype(np.float32) / 255.0
+        conf = kf.confidence[::stride, ::stride].reshape(-1)
+        valid = conf > 0
+        pw = pts[valid] @ T[:3, :3].T + T[:3, 3]  # a Sim(3) T_wc folds its scale into the points
+        scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
+        focal = kf.intrinsics.fx / stride / scale  # footprint = world distance / focal
+        self.gmap.add_from_pointmap(pw, col[valid], conf[valid], kf.id, cam_center=T[:3, 3], focal=focal,
+                                    conf_threshold=self.cfg.confidence_threshold, voxel_size=self.cfg.voxel_size or None,
+                                    init_opacity=self.cfg.init_opacity, optimizer=self._optimizer)
+        view = MapView(kf.id, "keyframe", torch.as_tensor(img, device=self.device).float() / 255.0, T, intr,
+                       kf.frame_index)
+        if kf.id not in self.views:
+            self.keyframe_order.append(kf.id)
+        return self._register(view)
+
+    def add_mapping_frame(self, frame_index: int, image: np.ndarray, T_wc, intrinsics: Intrinsics) -> MapView:
+        """A non-keyframe training view (no new Gaussians); its id is ``-(frame_index + 1)``."""
+        img, intr = _to_map_resolution(image, intrinsics, self.cfg.map_resolution)
+        T = np.asarray(T_wc, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError("T_wc must be a finite 4x4 matrix")
+        view = MapView(mapping_view_id(frame_index), "mapping", torch.as_tensor(img, device=self.device).float() / 255.0,
+                       T, intr, int(frame_index))
+        return self._register(view)
+
+    def update_pose(self, view_id: int, T_wc) -> None:
+        """A view moved (bundle adjustment / backend); a keyframe's Gaussians move rigidly (or by Sim(3)) with it."""
+        if view_id not in self.views:
+            raise KeyError(f"unknown view {view_id}")
+        T_new = np.asarray(T_wc, dtype=np.float64)
+        if T_new.shape != (4, 4) or not np.isfinite(T_new).all():
+            raise ValueError("T_wc must be a finite 4x4 matrix")
+        view = self.views[view_id]
+        if view.kind == "keyframe":
+            self.gmap.reanchor_keyframe(view_id, view.T_wc, T_new)
+        view.T_wc = T_new
+
+    def add_loss(self, loss: ExtraLoss) -> None:
+        if not isinstance(loss, ExtraLoss):
+            raise TypeError("an extra loss needs a name, parameters() and __call__(out, view, gmap)")
+        self.extra_losses.append(loss)
+        if self._optimizer is not None:
+            params = list(loss.parameters())
+            if params:
+                self._optimizer.add_param_group({"params": params, "lr": getattr(loss, "lr", 1e-3), "name": loss.name})
+
+    # ---------------------------------------------------------------------------------------------------------------
+    # optimisation
+    @property
+    def optimizer(self) -> torch.optim.Optimizer:
+        if self._optimizer is None:
+            groups = self.gmap.optimizer_param_groups(self.cfg)
+            for vid, p in self.exposure.items():
+                groups.append({"params": [p], "lr": self.cfg.lr_exposure, "name": f"exposure{vid}"})
+            for loss in self.extra_losses:
+                params = list(loss.parameters())
+                if params:
+                    groups.append({"params": params, "lr": getattr(loss, "lr", 1e-3), "name": loss.name})
+            self._optimizer = torch.optim.Adam(groups, lr=0.0, eps=1e-15)
+        return self._optimizer
+
+    def _window(self) -> list[MapView]:
+        kfs = self.keyframe_order
+        recent = kfs[-self.cfg.window_keyframes :]
+        past = kfs[: -self.cfg.window_keyframes] if len(kfs) > self.cfg.window_keyframes else []
+        chosen = recent + self.rng.sample(past, min(self.cfg.random_past_keyframes, len(past)))
+        oldest = min((self.views[k].frame_index for k in recent), default=0)
+        mapping = [v.id for v in self.views.values() if v.kind == "mapping" and v.frame_index >= oldest]
+        return [self.views[i] for i in chosen + mapping]
+
+    def render_view(self, view: MapView, *, features: bool = True, exposure: bool = True) -> RenderOutput:
+        out = self.gmap.render(view.T_wc, view.intrinsics, features=features)
+        if exposure and view.id in self.exposure:
+            e = self.exposure[view.id]
+            out.color = torch.exp(e[0]) * out.color + e[1]
+        return out
+
+    def _step(self, view: MapView, max_radii: Tensor) -> tuple[float, float]:
+        opt = self.optimizer
+        want_features = any(True for _ in self.extra_losses)
+        out = self.render_view(view, features=want_features)
+        if self.densify_enabled and out.means2d is not None:
+            out.means2d.retain_grad()
+        loss = rgb_loss(out.color, view.image, self.cfg.ssim_lambda)
+        if self.cfg.isotropic_weight > 0:
+            vis = out.radii > 0
+            loss = loss + self.cfg.isotropic_weight * isotropic_loss(self.gmap.scales[vis])
+        for extra in self.extra_losses:
+            loss = loss + extra(out, view, self.gmap)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        self.iteration += 1
+        with torch.no_grad():
+            r = out.radii.reshape(-1).to(max_radii.dtype)
+            max_radii[: r.shape[0]] = torch.maximum(max_radii[: r.shape[0]], r / max(view.intrinsics.width,
+                                                                                     view.intrinsics.height))
+        if self.densify_enabled:
+            self.density.accumulate(out, view.intrinsics.width, view.intrinsics.height)
+        return float(loss.detach()), psnr(out.color.detach(), view.image)
+
+    def _run(self, views: list[MapView], iterations: int) -> dict:
+        t0 = time.perf_counter()
+        if not views or len(self.gmap) == 0 or iterations <= 0:
+            return {"iterations": 0, "gaussians": len(self.gmap), "seconds": 0.0}
+        max_radii = torch.zeros(len(self.gmap), device=self.device)
+        losses, psnrs = [], []
+        dens = {"cloned": 0, "split": 0, "pruned": 0}
+        for i in range(iterations):
+            l, p = self._step(views[self.rng.randrange(len(views))], max_radii)
+            losses.append(l)
+            psnrs.append(p)
+            if self.densify_enabled and (i + 1) % self.cfg.densify.interval == 0 and i + 1 < iterations:
+                st = self.density.step(self.gmap, self._optimizer, self.cfg.prune_opacity)
+                dens = {k: dens[k] + st[k] for k in dens}
+                max_radii = torch.zeros(len(self.gmap), device=self.device)
+        pruned = self.prune(max_radii)
+        tail = max(1, len(losses) // 5)
+        return {"iterations": iterations, "loss": float(np.mean(losses[-tail:])), "psnr": float(np.mean(psnrs[-tail:])),
+                "gaussians": len(self.gmap), "pruned": pruned, "densify": dens,
+                "seconds": round(time.perf_counter() - t0, 3)}
+
+    @torch.no_grad()
+    def prune(self, max_screen_fraction: Tensor | None = None) -> int:
+        """Drop Gaussians that are near transparent or (per ``max_screen_fraction`` [N]) too large on screen."""
+        keep = self.gmap.opacities >= self.cfg.prune_opacity
+        if max_screen_fraction is not None and max_screen_fraction.shape[0] == len(self.gmap):
+            keep &= max_screen_fraction <= self.cfg.prune_screen_fraction
+        if bool(keep.all()):
+            return 0
+        return self.gmap.prune(keep, self._optimizer)
+
+    def optimize(self, iterations: int | None = None) -> dict:
+        """Optimise over the current window (``iterations_per_keyframe`` iterations unless told otherwise)."""
+        n = self.cfg.iterations_per_keyframe if iterations is None else int(iterations)
+        return self._run(self._window(), n)
+
+    def final_refine(self, iterations: int | None = None) -> dict:
+        """Refine over every keyframe and mapping frame (``final_iterations`` unless told otherwise)."""
+        n = self.cfg.final_iterations if iterations is None else int(iterations)
+        return self._run(list(self.views.values()), n)
+
+    # ---------------------------------------------------------------------------------------------------------------
+    # checkpoints
+    def state_dict(self) -> dict:
+        """Tensors and JSON-able values only (no pickle needed): the map, the views, the exposures."""
+        views = []
+        for v in self.views.values():
+            views.append({"id": v.id, "kind": v.kind, "T_wc": v.T_wc.tolist(), "intrinsics": v.intrinsics.to_dict(),
+                          "frame_index": v.frame_index})
+        tensors = {f"map.{k}": t for k, t in self.gmap.tensors().items()}
+        for v in self.views.values():
+            tensors[f"image.{v.id}"] = (v.image.detach().cpu() * 255.0).round().to(torch.uint8)
+        for vid, p in self.exposure.items():
+            tensors[f"exposure.{vid}"] = p.detach().cpu().clone()
+        return {"tensors": tensors, "meta": {"map": self.gmap.metadata(), "views": views,
+                                             "keyframe_order": list(self.keyframe_order), "iteration": self.iteration,
+                                             "densify_enabled": self.densify_enabled}}
+
+    def load_state_dict(self, state: dict) -> None:
+        tensors, meta = state["tensors"], state["meta"]
+        gm = GaussianMap(int(meta["map"]["feature_dim"]), self.device)
+        gm.load_tensors({k[4:]: t for k, t in tensors.items() if k.startswith("map.")}, meta["map"])
+        gm.renderer = self.cfg.renderer
+        self.gmap = gm
+        self.views, self.exposure = {}, {}
+        self._optimizer = None
+        for v in meta["views"]:
+            img = tensors[f"image.{v['id']}"].to(self.device).float() / 255.0
+            view = MapView(int(v["id"]), v["kind"], img, np.asarray(v["T_wc"], dtype=np.float64),
+                           Intrinsics.from_dict(v["intrinsics"]), int(v.get("frame_index", -1)))
+            self.views[view.id] = view
+            key = f"exposure.{view.id}"
+            if key in tensors:
+                self.exposure[view.id] = torch.nn.Parameter(tensors[key].to(self.device).clone())
+        self.keyframe_order = [int(k) for k in meta["keyframe_order"]]
+        self.iteration = int(meta.get("iteration", 0))
+        self.densify_enabled = bool(meta.get("densify_enabled", self.densify_enabled))

@@ -1,0 +1,193 @@
+"""The tiled splatter against the brute-force oracle, gradcheck, degenerate input, the gsplat parity (CUDA)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from oracle import brute_force_render
+from omgs_engine.mapping.render import RenderOutput, gsplat_K, render
+from omgs_engine.mapping.render.projection import project_gaussians
+from omgs_engine.mapping.render.tiles import bin_gaussians
+
+
+def random_scene(n, seed=0, dtype=torch.float32, d=4, opacity=(0.05, 0.95)):
+    g = torch.Generator().manual_seed(seed)
+    means = torch.randn(n, 3, generator=g, dtype=dtype) * torch.tensor([1.0, 0.8, 0.6], dtype=dtype)
+    means[:, 2] += 4.0
+    quats = torch.randn(n, 4, generator=g, dtype=dtype)
+    scales = torch.exp(torch.randn(n, 3, generator=g, dtype=dtype) * 0.5 - 3.0)
+    op = opacity[0] + (opacity[1] - opacity[0]) * torch.rand(n, generator=g, dtype=dtype)
+    col = torch.rand(n, 3, generator=g, dtype=dtype)
+    feat = torch.randn(n, d, generator=g, dtype=dtype) if d else None
+    return [means, quats, scales, op, col, feat]
+
+
+def camera(width=64, height=48, f=60.0, dtype=torch.float32):
+    K = torch.tensor([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]], dtype=dtype)
+    vm = torch.eye(4, dtype=dtype)
+    vm[:3, 3] = torch.tensor([0.1, -0.05, 0.2], dtype=dtype)
+    c, s = math.cos(0.1), math.sin(0.1)
+    vm[:3, :3] = torch.tensor([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=dtype)
+    return vm, K
+
+
+@pytest.mark.parametrize("seed,n,size", [(0, 300, (64, 48)), (1, 800, (50, 37)), (2, 60, (33, 70))])
+def test_matches_brute_force_oracle(seed, n, size):
+    w, h = size
+    scene = random_scene(n, seed)
+    vm, K = camera(w, h)
+    bg = torch.tensor([0.1, 0.5, 0.9])
+    out = render(*scene, vm, K, w, h, background=bg)
+    c, f, d, a = brute_force_render(*scene, vm, K, w, h, background=bg)
+    assert out.color.shape == (h, w, 3) and out.feature.shape == (h, w, 4) and out.depth.shape == (h, w)
+    assert float(a.max()) > 0.5  # the scene is not empty
+    for mine, ref in [(out.color, c), (out.feature, f), (out.alpha, a)]:
+        assert torch.allclose(mine, ref, atol=1e-5, rtol=0)
+    assert torch.allclose(out.depth, d, atol=1e-5 * float(d.abs().max()), rtol=0)
+
+
+def test_opaque_scene_terminates_early_like_the_oracle():
+    # many opaque overlapping Gaussians: transmittance reaches 1e-4 and the later ones must be skipped
+    scene = random_scene(1500, seed=3, opacity=(0.9, 0.9999))
+    scene[2] = scene[2] * 3
+    vm, K = camera(32, 32)
+    out = render(*scene, vm, K, 32, 32)
+    c, f, d, a = brute_force_render(*scene, vm, K, 32, 32)
+    assert float(a.max()) > 0.999
+    assert torch.allclose(out.color, c, atol=1e-5) and torch.allclose(out.alpha, a, atol=1e-5)
+
+
+def test_gradients_match_oracle_autograd_in_double():
+    dt = torch.float64
+    scene = random_scene(150, seed=4, dtype=dt)
+    vm, K = camera(40, 30, 40.0, dt)
+    params = [t.requires_grad_(True) for t in scene] + [vm.requires_grad_(True)]
+    g = torch.Generator().manual_seed(9)
+    wts = [torch.randn(30, 40, 3, generator=g, dtype=dt), torch.randn(30, 40, 4, generator=g, dtype=dt),
+           torch.randn(30, 40, generator=g, dtype=dt), torch.randn(30, 40, generator=g, dtype=dt)]
+    bg = torch.tensor([0.2, 0.3, 0.4], dtype=dt)
+
+    def loss(outs):
+        return sum((o * w).sum() for o, w in zip(outs, wts))
+
+    o = render(*scene, vm, K, 40, 30, background=bg)
+    mine = torch.autograd.grad(loss([o.color, o.feature, o.depth, o.alpha]), params)
+    ref = torch.autograd.grad(loss(brute_force_render(*scene, vm, K, 40, 30, background=bg)), params)
+    for name, a, b in zip(["means", "quats", "scales", "opacities", "colors", "features", "viewmat"], mine, ref):
+        assert torch.allclose(a, b, atol=1e-9 * float(b.abs().max()) + 1e-12), name
+
+
+def test_gradcheck_few_gaussians():
+    dt = torch.float64
+    scene = random_scene(4, seed=5, dtype=dt, d=2)
+    scene[0] = torch.tensor([[0.0, 0.0, 3.0], [0.1, 0.05, 3.5], [-0.1, 0.0, 4.0], [0.05, -0.08, 2.5]], dtype=dt)
+    scene[2] = torch.full((4, 3), 0.08, dtype=dt) * torch.tensor([1.0, 0.7, 1.3], dtype=dt)
+    vm, K = camera(16, 16, 20.0, dt)
+    vm[:3, :3] = torch.eye(3, dtype=dt)
+    vm[:3, 3] = 0
+
+    def f(means, quats, scales, op, col, feat, viewmat):
+        o = render(means, quats, scales, op, col, feat, viewmat, K, 16, 16)
+        return o.color, o.feature, o.depth, o.alpha
+
+    inputs = tuple(t.clone().requires_grad_(True) for t in scene) + (vm.clone().requires_grad_(True),)
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+def test_tile_bins_cover_every_footprint():
+    scene = random_scene(400, seed=6)
+    vm, K = camera(70, 50)
+    p = project_gaussians(scene[0], scene[1], scene[2], scene[3], vm, K, 70, 50)
+    for tile, sub in [(16, 16), (16, 8), (16, 4)]:
+        bins = bin_gaussians(p.means2d, p.radii, p.depths, 70, 50, tile_size=tile, subtile=sub, max_elements=4096)
+        assert len(bins.chunks) > 1  # small budget: several chunks
+        listed = torch.zeros(400, dtype=torch.long)
+        for ch in bins.chunks:
+            valid = ch.gauss < 400
+            assert torch.equal(valid.sum(1), ch.counts)
+            depths = torch.where(valid, p.depths[ch.gauss.clamp_max(399)], torch.full_like(ch.gauss, 1e9,
+                                                                                             dtype=p.depths.dtype))
+            assert bool((depths[:, 1:] >= depths[:, :-1]).all())  # depth order within each tile
+            listed += torch.bincount(ch.gauss[valid], minlength=400)
+        assert bool((listed[p.radii > 0] >= 1).all()) and bool((listed[p.radii == 0] == 0).all())
+
+
+def test_behind_camera_and_far_are_culled():
+    means = torch.tensor([[0.0, 0.0, -2.0], [0.0, 0.0, 0.005], [0.0, 0.0, 200.0]])
+    n = 3
+    out = render(means, torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1), torch.full((n, 3), 0.5), torch.full((n,), 0.9),
+                 torch.ones(n, 3), None, torch.eye(4), torch.tensor([[50.0, 0, 16], [0, 50.0, 16], [0, 0, 1]]), 32, 32)
+    assert torch.equal(out.radii, torch.zeros(3, dtype=torch.int32))
+    assert float(out.alpha.abs().max()) == 0.0 and out.feature is None
+
+
+def test_zero_scale_is_a_point_blurred_by_the_low_pass():
+    K = torch.tensor([[50.0, 0, 16], [0, 50.0, 16], [0, 0, 1]])
+    means = torch.tensor([[0.0, 0.0, 2.0]], requires_grad=True)
+    out = render(means, torch.tensor([[1.0, 0, 0, 0]]), torch.zeros(1, 3), torch.tensor([0.8]), torch.ones(1, 3),
+                 None, torch.eye(4), K, 32, 32)
+    # 2D covariance is 0.3 I: the centre pixel (16, 16) sees exp(-0.5 * 0.25 / 0.3 * 2)
+    expected = 0.8 * math.exp(-0.5 * (0.25 + 0.25) / 0.3)
+    assert abs(float(out.alpha[16, 16].detach()) - expected) < 1e-6
+    out.color.sum().backward()
+    assert torch.isfinite(means.grad).all()
+
+
+def test_pixel_centre_convention_and_gsplat_K():
+    # a Gaussian on the optical axis with the OpenCV principal point at pixel (10, 7) lights that pixel most
+    K = gsplat_K(torch.tensor([[40.0, 0, 10.0], [0, 40.0, 7.0], [0, 0, 1]]))
+    out = render(torch.tensor([[0.0, 0.0, 2.0]]), torch.tensor([[1.0, 0, 0, 0]]), torch.full((1, 3), 0.04),
+                 torch.tensor([0.9]), torch.ones(1, 3), None, torch.eye(4), K, 21, 15)
+    iy, ix = divmod(int(out.alpha.argmax()), 21)
+    assert (ix, iy) == (10, 7)
+
+
+@pytest.mark.parametrize("bad", ["nan_means", "neg_scale", "opacity", "shape", "viewmat_nan", "zero_quat", "size"])
+def test_bad_input_raises_value_error(bad):
+    scene = random_scene(10, seed=7)
+    vm, K = camera(16, 16)
+    w = h = 16
+    if bad == "nan_means":
+        scene[0][3, 1] = float("nan")
+    elif bad == "neg_scale":
+        scene[2][0, 0] = -1.0
+    elif bad == "opacity":
+        scene[3][0] = 1.5
+    elif bad == "shape":
+        scene[4] = scene[4][:, :2]
+    elif bad == "viewmat_nan":
+        vm[0, 0] = float("inf")
+    elif bad == "zero_quat":
+        scene[1][2] = 0.0
+    elif bad == "size":
+        w = 0
+    with pytest.raises(ValueError):
+        render(*scene, vm, K, w, h)
+
+
+def test_means2d_gradient_is_retained_for_density_control():
+    scene = [t.requires_grad_(True) for t in random_scene(50, seed=8)]
+    vm, K = camera(32, 24)
+    out = render(*scene, vm, K, 32, 24)
+    assert isinstance(out, RenderOutput)
+    out.means2d.retain_grad()
+    out.color.sum().backward()
+    vis = out.radii > 0
+    assert out.means2d.grad.shape == (50, 2) and float(out.means2d.grad[vis].abs().sum()) > 0
+    assert float(out.means2d.grad[~vis].abs().sum()) == 0
+
+
+@pytest.mark.cuda
+def test_gsplat_parity():
+    pytest.importorskip("gsplat")
+    scene = [t.cuda() if t is not None else None for t in random_scene(2000, seed=10)]
+    vm, K = camera(64, 48)
+    vm, K = vm.cuda(), K.cuda()
+    a = render(*scene, vm, K, 64, 48, backend="torch")
+    b = render(*scene, vm, K, 64, 48, backend="gsplat")
+    # gsplat composites inside whole tiles past the 3-sigma ellipse; the difference is a fraction of 1/255 per pixel
+    assert (a.color - b.color).abs().mean() < 2e-3 and (a.alpha - b.alpha).abs().mean() < 2e-3
+    assert (a.feature - b.feature).abs().mean() < 5e-3
