@@ -63,10 +63,23 @@ class Mast3rFrontend:
 
     def __init__(self, cfg: Mast3rTrackingConfig, intrinsics: Intrinsics, checkpoint_path: str | Path,
                  device: str | torch.device = "cpu"):
+        self._setup(cfg, intrinsics, Mast3rInference(load_mast3r(checkpoint_path, device)), device)
+
+    @classmethod
+    def from_inference(cls, cfg: Mast3rTrackingConfig, intrinsics: Intrinsics, inference: Mast3rInference,
+                       device: str | torch.device = "cpu") -> "Mast3rFrontend":
+        """A frontend around a ready inference object (a loaded network, or anything with its encode / decode / mono
+        API, such as a ground-truth pointmap oracle for evaluating the SLAM machinery alone)."""
+        self = cls.__new__(cls)
+        self._setup(cfg, intrinsics, inference, device)
+        return self
+
+    def _setup(self, cfg: Mast3rTrackingConfig, intrinsics: Intrinsics, inference: Mast3rInference,
+               device: str | torch.device) -> None:
         self.cfg = cfg
         self.intrinsics = intrinsics
         self.device = torch.device(device)
-        self.infer = Mast3rInference(load_mast3r(checkpoint_path, self.device))
+        self.infer = inference
         self._undistorter = Undistorter(intrinsics) if intrinsics.has_distortion else None
         self.graph = KeyframeGraph(cfg.sigma_ray, cfg.sigma_dist, cfg.huber, cfg.min_match_conf, cfg.min_point_conf,
                                    cfg.use_distance_residual)

@@ -89,3 +89,70 @@ def tiny_net(seed: int = 0, plane_depth: float | None = None, desc_conf_logit: f
                 w[d].zero_()
                 fc2.bias.view(d + 1, -1)[d].fill_(desc_conf_logit)
     return net.eval()
+
+
+class PointmapOracle:
+    """Ground-truth stand-in for the network, with Mast3rInference's encode / decode / mono API.
+
+    Images are recognised by their pixels (the frames must be at the network resolution). decode returns the GT
+    pointmap of view 1 and view 2's GT points in view 1's camera (optionally with multiplicative depth noise),
+    descriptors from world positions, and constant confidences. Encoder "tokens" are the camera centre and viewing
+    direction, so pooled-feature retrieval finds nearby views.
+    """
+
+    def __init__(self, frames, noise: float = 0.0, conf: float = 5.0, seed: int = 0):
+        self.device = torch.device("cpu")
+        self._views = {}
+        self._keys = {}
+        self.noise, self.conf = noise, conf
+        self._rng = np.random.default_rng(seed)
+        for n, f in enumerate(frames):
+            self._keys[f.image.tobytes()] = n
+            K = f.intrinsics.K
+            X = pointmap(f.depth.astype(np.float64), K)
+            Xw = X @ f.gt_T_wc[:3, :3].T + f.gt_T_wc[:3, 3]
+            self._views[n] = (f.gt_T_wc, X, world_descriptors(Xw))
+
+    def encode(self, img: torch.Tensor):
+        from omgs_engine.tracking.mast3r.model import Encoded
+
+        B, _, h, w = img.shape
+        u8 = ((img + 1) * 127.5).round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
+        ids = [self._keys[u8[b].tobytes()] for b in range(B)]
+        feat = torch.zeros(B, 1, 8)
+        pos = torch.zeros(B, 1, 2, dtype=torch.long)
+        for b, i in enumerate(ids):
+            T = self._views[i][0]
+            feat[b, 0, :3] = torch.as_tensor(T[:3, 3])
+            feat[b, 0, 3:6] = torch.as_tensor(T[:3, 2]) * 2.0
+            pos[b, 0, 0] = i
+        return Encoded(feat, pos, (h, w))
+
+    def _pair(self, i: int, j: int):
+        Ti, Xi, Di = self._views[i]
+        Tj, Xj, Dj = self._views[j]
+        T = np.linalg.inv(Ti) @ Tj
+        Xji = Xj @ T[:3, :3].T + T[:3, 3]
+        if self.noise > 0:
+            Xi = Xi * (1 + self.noise * self._rng.normal(size=Xi.shape[:2] + (1,)))
+            Xji = Xji * (1 + self.noise * self._rng.normal(size=Xji.shape[:2] + (1,)))
+        return (Xi, Di), (Xji, Dj)
+
+    def decode(self, e1, e2):
+        from omgs_engine.tracking.mast3r.model import PairOutput
+
+        outs = ([], []), ([], [])
+        for b in range(e1.pos.shape[0]):
+            pair = self._pair(int(e1.pos[b, 0, 0]), int(e2.pos[b, 0, 0]))
+            for v in range(2):
+                outs[v][0].append(to_t(pair[v][0]))
+                outs[v][1].append(to_t(pair[v][1]))
+        res = []
+        for X, D in outs:
+            X, D = torch.stack(X), torch.stack(D)
+            c = torch.full(X.shape[:3], self.conf)
+            res.append(PairOutput(X, c, D, c.clone()))
+        return res[0], res[1]
+
+    def mono(self, e):
+        return self.decode(e, e)[0]

@@ -139,3 +139,29 @@ def test_keyframe_intrinsics_follow_the_network_resize_and_crop(plane_ckpt):
     assert k.fx == pytest.approx(k0.fx * 64 / 100) and k.fy == pytest.approx(k0.fy * 38 / 60)
     assert k.cy == pytest.approx((k0.cy + 0.5) * 38 / 60 - 0.5 - 3)
     assert fe.track(frames[1]).status == TrackStatus.TRACKING
+
+
+def test_tracking_machinery_with_ground_truth_pointmaps():
+    """The network replaced by a GT pointmap oracle (depth noise 0.5%): matching, Sim(3) tracking, keyframes and the
+    backend must follow the true trajectory. At 64 x 48 a pixel is ~1.1 degrees, which bounds the accuracy."""
+    from mast3r_scene import PointmapOracle
+
+    from omgs_engine.config import Mast3rTrackingConfig
+    from omgs_engine.eval.trajectory import ate
+
+    frames = list(render_sequence(seed=2, frames=30, width=64, height=48))
+    cfg = Mast3rTrackingConfig(image_size=64, keyframe_threshold=0.85)
+    fe = Mast3rFrontend.from_inference(cfg, frames[0].intrinsics, PointmapOracle(frames, noise=0.005))
+    res = [fe.track(f) for f in frames]
+    assert all(r.status == TrackStatus.TRACKING for r in res[1:])
+    assert len(fe.keyframes()) >= 3 and len(fe.graph.edges) >= 2
+    traj = fe.trajectory()
+    est_T = np.array([T for _, _, T in traj])
+    gt_T = np.array([f.gt_T_wc for f in frames])
+    ts = np.array([f.timestamp for f in frames])
+    path = np.linalg.norm(np.diff(gt_T[:, :3, 3], axis=0), axis=1).sum()
+    r = ate(ts, est_T, ts, gt_T)
+    assert path > 0.3
+    assert r.ate_rmse_m < 0.02, (r.ate_rmse_m, path)
+    # metric pointmaps: the Sim(3) scale stays near 1
+    assert abs(r.scale - 1.0) < 0.05
