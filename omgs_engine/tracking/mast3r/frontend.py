@@ -67,7 +67,7 @@ class Mast3rFrontend:
 
     @classmethod
     def from_inference(cls, cfg: Mast3rTrackingConfig, intrinsics: Intrinsics, inference: Mast3rInference,
-                       device: str | torch.device = "cpu") -> "Mast3rFrontend":
+                       device: str | torch.device = "cpu") -> Mast3rFrontend:
         """A frontend around a ready inference object (a loaded network, or anything with its encode / decode / mono
         API, such as a ground-truth pointmap oracle for evaluating the SLAM machinery alone)."""
         self = cls.__new__(cls)
