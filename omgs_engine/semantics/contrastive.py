@@ -33,3 +33,24 @@ def contrastive_loss(features: Tensor, corr: Tensor) -> Tensor:
 def multiscale_correspondence(membership: Tensor, sizes: Tensor, levels: Tensor | list[float]) -> Tensor:
     """Corr_m at every level: membership [P, N] bool, sizes [N], levels [S] -> [S, P, P] float."""
     return torch.stack([mask_correspondence(identity_vectors(membership, sizes, float(s))) for s in levels])
+
+
+def pair_weights(membership: Tensor, sizes: Tensor, levels: Tensor | list[float]) -> Tensor:
+    """W = 1/S sum_s (1 - 2 Corr_m(s)) [P, P]: the level sum of L_corr done once, without the [S, P, P] stack."""
+    if len(levels) == 0:
+        raise ValueError("pair_weights needs at least one scale level")
+    p = membership.shape[0]
+    w = torch.zeros(p, p, device=membership.device)
+    for s in levels:
+        w += mask_correspondence(identity_vectors(membership, sizes, float(s)))
+    return 1.0 - 2.0 * w / len(levels)
+
+
+def contrastive_loss_weighted(features: Tensor, weights: Tensor) -> Tensor:
+    """L_corr from features [P, d] and ``pair_weights`` [P, P]: mean of W * max(<F_p1, F_p2>, 0) (the same value as
+    :func:`contrastive_loss` on the stacked Corr_m)."""
+    p = features.shape[0]
+    if weights.shape != (p, p):
+        raise ValueError(f"weights must be [{p}, {p}], got {tuple(weights.shape)}")
+    f = F.normalize(features, dim=-1, eps=1e-8)
+    return (weights * (f @ f.T).clamp_min(0.0)).sum() / (p * p)

@@ -1,0 +1,282 @@
+"""SemanticModule: the open-set semantic branch as one extra loss of the mapper.
+
+Per keyframe (``add_keyframe``): masks from the segmenter, their 3D sizes from the keyframe depth, masked-region
+embeddings from the image-text encoder (the language targets), and memory-bank updates. Per rendered keyframe view
+(``__call__``, the mapper's ExtraLoss interface): with F the rendered feature, L2-normalised per pixel,
+
+    L = w_corr L_corr + w_lang L_lang (+ w_ce L_ce with the optional closed-set head)
+
+- L_corr over |P| pixels sampled among those covered by a mask, Corr_m at the S scale levels (``scale_mode``: all
+  levels, only the coarsest, or only the finest);
+- L_lang over pixels sampled in each mask that has an embedding, F_hat = read-out of F through the memory bank
+  (or the plain linear decoder when ``use_memory`` is off);
+- L_ce: cross-entropy of a linear head on F against GT labels (closed-set protocol, only when labels were given).
+
+Mapping frames (no masks) and keyframes without masks contribute zero. Masks are kept at the segmentation resolution
+and resampled (nearest) to each view's ``intrinsics.width x height`` on first use.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..camera import Intrinsics, resize_image
+from .contrastive import contrastive_loss_weighted, pair_weights
+from .encoders import ImageTextEncoder
+from .memory import MemoryBank, MemoryReadout, language_loss
+from .query import label_by_text, relevancy_maps
+from .scales import mask_sizes, scale_levels
+from .segmenters import GraphSegmenter, Segmenter
+
+
+@dataclass
+class KeyframeSemantics:
+    """What one keyframe contributes. masks [N, h, w] bool at the segmentation resolution, sizes [N] (3D, world
+    units), embeddings [N, D] unit rows (zero rows: no target) or None, labels [h, w] int (-1 unlabelled) or None."""
+
+    id: int
+    masks: np.ndarray
+    sizes: np.ndarray
+    embeddings: Tensor | None
+    labels: np.ndarray | None
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    def at(self, width: int, height: int, device: torch.device) -> dict[str, Tensor]:
+        """Masks as [N, height*width] bool, the covered-pixel index [K], labels [height*width] on ``device``."""
+        key = (width, height, str(device))
+        if key not in self._cache:
+            n, h, w = self.masks.shape
+            ys = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
+            xs = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
+            m = self.masks[:, ys[:, None], xs[None, :]].reshape(n, -1)
+            flat = torch.from_numpy(m).to(device)
+            counts = flat.sum(1)  # [N]
+            pixel_lists = torch.nonzero(flat)[:, 1]  # [sum counts] pixel indices of mask 0, then mask 1, ...
+            starts = torch.cumsum(counts, 0) - counts
+            entry = {"masks": flat, "covered": torch.nonzero(flat.any(0)).flatten(), "counts": counts,
+                     "starts": starts, "pixel_lists": pixel_lists,
+                     "sizes": torch.from_numpy(self.sizes).to(device)}
+            if self.labels is not None:
+                entry["labels"] = torch.from_numpy(self.labels[ys[:, None], xs[None, :]].reshape(-1)).long().to(device)
+            self._cache = {key: entry}  # one resolution at a time
+        return self._cache[key]
+
+
+class SemanticModule:
+    """Segmenter + encoder + memory bank + read-out; an ExtraLoss for the mapper. See the module docstring.
+
+    cfg: SemanticsConfig. encoder None: no language (L_lang off, text queries raise with ``encoder_reason``).
+    """
+
+    name = "semantics"
+
+    def __init__(self, cfg, segmenter: Segmenter | None = None, encoder: ImageTextEncoder | None = None,
+                 encoder_reason: str = "", device: str | torch.device = "cpu", seed: int = 0):
+        self.cfg = cfg
+        self.segmenter = segmenter if segmenter is not None else GraphSegmenter()
+        self.encoder = encoder
+        self.encoder_reason = encoder_reason or ("no image-text encoder" if encoder is None else encoder.name)
+        self.device = torch.device(device)
+        self.lr = float(cfg.head_lr)
+        self.keyframes: dict[int, KeyframeSemantics] = {}
+        self.levels: np.ndarray | None = None
+        self._gen = torch.Generator(device="cpu").manual_seed(seed)
+        d = cfg.feature_dim
+        self.bank: MemoryBank | None = None
+        self.readout: MemoryReadout | None = None
+        if encoder is not None:
+            self.bank = MemoryBank(encoder.dim, cfg.memory_tau, cfg.memory_max)
+            torch.manual_seed(seed)
+            self.readout = MemoryReadout(d, encoder.dim, cfg.readout_temperature, cfg.use_memory).to(self.device)
+        self.closed_head = nn.Linear(d, cfg.closed_set_classes).to(self.device) if cfg.closed_set_classes > 0 else None
+        self.last_terms: dict[str, float] = {}
+
+    # ---------------------------------------------------------------------------------------------- keyframes
+    def add_keyframe(self, kf_id: int, image: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics,
+                     labels: np.ndarray | None = None, world_scale: float = 1.0) -> KeyframeSemantics:
+        """Segment, lift, embed one keyframe. image [H, W, 3] uint8; depth [H, W] (0 = no point) in the keyframe's
+        camera units, times ``world_scale`` (the Sim(3) scale of T_wc) for world sizes; labels [H, W] GT class ids
+        for the closed-set head and the oracle encoder (-1 unlabelled)."""
+        h, w = image.shape[:2]
+        if depth.shape != (h, w):
+            raise ValueError(f"depth {depth.shape} does not match the image {(h, w)}")
+        if (intrinsics.width, intrinsics.height) != (w, h):
+            raise ValueError(f"intrinsics are {intrinsics.width}x{intrinsics.height}, the image {w}x{h}")
+        if isinstance(self.segmenter, GraphSegmenter) and max(h, w) > self.cfg.graph_max_side:
+            k = intrinsics.fit_long_side(self.cfg.graph_max_side)
+            image = resize_image(image, k.width, k.height, "area")
+            depth = resize_image(depth.astype(np.float32), k.width, k.height, "nearest")
+            labels = None if labels is None else resize_image(labels.astype(np.int32), k.width, k.height, "nearest")
+            intrinsics = k
+        masks, _ = self.segmenter(image)
+        sizes = mask_sizes(masks, depth, intrinsics) * float(world_scale)
+        ok = np.isfinite(sizes)
+        masks, sizes = masks[ok], sizes[ok]
+        embeddings = None
+        if self.encoder is not None and len(masks):
+            if hasattr(self.encoder, "set_labels"):  # the evaluation oracle reads the GT labels of this image
+                if labels is None:
+                    raise ValueError("the oracle encoder needs the keyframe's GT labels")
+                self.encoder.set_labels(labels)
+            embeddings = self.encoder.encode_image_regions(image, masks).to(torch.float32)
+            if self.cfg.use_memory:
+                self.bank.update(embeddings)
+        ks = KeyframeSemantics(int(kf_id), masks, sizes, embeddings, None if labels is None else labels.astype(np.int64))
+        self.keyframes[int(kf_id)] = ks
+        all_sizes = np.concatenate([k.sizes for k in self.keyframes.values()])
+        if all_sizes.size:
+            self.levels = scale_levels(all_sizes, self.cfg.scale_levels)
+        return ks
+
+    def add_keyframe_from(self, kf, labels: np.ndarray | None = None) -> KeyframeSemantics:
+        """From a tracking Keyframe: depth = z of its pointmap where confidence > 0, scale from its T_wc."""
+        depth = np.where(kf.confidence > 0, kf.points[..., 2], 0.0).astype(np.float32)
+        scale = float(np.cbrt(abs(np.linalg.det(np.asarray(kf.T_wc)[:3, :3]))))
+        return self.add_keyframe(kf.id, kf.image, depth, kf.intrinsics, labels, world_scale=scale)
+
+    def active_levels(self) -> list[float]:
+        if self.levels is None:
+            return []
+        if self.cfg.scale_mode == "coarse":
+            return [float(self.levels[-1])]
+        if self.cfg.scale_mode == "fine":
+            return [float(self.levels[0])]
+        return [float(s) for s in self.levels]
+
+    # ------------------------------------------------------------------------------------------- the extra loss
+    def parameters(self) -> Iterable[nn.Parameter]:
+        params: list[nn.Parameter] = []
+        if self.readout is not None:
+            params += list(self.readout.parameters())
+        if self.closed_head is not None:
+            params += list(self.closed_head.parameters())
+        return params
+
+    def memory(self) -> Tensor | None:
+        return None if self.bank is None else self.bank.entries.to(self.device)
+
+    def decode(self, features: Tensor) -> Tensor:
+        """F_hat [..., D] of raw features [..., d] (rendered or per-Gaussian; normalised here)."""
+        if self.readout is None:
+            raise RuntimeError(f"text features are unavailable: {self.encoder_reason}")
+        return self.readout(F.normalize(features, dim=-1, eps=1e-8), self.memory())
+
+    def __call__(self, out, view, gmap=None) -> Tensor:
+        terms = self.loss_terms(out, view)
+        cfg = self.cfg
+        total = out.color.new_zeros(())
+        if "corr" in terms:
+            total = total + cfg.weight_corr * terms["corr"]
+        if "lang" in terms:
+            total = total + cfg.weight_lang * terms["lang"]
+        if "ce" in terms:
+            total = total + cfg.weight_closed_set * terms["ce"]
+        self.last_terms = {k: float(v.detach()) for k, v in terms.items()}
+        return total
+
+    def loss_terms(self, out, view) -> dict[str, Tensor]:
+        """Unweighted terms {corr, lang, ce} that apply to this view (none for mapping frames)."""
+        if getattr(view, "kind", "keyframe") != "keyframe" or out.feature is None:
+            return {}
+        ks = self.keyframes.get(int(view.id))
+        if ks is None or len(ks.masks) == 0:
+            return {}
+        h, w, d = out.feature.shape
+        dev = out.feature.device
+        data = ks.at(w, h, dev)
+        feat = out.feature.reshape(-1, d)
+        cfg = self.cfg
+        terms: dict[str, Tensor] = {}
+        covered = data["covered"]
+        if len(covered) == 0:
+            return terms
+        n_sample = min(cfg.sample_pixels, len(covered))
+        pick = covered[torch.randperm(len(covered), generator=self._gen)[:n_sample].to(dev)]
+        if cfg.use_contrastive:
+            levels = self.active_levels()
+            membership = data["masks"][:, pick].T  # [P, N]
+            with torch.no_grad():
+                weights = pair_weights(membership, data["sizes"], levels)  # 1/S sum_s (1 - 2 Corr_m)
+            terms["corr"] = contrastive_loss_weighted(feat[pick], weights)
+        if cfg.use_regression and self.readout is not None and ks.embeddings is not None:
+            emb = ks.embeddings.to(dev)
+            has_target = (emb.norm(dim=-1) > 0.5) & (data["counts"] > 0)
+            idx = torch.nonzero(has_target).flatten()
+            if len(idx):
+                per_mask = max(1, cfg.sample_pixels // len(idx))
+                u = torch.rand(len(idx), per_mask, generator=self._gen).to(dev)  # uniform pixels inside each mask
+                offs = (u * data["counts"][idx, None]).long().clamp_max(data["counts"][idx, None] - 1)
+                px = data["pixel_lists"][data["starts"][idx, None] + offs]  # [M, per_mask]
+                pred = self.decode(feat[px.reshape(-1)])
+                target = emb[idx].repeat_interleave(per_mask, dim=0)
+                terms["lang"] = language_loss(pred, target)
+        if self.closed_head is not None and "labels" in data:
+            lab = data["labels"][pick]
+            ok = lab >= 0
+            if ok.any():
+                logits = self.closed_head(F.normalize(feat[pick][ok], dim=-1, eps=1e-8))
+                terms["ce"] = F.cross_entropy(logits, lab[ok])
+        return terms
+
+    # ---------------------------------------------------------------------------------------------- queries
+    def text_embeddings(self, texts: list[str]) -> tuple[Tensor, Tensor]:
+        """(texts [T, D], canonical negatives [K, D]); raises with the reason when there is no encoder."""
+        if self.encoder is None:
+            raise RuntimeError(f"text queries are unavailable: {self.encoder_reason}")
+        return (self.encoder.encode_text(list(texts)).to(self.device),
+                self.encoder.encode_text(list(self.cfg.relevancy_negatives)).to(self.device))
+
+    @torch.no_grad()
+    def text_relevancy(self, feature_map: Tensor, texts: list[str]) -> Tensor:
+        """LERF relevancy [T, H, W] of a rendered feature map [H, W, d] to each text."""
+        q, neg = self.text_embeddings(texts)
+        return relevancy_maps(self.decode(feature_map), q, neg)
+
+    @torch.no_grad()
+    def text_labels(self, feature_map: Tensor, texts: list[str], threshold: float | None = None) -> Tensor:
+        """Per-pixel index into ``texts`` [H, W] (argmax relevancy; -1 below ``threshold`` when given)."""
+        q, neg = self.text_embeddings(texts)
+        return label_by_text(self.decode(feature_map), q, neg, threshold)
+
+    @torch.no_grad()
+    def closed_set_labels(self, feature_map: Tensor) -> Tensor:
+        if self.closed_head is None:
+            raise RuntimeError("no closed-set head (semantics.closed_set_classes = 0)")
+        return self.closed_head(F.normalize(feature_map, dim=-1, eps=1e-8)).argmax(-1)
+
+    def status(self) -> dict:
+        return {"segmenter": self.segmenter.name, "encoder": None if self.encoder is None else self.encoder.name,
+                "encoder_reason": self.encoder_reason, "keyframes": len(self.keyframes),
+                "memory_entries": 0 if self.bank is None else len(self.bank),
+                "levels": None if self.levels is None else [float(s) for s in self.levels], **self.last_terms}
+
+    # ------------------------------------------------------------------------------------------ persistence
+    def state_dict(self) -> dict:
+        """Tensors and JSON-able values only: memory bank, read-out / head weights, scale levels."""
+        sd: dict = {"levels": None if self.levels is None else torch.from_numpy(np.asarray(self.levels))}
+        if self.bank is not None:
+            sd["bank"] = self.bank.state_dict()
+        if self.readout is not None:
+            sd["readout"] = {k: v.detach().cpu() for k, v in self.readout.state_dict().items()}
+        if self.closed_head is not None:
+            sd["closed_head"] = {k: v.detach().cpu() for k, v in self.closed_head.state_dict().items()}
+        return sd
+
+    def load_state_dict(self, sd: dict) -> None:
+        if sd.get("levels") is not None:
+            self.levels = np.asarray(sd["levels"], dtype=np.float64)
+        if "bank" in sd:
+            if self.bank is None:
+                raise ValueError("state has a memory bank but this module has no encoder")
+            self.bank.entries = sd["bank"]["entries"].to(torch.float32)
+            self.bank.counts = sd["bank"]["counts"].to(torch.int64)
+        if "readout" in sd and self.readout is not None:
+            self.readout.load_state_dict(sd["readout"])
+        if "closed_head" in sd and self.closed_head is not None:
+            self.closed_head.load_state_dict(sd["closed_head"])

@@ -1,0 +1,162 @@
+"""SemanticModule: the ExtraLoss contract, ablation switches, resampling, and a 2D fusion run that must learn."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from omgs_engine.camera import Intrinsics
+from omgs_engine.config import SemanticsConfig
+from omgs_engine.eval.oracle import OracleEncoder
+from omgs_engine.semantics.module import SemanticModule
+
+CLASSES = ["floor", "box", "ball", "lamp"]
+
+
+def _scene(rng, h=48, w=64):
+    """A drawn keyframe: floor (class 0), a two-tone box (class 1), a ball (class 2), a lamp post (class 3)."""
+    img = np.zeros((h, w, 3))
+    labels = np.zeros((h, w), dtype=np.int64)
+    img[:] = (120, 90, 60)
+    img[8:30, 6:18] = (40, 150, 40)
+    img[8:30, 18:30] = (70, 180, 70)
+    labels[8:30, 6:30] = 1
+    yy, xx = np.mgrid[:h, :w]
+    ball = (yy - 24) ** 2 + (xx - 45) ** 2 < 64
+    img[ball] = (200, 40, 40)
+    labels[ball] = 2
+    img[4:44, 56:60] = (230, 230, 60)
+    labels[4:44, 56:60] = 3
+    img = np.clip(img + rng.normal(0, 3, img.shape), 0, 255).astype(np.uint8)
+    depth = np.full((h, w), 3.0, dtype=np.float32) - 0.01 * yy  # a tilted floor
+    depth[labels == 1] = 2.0
+    depth[ball] = 2.5
+    k = Intrinsics(60.0, 60.0, (w - 1) / 2, (h - 1) / 2, w, h)
+    return img, depth, labels, k
+
+
+def _module(**over):
+    cfg = SemanticsConfig(sample_pixels=400, **over)
+    return SemanticModule(cfg, encoder=OracleEncoder(CLASSES, dim=8), encoder_reason="oracle", seed=0)
+
+
+def _out(feat):
+    return SimpleNamespace(feature=feat, color=torch.zeros(*feat.shape[:2], 3))
+
+
+def test_keyframe_masks_levels_and_memory(rng):
+    img, depth, labels, k = _scene(rng)
+    mod = _module()
+    ks = mod.add_keyframe(0, img, depth, k, labels=labels)
+    assert ks.masks.shape[1:] == (48, 64) and len(ks.sizes) == len(ks.masks) > 4
+    assert np.all(np.isfinite(ks.sizes)) and ks.embeddings.shape == (len(ks.masks), 8)
+    assert len(mod.levels) == 4 and np.all(np.diff(mod.levels) >= 0)
+    assert mod.levels[0] == pytest.approx(ks.sizes.min()) and mod.levels[-1] == pytest.approx(ks.sizes.max())
+    # every class shows up in the bank; no two entries closer than tau_m
+    bank = mod.bank.entries
+    assert 4 <= len(bank) <= len(ks.masks)
+    off = bank @ bank.T - torch.eye(len(bank)) * 2
+    assert float(off.max()) < 0.9
+    assert (bank @ mod.encoder.class_vectors.T).max(0).values.min() > 0.99
+
+
+def test_loss_is_the_weighted_sum_and_zero_for_mapping_frames(rng):
+    img, depth, labels, k = _scene(rng)
+    mod = _module()
+    mod.add_keyframe(3, img, depth, k, labels=labels)
+    feat = torch.randn(48, 64, 16, requires_grad=True)
+    loss = mod(_out(feat), SimpleNamespace(id=3, kind="keyframe", intrinsics=k))
+    t = mod.last_terms
+    assert set(t) == {"corr", "lang"}
+    assert loss.item() == pytest.approx(0.05 * t["corr"] + 0.05 * t["lang"], rel=1e-5)
+    loss.backward()
+    assert feat.grad is not None and feat.grad.abs().sum() > 0
+    zero = mod(_out(feat), SimpleNamespace(id=-5, kind="mapping", intrinsics=k))
+    assert zero.item() == 0.0
+    # a view at half the resolution: masks are resampled (nearest)
+    half = k.scaled(32, 24)
+    assert torch.isfinite(mod(_out(torch.randn(24, 32, 16)), SimpleNamespace(id=3, kind="keyframe",
+                                                                             intrinsics=half)))
+
+
+def test_ablation_switches(rng):
+    img, depth, labels, k = _scene(rng)
+    view = SimpleNamespace(id=0, kind="keyframe", intrinsics=k)
+    feat = torch.randn(48, 64, 16)
+    m = _module(use_contrastive=False)
+    m.add_keyframe(0, img, depth, k, labels=labels)
+    assert set(m.loss_terms(_out(feat), view)) == {"lang"}
+    m = _module(use_regression=False)
+    m.add_keyframe(0, img, depth, k, labels=labels)
+    assert set(m.loss_terms(_out(feat), view)) == {"corr"}
+    m = _module(scale_mode="coarse")
+    m.add_keyframe(0, img, depth, k, labels=labels)
+    assert m.active_levels() == [float(m.levels[-1])]
+    m = _module(scale_mode="fine")
+    m.add_keyframe(0, img, depth, k, labels=labels)
+    assert m.active_levels() == [float(m.levels[0])]
+    m = _module(use_memory=False)
+    m.add_keyframe(0, img, depth, k, labels=labels)
+    assert len(m.bank) == 0 and not m.readout.use_memory
+    assert set(m.loss_terms(_out(feat), view)) == {"corr", "lang"}
+
+
+def test_no_encoder_still_trains_contrastive_and_says_why_for_text(rng):
+    img, depth, labels, k = _scene(rng)
+    mod = SemanticModule(SemanticsConfig(sample_pixels=300), encoder=None, encoder_reason="no CLIP configured")
+    mod.add_keyframe(0, img, depth, k)
+    terms = mod.loss_terms(_out(torch.randn(48, 64, 16)), SimpleNamespace(id=0, kind="keyframe", intrinsics=k))
+    assert set(terms) == {"corr"}
+    with pytest.raises(RuntimeError, match="no CLIP configured"):
+        mod.text_labels(torch.randn(4, 4, 16), ["box"])
+    assert mod.status()["encoder"] is None
+
+
+def _fit(mod, k, steps, lr=0.05):
+    """Optimise a free feature image (a stand-in for the rendered map) with the module's loss."""
+    torch.manual_seed(0)
+    feat = torch.nn.Parameter(torch.randn(k.height, k.width, 16) * 0.1)
+    opt = torch.optim.Adam([{"params": [feat], "lr": lr}, {"params": list(mod.parameters()), "lr": mod.lr * 3}])
+    view = SimpleNamespace(id=0, kind="keyframe", intrinsics=k)
+    for _ in range(steps):
+        loss = mod(_out(feat), view)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return feat.detach()
+
+
+def test_2d_fusion_learns_text_segmentation(rng):
+    img, depth, labels, k = _scene(rng)
+    mod = _module()
+    mod.add_keyframe(0, img, depth, k, labels=labels)
+    feat = _fit(mod, k, 120)
+    pred = mod.text_labels(feat, CLASSES).numpy()
+    acc = (pred == labels).mean()
+    assert acc > 0.9
+    # relevancy of "ball" is above 0.5 (text beats every negative) on most ball pixels
+    rel = mod.text_relevancy(feat, ["ball"])[0].numpy()
+    assert (rel[labels == 2] > 0.5).mean() > 0.8
+
+
+def test_closed_set_head_learns_labels(rng):
+    img, depth, labels, k = _scene(rng)
+    mod = _module(closed_set_classes=len(CLASSES), use_regression=False)
+    mod.add_keyframe(0, img, depth, k, labels=labels)
+    feat = _fit(mod, k, 120)
+    assert "ce" in mod.last_terms
+    assert (mod.closed_set_labels(feat).numpy() == labels).mean() > 0.9
+
+
+def test_state_dict_roundtrip(rng):
+    img, depth, labels, k = _scene(rng)
+    mod = _module()
+    mod.add_keyframe(0, img, depth, k, labels=labels)
+    sd = mod.state_dict()
+    other = _module()
+    other.load_state_dict(sd)
+    assert torch.equal(other.bank.entries, mod.bank.entries)
+    assert np.allclose(other.levels, mod.levels)
+    f = torch.randn(5, 16)
+    assert torch.allclose(other.decode(f), mod.decode(f))
