@@ -95,6 +95,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--settings", nargs="+", default=None, help="subset of settings to run")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--frames", type=int, default=None, help="synthetic frames (default 48)")
+    p.add_argument("--width", type=int, default=None)
+    p.add_argument("--height", type=int, default=None)
+    p.add_argument("--n-objects", dest="n_objects", type=int, default=None)
+    p.add_argument("--kf-every", dest="kf_every", type=int, default=None, help="a keyframe every N frames")
+    p.add_argument("--iterations-per-keyframe", dest="iterations_per_keyframe", type=int, default=None)
+    p.add_argument("--final-iterations", dest="final_iterations", type=int, default=None)
+    p.add_argument("--lr-features", dest="lr_features", type=float, default=None)
+    p.add_argument("--sample-pixels", dest="sample_pixels", type=int, default=None, help="|P|")
+    p.add_argument("--embed-dim", dest="embed_dim", type=int, default=None, help="oracle embedding dimension D")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (0 = torch's default)")
     p.set_defaults(_handler="omgs_engine.bench.semantics:cmd_bench_semantics")
 
     return parser
