@@ -63,6 +63,8 @@ class Mast3rFrontend:
 
     def __init__(self, cfg: Mast3rTrackingConfig, intrinsics: Intrinsics, checkpoint_path: str | Path,
                  device: str | torch.device = "cpu"):
+        if torch.device(device).type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"device {device!r} requested for the MASt3R frontend but CUDA is not available")
         self._setup(cfg, intrinsics, Mast3rInference(load_mast3r(checkpoint_path, device)), device)
 
     @classmethod

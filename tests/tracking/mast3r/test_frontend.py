@@ -165,3 +165,9 @@ def test_tracking_machinery_with_ground_truth_pointmaps():
     assert r.ate_rmse_m < 0.02, (r.ate_rmse_m, path)
     # metric pointmaps: the Sim(3) scale stays near 1
     assert abs(r.scale - 1.0) < 0.05
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="checks the no-CUDA message")
+def test_cuda_requested_without_cuda_is_a_clear_error(frames, plane_ckpt):
+    with pytest.raises(ValueError, match="CUDA is not available"):
+        make_frontend(_cfg(plane_ckpt), frames[0].intrinsics, device="cuda")
