@@ -52,13 +52,19 @@ async def stream_endpoint(ws: WebSocket, session_id: str) -> None:
     got = await asyncio.to_thread(sess.stream_lock.acquire, True, 5.0)
     if not got:
         return await _deny(ws, 409, "session_busy", "another stream is connected to this session")
+    conn = None
     try:
         await ws.accept()
         sess.websocket = ws
-        await _Connection(ws, sess, app.state.settings, app.state.metrics).run()
+        conn = _Connection(ws, sess, app.state.settings, app.state.metrics)
+        await conn.run()
     finally:
         sess.websocket = None
-        sess.stream_lock.release()
+        drain = conn.drain_task if conn is not None else None
+        if drain is not None and not drain.done():  # cancelled: release once every frame handed over is answered
+            drain.add_done_callback(lambda _: sess.stream_lock.release())
+        else:
+            sess.stream_lock.release()
 
 
 class _Connection:
@@ -76,6 +82,7 @@ class _Connection:
         self.tokens = _RATE_BURST
         self.last_token = time.monotonic()
         self.next_read = 0.0
+        self.drain_task: asyncio.Task | None = None
 
     # ------------------------------------------------------------------------------------------------ sending
 
@@ -163,20 +170,28 @@ class _Connection:
             pass
         finally:
             self.metrics.streams.dec()
-            if tracker is not None:
-                if not ended:  # a frame waiting in the slot was never acknowledged: drop it
-                    if self.slot is not None:
-                        self.inflight.discard(self.slot[0])
-                    self.slot = None
-                self.ending = True
-                self.slot_event.set()
-                await tracker
-            self._queue(None)
-            await sender  # every frame handed to the engine is answered (and stored) before the lock is released
+            # shielded: even if this handler is cancelled, in-flight frames are answered before the lock goes
+            self.drain_task = asyncio.ensure_future(self._drain(sender, tracker, ended))
+            await asyncio.shield(self.drain_task)
         if ended and not self.closed:
             await self.ws.send_bytes(pack(sess.done_message()))
             sess.submit(sess.checkpoint)
             await self.ws.close(code=1000)
+
+    async def _drain(self, sender: asyncio.Task, tracker: asyncio.Task | None, ended: bool) -> None:
+        sess = self.sess
+        if tracker is not None:
+            if not ended:  # a frame waiting in the slot was never acknowledged: drop it
+                if self.slot is not None:
+                    self.inflight.discard(self.slot[0])
+                self.slot = None
+            self.ending = True
+            self.slot_event.set()
+            await tracker
+        self._queue(None)
+        await sender  # every frame handed to the engine is answered (and stored)
+        with sess._count_lock:  # a dropped live frame was never answered: its seq may come again
+            sess.last_seen = sess.last_answered
 
     async def _read_loop(self) -> bool:
         """Read until ``end`` (True) or a disconnect (False)."""

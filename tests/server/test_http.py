@@ -130,3 +130,45 @@ def test_query_point_and_text(make_client):
     _err(c.post(url, json={"text": "chair"}, headers=AUTH), 409, "text_queries_unavailable")
     _err(c.post(url, json={"text": "c" * 201}, headers=AUTH), 422, "query_too_long")
     _err(c.post(url, json={}, headers=AUTH), 422, "invalid_request")
+
+
+def test_no_request_path_reaches_the_filesystem(make_client, tmp_path):
+    c = make_client()
+    for sid in ("..", "..%2F..%2Fetc", "%2E%2E", "a" * 300, "x/../../y"):
+        r = c.get(f"/v1/sessions/{sid}", headers=AUTH)
+        assert r.status_code == 404 and r.json()["detail"]["code"] in ("session_not_found", "not_found")
+    from omgs_server.store import session_dir
+
+    for bad in ("../x" * 5, "a" * 15, "abc/def" * 3, "."):
+        try:
+            session_dir(tmp_path, bad)
+        except ValueError:
+            continue
+        raise AssertionError(f"{bad!r} accepted")
+
+
+def test_keys_generated_when_none_and_no_auth_off_loopback(tmp_path):
+    import pytest
+
+    from omgs_server.app import StartupError, resolve_keys
+    from omgs_server.settings import ServerSettings
+
+    s = ServerSettings(data_dir=tmp_path / "d", api_keys="")
+    ring, key = resolve_keys(s)
+    assert key and len(key) >= 32 and ring.owner(key) is not None and ring.owner("guess") is None
+    assert (tmp_path / "d" / "api_key").stat().st_mode & 0o077 == 0
+    assert resolve_keys(s)[1] == key  # kept across restarts: sessions stay reachable
+    assert resolve_keys(ServerSettings(data_dir=tmp_path, auth_disabled=True, host="127.0.0.1"))[0].disabled
+    with pytest.raises(StartupError, match="non-loopback"):
+        resolve_keys(ServerSettings(data_dir=tmp_path, auth_disabled=True, host="0.0.0.0"))
+
+
+def test_cli_refuses_auth_off_on_public_address(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "omgs_server.cli", "--host", "0.0.0.0", "--port", "1",
+                        "--data-dir", str(tmp_path)], env={**os.environ, "OMGS_AUTH_DISABLED": "true"},
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "non-loopback" in r.stderr

@@ -202,3 +202,39 @@ def test_delete_closes_the_stream(make_client):
         assert c.delete(f"/v1/sessions/{sid}", headers=AUTH).status_code == 204
         with pytest.raises(WebSocketDisconnect):
             ws.receive_bytes()
+
+
+def test_finalized_session_refuses_frames(make_client):
+    c = make_client()
+    sid = _session(c)
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+        unpack(ws.receive_bytes())
+        ws.send_bytes(frame_msg(0, jpeg()))
+        assert unpack(ws.receive_bytes())["type"] == "pose"
+    r = c.post(f"/v1/sessions/{sid}/finalize", headers=AUTH)
+    assert r.status_code == 200 and r.json()["state"] == "ready"
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+        unpack(ws.receive_bytes())
+        ws.send_bytes(frame_msg(1, jpeg()))
+        a = unpack(ws.receive_bytes())
+    assert a["type"] == "error" and a["code"] == "session_finalized" and a["seq"] == 1
+    c.__exit__(None, None, None)
+    c2 = make_client()  # still ready after a restart
+    assert c2.get(f"/v1/sessions/{sid}", headers=AUTH).json()["state"] == "ready"
+
+
+def test_live_frame_dropped_at_disconnect_can_be_sent_again(make_client, fake_engine):
+    fake_engine.track_seconds = 0.3
+    c = make_client(max_fps=1000)
+    sid = _session(c, mode="live")
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+        unpack(ws.receive_bytes())
+        for seq in range(3):  # 0 is tracked, 1 goes stale behind 2, 2 waits in the slot
+            ws.send_bytes(frame_msg(seq, jpeg()))
+        time.sleep(0.1)
+    # disconnected while 2 was waiting: never answered, so never stored
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+        assert unpack(ws.receive_bytes())["next_seq"] == 2
+        ws.send_bytes(frame_msg(2, jpeg()))
+        a = unpack(ws.receive_bytes())
+    assert a["type"] == "pose" and a["seq"] == 2, a
