@@ -321,7 +321,8 @@ def cmd_status(args) -> int:
         lines.append(f"  intrinsics fx={k.fx:.1f} fy={k.fy:.1f} cx={k.cx:.1f} cy={k.cy:.1f} {k.width}x{k.height}")
     lines.append(f"  next seq {s.next_seq}, skipped {s.frames_skipped}, rejected {s.frames_rejected}")
     for name, t in s.timings_ms.items():
-        lines.append(f"  {name}: {t.count} x, mean {t.mean:.1f} ms, last {t.last:.1f} ms")
+        pct = "".join(f", {k} {v:.1f} ms" for k, v in (("p50", t.p50), ("p95", t.p95)) if v is not None)
+        lines.append(f"  {name}: {t.count} x, mean {t.mean:.1f} ms{pct}, last {t.last:.1f} ms")
     if s.backends:
         lines.append("  backends: " + ", ".join(f"{k}={v}" for k, v in s.backends.items()))
     if s.error:
