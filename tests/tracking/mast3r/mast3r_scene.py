@@ -156,3 +156,39 @@ class PointmapOracle:
 
     def mono(self, e):
         return self.decode(e, e)[0]
+
+
+# A small configuration of the official architecture (official DPT widths) used for the reference-output test.
+REFERENCE_MODEL_STRING = (
+    "AsymmetricMASt3R(enc_depth=3, dec_depth=10, enc_embed_dim=64, dec_embed_dim=48, enc_num_heads=4, "
+    "dec_num_heads=4, pos_embed='RoPE100', patch_embed_cls='PatchEmbedDust3R', img_size=(512, 512), "
+    "head_type='catmlp+dpt', output_mode='pts3d+desc24', depth_mode=('exp', -inf, inf), conf_mode=('exp', 1, inf), "
+    "two_confs=True, desc_conf_mode=('exp', 0, inf), landscape_only=False)")
+
+
+def deterministic_state(shapes: dict) -> dict:
+    """Weights that depend only on each key's name and shape (so two implementations with the same keys get the same
+    network). ``shapes``: key -> tensor (only .shape is read). The DPT projections stored under two names get one value."""
+    import re
+    import zlib
+
+    out = {}
+    for k, v in shapes.items():
+        canon = re.sub(r"scratch\.layer(\d)_rn", lambda m: f"scratch.layer_rn.{int(m.group(1)) - 1}", k)
+        g = torch.Generator().manual_seed(zlib.crc32(canon.encode()))
+        shape = tuple(v.shape)
+        x = torch.randn(shape, generator=g)
+        if len(shape) > 1:
+            fan_in = int(np.prod(shape[1:]))
+            x = x * (0.5 / fan_in ** 0.5)
+        elif "norm" in k and k.endswith(".weight"):
+            x = 1.0 + 0.1 * x
+        else:
+            x = 0.1 * x
+        out[k] = x
+    return out
+
+
+def reference_inputs() -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(1234)
+    return torch.rand(1, 3, 32, 48, generator=g) * 2 - 1, torch.rand(1, 3, 32, 48, generator=g) * 2 - 1

@@ -177,3 +177,25 @@ def test_prepare_image_keeps_the_projection(rng):
     assert np.allclose(u1[:2], [(u0[0] + 0.5) * rw / 640 - 0.5 - x0, (u0[1] + 0.5) * rh / 480 - 0.5 - y0])
     with pytest.raises(ValueError, match="intrinsics"):
         prepare_image(img[:100], K, 224)
+
+
+def test_outputs_match_the_reference_implementation():
+    """Weights derived from the key names only, fed to our network and (offline, once) to NAVER's reference code;
+    the reference outputs (every 4th pixel) are stored in data/reference_tiny_outputs.npz, produced with naver/mast3r
+    f5209afc, naver/dust3r 4c24a6eb and naver/croco d7de0705 (their pure-PyTorch RoPE). No reference code is in omgs."""
+    from pathlib import Path
+
+    from mast3r_scene import REFERENCE_MODEL_STRING, deterministic_state, reference_inputs
+
+    ref = np.load(Path(__file__).parent / "data" / "reference_tiny_outputs.npz")
+    net = Mast3rNet(parse_model_string(REFERENCE_MODEL_STRING)).eval()
+    net.load_state_dict(deterministic_state(net.state_dict()), strict=True)
+    x1, x2 = reference_inputs()
+    with torch.no_grad():
+        o1, o2 = net(x1, x2)
+    for v, o in (("1", o1), ("2", o2)):
+        for k in ("pts3d", "conf", "desc", "desc_conf"):
+            got = getattr(o, k)[0].numpy()[::4, ::4]
+            exp = ref[f"{k}_{v}"]
+            assert got.shape == exp.shape
+            np.testing.assert_allclose(got, exp, rtol=2e-4, atol=2e-5, err_msg=f"{k} of view {v}")
