@@ -82,6 +82,7 @@ ERROR_CODES = {
     "session_not_found": "no such session for this key (404)",
     "too_many_sessions": "the server's session limit is reached (503)",
     "invalid_request": "request body or parameters fail validation (422)",
+    "request_too_large": "REST request body over the server's limit (413)",
     "invalid_config": "per-session config override rejected by the engine's config models (422)",
     "invalid_intrinsics": "intrinsics zero, negative, NaN or infinite (422 / frame error)",
     "invalid_pose": "T_wc not 16 finite numbers of a rigid or similarity transform (422)",

@@ -11,7 +11,7 @@ from fastapi import FastAPI
 from omgs_client import protocol as P
 
 from .auth import KeyRing, load_or_generate_key
-from .errors import install_error_handlers
+from .errors import BodyLimit, install_error_handlers
 from .metrics import Metrics
 from .routes import router, v1
 from .settings import ServerSettings, is_loopback
@@ -70,4 +70,5 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
     app.include_router(router)
     app.include_router(v1)
     app.add_api_websocket_route("/v1/sessions/{session_id}/stream", stream_endpoint)
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     return app

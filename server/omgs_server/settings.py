@@ -34,6 +34,7 @@ class ServerSettings(BaseSettings):
     max_image_pixels: int = Field(4096 * 3072, ge=256)
     max_render_side: int = Field(2048, ge=16)
     max_render_pixels: int = Field(2048 * 2048, ge=256)
+    max_body_bytes: int = Field(1 << 20, ge=1024, description="REST request bodies over this get 413")
     max_query_chars: int = Field(200, ge=1)
     checkpoint_every: int = Field(100, ge=1, description="engine checkpoint every N pushed frames (and at "
                                   "finalize / end of stream)")

@@ -172,3 +172,10 @@ def test_cli_refuses_auth_off_on_public_address(tmp_path):
                         "--data-dir", str(tmp_path)], env={**os.environ, "OMGS_AUTH_DISABLED": "true"},
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "non-loopback" in r.stderr
+
+
+def test_oversized_rest_body_gets_413(make_client):
+    c = make_client(max_body_bytes=4096)
+    r = c.post("/v1/sessions", content=b"{" + b" " * 10000 + b"}", headers={**AUTH, "Content-Type": "application/json"})
+    _err(r, 413, "request_too_large")
+    assert _create(c)["state"] == "active"
