@@ -65,6 +65,7 @@ class ClassicalTrackingConfig(_Cfg):
     orb_association_px: float = Field(2.0, gt=0, description="ORB keypoint to map-point observation distance")
     reloc_keyframes: int = Field(4, ge=1, description="keyframes (closest viewing direction) tried per relocalisation")
     reloc_every: int = Field(2, ge=1, description="while lost, try relocalising every N frames")
+    blas_threads: int = Field(1, ge=0, description="BLAS threads while tracking (small matrices); 0 = leave as is")
     dense: bool = Field(True, description="dense pointmaps by plane-sweep stereo between keyframes")
     dense_depth_planes: int = Field(48, ge=8)
     dense_downscale: int = Field(2, ge=1, description="dense stereo runs at 1/N resolution")

@@ -33,6 +33,13 @@ def huber_cost(r: np.ndarray, delta: float) -> np.ndarray:
     return np.where(r <= delta, 0.5 * r * r, delta * (r - 0.5 * delta))
 
 
+def _scatter(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """Sum rows of values [O, ...] into [n, ...] by index [O] (a faster np.add.at)."""
+    flat = values.reshape(len(values), -1)
+    out = np.stack([np.bincount(index, flat[:, k], minlength=n) for k in range(flat.shape[1])], 1)
+    return out.reshape((n,) + values.shape[1:])
+
+
 def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt_idx: np.ndarray, uv: np.ndarray,
                   K: np.ndarray, fixed: np.ndarray, huber_px: float = 2.0, iterations: int = 10,
                   outlier_px: float = 4.0) -> BundleResult:
@@ -75,23 +82,23 @@ def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt
         w = np.where(e <= huber_px, 1.0, huber_px / np.maximum(e, 1e-12)) * valid
         Jp = projection_jacobian_point(np.where(valid[:, None], p, [0, 0, 1.0]), fx, fy) @ poses[cam_idx, :3, :3]
         Jc = projection_jacobian_pose(np.where(valid[:, None], p, [0, 0, 1.0]), fx, fy)
-        Hpp = np.zeros((P, 3, 3))
-        np.add.at(Hpp, pt_idx, np.einsum("n,nki,nkj->nij", w, Jp, Jp))
-        bp = np.zeros((P, 3))
-        np.add.at(bp, pt_idx, np.einsum("n,nki,nk->ni", w, Jp, r))
+        JpT_w = (Jp * w[:, None, None]).transpose(0, 2, 1)  # [O, 3, 2]
+        Hpp = _scatter(pt_idx, JpT_w @ Jp, P)  # [P, 3, 3]
+        bp = _scatter(pt_idx, (JpT_w @ r[:, :, None])[..., 0], P)  # [P, 3]
         obs_free = free[cam_idx]
-        Hcc = np.zeros((nc, 6, nc, 6))
-        bc = np.zeros((nc, 6))
+        Hcc = np.zeros((6 * nc, 6 * nc))
+        bc = np.zeros(6 * nc)
         Hcp = np.zeros((nc, 6, P, 3))
         if nc:
-            ci, pj, wf = col[cam_idx[obs_free]], pt_idx[obs_free], w[obs_free]
-            Jcf, Jpf, rf = Jc[obs_free], Jp[obs_free], r[obs_free]
-            np.add.at(Hcc, (ci, slice(None), ci), np.einsum("n,nki,nkj->nij", wf, Jcf, Jcf))
-            np.add.at(bc, ci, np.einsum("n,nki,nk->ni", wf, Jcf, rf))
-            np.add.at(Hcp, (ci, slice(None), pj), np.einsum("n,nki,nkj->nij", wf, Jcf, Jpf))
-        Hcc = Hcc.reshape(6 * nc, 6 * nc)
+            ci, pj = col[cam_idx[obs_free]], pt_idx[obs_free]
+            JcT_w = (Jc[obs_free] * w[obs_free, None, None]).transpose(0, 2, 1)  # [F, 6, 2]
+            hcc = _scatter(ci, JcT_w @ Jc[obs_free], nc)  # [nc, 6, 6]
+            for c in range(nc):
+                Hcc[6 * c: 6 * c + 6, 6 * c: 6 * c + 6] = hcc[c]
+            bc = _scatter(ci, (JcT_w @ r[obs_free, :, None])[..., 0], nc).reshape(-1)
+            # one observation per (camera, point) pair, so plain assignment accumulates nothing twice
+            Hcp[ci, :, pj] = JcT_w @ Jp[obs_free]
         Hcp = Hcp.reshape(6 * nc, P, 3)
-        bc = bc.reshape(-1)
         improved = False
         for _ in range(6):
             Hpp_d = Hpp + lam * (np.einsum("nii->ni", Hpp)[:, :, None] * np.eye(3) + 1e-9 * np.eye(3))
@@ -99,14 +106,14 @@ def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt
             if nc:
                 A = Hcc + lam * np.diag(np.diag(Hcc)) + 1e-9 * np.eye(6 * nc)
                 W = np.einsum("apk,pkl->apl", Hcp, Hpp_inv)  # Hcp Hpp^-1, [6C, P, 3]
-                S = A - np.einsum("apk,bpk->ab", W, Hcp)
-                g = bc - np.einsum("apk,pk->a", W, bp)
+                S = A - W.reshape(6 * nc, -1) @ Hcp.reshape(6 * nc, -1).T
+                g = bc - W.reshape(6 * nc, -1) @ bp.reshape(-1)
                 try:
                     dc = -np.linalg.solve(S, g)
                 except np.linalg.LinAlgError:
                     lam *= 10
                     continue
-                dX = -np.einsum("pkl,pl->pk", Hpp_inv, bp + np.einsum("apk,a->pk", Hcp, dc))
+                dX = -np.einsum("pkl,pl->pk", Hpp_inv, bp + (dc @ Hcp.reshape(6 * nc, -1)).reshape(P, 3))
             else:
                 dc = np.zeros(0)
                 dX = -np.einsum("pkl,pl->pk", Hpp_inv, bp)

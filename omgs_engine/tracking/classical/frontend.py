@@ -19,6 +19,7 @@ adjustment corrections (including a change of local scale) reach every pose in `
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from typing import Any
@@ -32,7 +33,8 @@ from ...lie import inv_pose
 from ..base import Keyframe, TrackResult, TrackStatus
 from .bundle import bundle_adjust
 from .features import KLTTracker, OrbMatcher, detect_corners, to_gray
-from .geometry import bearings, orthonormalize, check_triangulated, project, rotation_between, solve_pnp, triangulate, two_view_init
+from .geometry import (bearings, check_triangulated, orthonormalize, project, refine_pose, rotation_between, solve_pnp,
+                       triangulate, two_view_init)
 from .map import KeyframeState, SparseMap
 from .pointmap import build_pointmap, dense_depth
 
@@ -50,6 +52,7 @@ class ClassicalFrontend:
         self.K = self.intrinsics.K
         self.klt = KLTTracker(cfg.klt_window, cfg.klt_levels, cfg.klt_fb_threshold_px)
         self.orb = OrbMatcher(cfg.orb_features)
+        self._blas = _blas_controller() if cfg.blas_threads > 0 else None
         self._reset()
 
     # ------------------------------------------------------------------------------------------------ state
@@ -87,10 +90,13 @@ class ClassicalFrontend:
         image = self._prepare(frame)
         gray = to_gray(image)
         pyr = self.klt.pyramid(gray)
-        if not self.initialized:
-            res = self._track_initializing(frame, image, gray, pyr)
-        else:
-            res = self._track_mapped(frame, image, gray, pyr)
+        # the matrices here are small: a multi-threaded BLAS only pays its thread start-up (badly on shared cores)
+        limit = self._blas.limit(limits=self.cfg.blas_threads, user_api="blas") if self._blas else contextlib.nullcontext()
+        with limit:
+            if not self.initialized:
+                res = self._track_initializing(frame, image, gray, pyr)
+            else:
+                res = self._track_mapped(frame, image, gray, pyr)
         self.prev_gray, self.prev_pyr = gray, pyr
         self.prev_ids, self.prev_uv = self.trk_id.copy(), self.trk_uv.copy()
         self.n_frames += 1
@@ -295,6 +301,7 @@ class ClassicalFrontend:
         status = TrackStatus.TRACKING
         guess = self._klt_guess(T_pred)
         self._klt_step(pyr, guess)
+        self._hybrid_used = False
         T_wc, n_inl = self._pose_from_tracks(T_pred)
         if T_wc is None or (self.trk_mp >= 0).sum() < self.cfg.reacquire_below:
             # few map points in view: bring back points of nearby keyframes by projection, then solve again
@@ -305,6 +312,8 @@ class ClassicalFrontend:
             if info["reacquired"]:
                 T_wc, n_inl = self._pose_from_tracks(T_view)
         info["inliers"] = n_inl
+        if T_wc is not None and self._hybrid_used:
+            info["pose_source"] = "hybrid"
         if T_wc is None:
             if not self.lost:
                 self.lost, self.lost_since = True, frame.index
@@ -432,18 +441,49 @@ class ClassicalFrontend:
         for i in has[~alive]:
             self.trk_mp[i] = -1
         has = has[alive]
-        if len(has) < self.cfg.min_tracked_points:
-            return None, int(len(has))
-        sol = solve_pnp(self.map.points_of(self.trk_mp[has]), self.trk_uv[has].astype(np.float64), self.K,
-                        inv_pose(T_pred), self.cfg.pnp_reprojection_px, self.cfg.huber_px)
+        sol = None
+        if len(has) >= self.cfg.min_tracked_points:
+            sol = solve_pnp(self.map.points_of(self.trk_mp[has]), self.trk_uv[has].astype(np.float64), self.K,
+                            inv_pose(T_pred), self.cfg.pnp_reprojection_px, self.cfg.huber_px)
         if sol is None or sol[1].sum() < self.cfg.min_tracked_points:
-            return None, 0 if sol is None else int(sol[1].sum())
+            sol = self._hybrid_pose(has, T_pred)
+            if sol is None:
+                return None, 0 if sol is None else int(sol[1].sum())
         T_cw, inl = sol
         # outlier tracks of map points are dropped (their KLT position is unreliable)
         keep = np.ones(len(self.trk_id), bool)
         keep[has[~inl]] = False
         self._keep(keep)
         return inv_pose(T_cw), int(inl.sum())
+
+    def _hybrid_pose(self, has: np.ndarray, T_pred: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Pose from few map points plus the rays of the tracks without a point (points at infinity, seen in the
+        previous frame): the rotation stays measured while the camera turns away from the map. Needs
+        ``hybrid_min_points`` map-point inliers and ``hybrid_min_directions`` rays; otherwise None."""
+        if len(has) < self.cfg.hybrid_min_points or self.prev_ids is None:
+            return None
+        free = np.flatnonzero(self.trk_mp < 0)
+        a, b = _common(self.prev_ids, self.trk_id[free])
+        if len(a) < self.cfg.hybrid_min_directions:
+            return None
+        d_w = bearings(self.prev_uv[a].astype(np.float64), self.K) @ self.last_T_wc[:3, :3].T
+        uv_d = self.trk_uv[free[b]].astype(np.float64)
+        X = self.map.points_of(self.trk_mp[has])
+        uv = self.trk_uv[has].astype(np.float64)
+        T_start = self._rotation_only_pose()
+        T_start = inv_pose(T_start if T_start is not None else T_pred)
+        T, inl = refine_pose(T_start, X, uv, self.K, self.cfg.huber_px, 10, self.cfg.pnp_reprojection_px * 2, d_w,
+                             uv_d, self.cfg.hybrid_direction_weight)
+        if inl.sum() < self.cfg.hybrid_min_points:
+            return None
+        T, _ = refine_pose(T, X[inl], uv[inl], self.K, self.cfg.huber_px, 5, self.cfg.pnp_reprojection_px, d_w, uv_d,
+                           self.cfg.hybrid_direction_weight)
+        uvp, z = project(T, X, self.K)
+        inl = (z > 0) & (np.linalg.norm(uvp - uv, axis=1) < self.cfg.pnp_reprojection_px)
+        if inl.sum() < self.cfg.hybrid_min_points:
+            return None
+        self._hybrid_used = True
+        return T, inl
 
     def _need_keyframe(self, index: int, T_wc: np.ndarray, status: TrackStatus) -> bool:
         if status == TrackStatus.RELOCALIZED:
@@ -747,6 +787,15 @@ class ClassicalFrontend:
         for j, b in enumerate(json.loads(state["buffer.meta"])):
             self.buffer.append({"index": b["index"], "timestamp": b["timestamp"],
                                 **{n: np.asarray(state[f"buffer.{j}.{n}"]) for n in ("image", "gray", "ids", "uv")}})
+
+
+def _blas_controller():
+    """A threadpoolctl controller, or None when threadpoolctl is not installed (BLAS threads then stay as they are)."""
+    try:
+        from threadpoolctl import ThreadpoolController
+    except ImportError:
+        return None
+    return ThreadpoolController()
 
 
 def _common(ids_a: np.ndarray, ids_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -143,20 +143,27 @@ def two_view_init(uv1: np.ndarray, uv2: np.ndarray, K: np.ndarray, min_inliers: 
 
 
 def refine_pose(T_cw: np.ndarray, X: np.ndarray, uv: np.ndarray, K: np.ndarray, huber_px: float = 2.0,
-                iterations: int = 10, inlier_px: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+                iterations: int = 10, inlier_px: float = 3.0, directions: np.ndarray | None = None,
+                uv_directions: np.ndarray | None = None,
+                direction_weight: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
     """Robust (Huber IRLS) Gauss-Newton on the reprojection error of a single pose, points fixed.
 
     T_cw: [4, 4] start. X: [N, 3] world points. uv: [N, 2] observed pixels. Returns (T_cw, inlier mask [N]) where the
     inliers are the points in front of the camera that reproject within ``inlier_px`` at the end. The pose update is
     a left perturbation ``exp(delta) T_cw`` with delta = (rho, phi).
+
+    ``directions`` [M, 3] (world unit rays) observed at ``uv_directions`` [M, 2] add points at infinity: they
+    constrain the rotation only (weight ``direction_weight``), which keeps a pose determined when few map points are
+    in view but many features are tracked (a hand-held camera turning towards unmapped space).
     """
     T = T_cw.copy()
     fx, fy = K[0, 0], K[1, 1]
+    has_dir = directions is not None and len(directions) > 0
     for _ in range(iterations):
         p = X @ T[:3, :3].T + T[:3, 3]
         z = p[:, 2]
         front = z > 1e-6
-        if front.sum() < 4:
+        if front.sum() < (4 if not has_dir else 1):
             break
         p, uvo = p[front], uv[front]
         iz = 1.0 / p[:, 2]
@@ -164,14 +171,25 @@ def refine_pose(T_cw: np.ndarray, X: np.ndarray, uv: np.ndarray, K: np.ndarray, 
         J = projection_jacobian_pose(p, fx, fy)  # [M, 2, 6]
         e = np.linalg.norm(r, axis=1)
         w = np.where(e <= huber_px, 1.0, huber_px / np.maximum(e, 1e-12))
-        H = np.einsum("n,nki,nkj->ij", w, J, J)
-        g = np.einsum("n,nki,nk->i", w, J, r)
+        if has_dir:
+            q = directions @ T[:3, :3].T
+            fd = q[:, 2] > 1e-3
+            q, uvd = q[fd], uv_directions[fd]
+            Jd = projection_jacobian_pose(q, fx, fy)
+            Jd[:, :, :3] = 0.0  # a point at infinity does not see the translation
+            rd = np.stack([fx * q[:, 0] / q[:, 2] + K[0, 2], fy * q[:, 1] / q[:, 2] + K[1, 2]], 1) - uvd
+            ed = np.linalg.norm(rd, axis=1)
+            wd = direction_weight * np.where(ed <= huber_px, 1.0, huber_px / np.maximum(ed, 1e-12))
+            J, r, w = np.concatenate([J, Jd]), np.concatenate([r, rd]), np.concatenate([w, wd])
+        Jw = (J * w[:, None, None]).reshape(-1, 6)
+        H = Jw.T @ J.reshape(-1, 6)
+        g = Jw.T @ r.reshape(-1)
         try:
             delta = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
         except np.linalg.LinAlgError:
             break
         T = se3_exp(delta) @ T
-        if np.linalg.norm(delta) < 1e-8:
+        if np.linalg.norm(delta) < 1e-7:
             break
     T = orthonormalize(T)
     uvp, z = project(T, X, K)
