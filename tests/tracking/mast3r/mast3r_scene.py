@@ -97,10 +97,10 @@ class PointmapOracle:
     Images are recognised by their pixels (the frames must be at the network resolution). decode returns the GT
     pointmap of view 1 and view 2's GT points in view 1's camera (optionally with multiplicative depth noise),
     descriptors from world positions, and constant confidences. Encoder "tokens" are the camera centre and viewing
-    direction, so pooled-feature retrieval finds nearby views.
+    direction, so pooled-feature retrieval finds nearby views. Frames in ``corrupt`` get random pointmaps.
     """
 
-    def __init__(self, frames, noise: float = 0.0, conf: float = 5.0, seed: int = 0):
+    def __init__(self, frames, noise: float = 0.0, conf: float = 5.0, seed: int = 0, corrupt: set[int] = frozenset()):
         self.device = torch.device("cpu")
         self._views = {}
         self._keys = {}
@@ -110,6 +110,8 @@ class PointmapOracle:
             self._keys[f.image.tobytes()] = n
             K = f.intrinsics.K
             X = pointmap(f.depth.astype(np.float64), K)
+            if n in corrupt:  # a view the "network" gets completely wrong
+                X = self._rng.uniform(0.5, 8.0, size=X.shape[:2] + (1,)) * self._rng.normal(size=X.shape)
             Xw = X @ f.gt_T_wc[:3, :3].T + f.gt_T_wc[:3, 3]
             self._views[n] = (f.gt_T_wc, X, world_descriptors(Xw))
 

@@ -171,3 +171,27 @@ def test_tracking_machinery_with_ground_truth_pointmaps():
 def test_cuda_requested_without_cuda_is_a_clear_error(frames, plane_ckpt):
     with pytest.raises(ValueError, match="CUDA is not available"):
         make_frontend(_cfg(plane_ckpt), frames[0].intrinsics, device="cuda")
+
+
+def test_relocalisation_recovers_the_true_pose():
+    """Two frames the "network" gets wrong make tracking fail; the next good frame is relocalised against retrieved
+    keyframes and the trajectory goes on in the same world frame."""
+    from mast3r_scene import PointmapOracle
+
+    from omgs_engine.config import Mast3rTrackingConfig
+    from omgs_engine.lie import inv_pose
+
+    frames = list(render_sequence(seed=2, frames=16, width=64, height=48))
+    cfg = Mast3rTrackingConfig(image_size=64, keyframe_threshold=0.85, loop_min_similarity=0.0)
+    fe = Mast3rFrontend.from_inference(cfg, frames[0].intrinsics, PointmapOracle(frames, corrupt={9, 10}))
+    res = [fe.track(f) for f in frames]
+    st = [r.status for r in res]
+    assert st[9] == TrackStatus.LOST and st[10] == TrackStatus.LOST
+    assert st[11] == TrackStatus.RELOCALIZED and res[11].is_keyframe
+    assert all(s == TrackStatus.TRACKING for s in st[12:])
+    # world = first camera; metric pointmaps, so the poses are directly comparable with the GT. At 64 x 48 one pixel
+    # is ~4 cm at the scene's depth, which bounds the accuracy of integer matches.
+    err = [np.linalg.norm(r.T_wc[:3, 3] - (inv_pose(frames[0].gt_T_wc) @ f.gt_T_wc)[:3, 3]) for r, f in
+           zip(res, frames, strict=True)]
+    assert err[11] < 0.03
+    assert max(err[11:]) < 0.06
