@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import io
 import math
+import re
+import time
 
 import cv2
 import httpx
@@ -214,7 +216,9 @@ def test_kill9_restart_reconnect_nothing_acknowledged_is_lost(tmp_path, frames):
     srv = ServerProcess(tmp_path / "data", KEY, env={"OMGS_CHECKPOINT_EVERY": "8", "OMGS_UPLOAD_WINDOW": "4"})
     srv.start()
     try:
-        sid = _create(srv, K)
+        # synchronous mapping: the engine is idle between frames, so checkpoints are not postponed and the restore
+        # below really is "last checkpoint + replay of the frames after it"
+        sid = _create(srv, K, config={**CHEAP, "system": {"synchronous": True}})
         msgs = [(i, _msg(i, ts, img)) for i, (ts, img) in enumerate(seq_frames)]
         _, acked, _ = _stream(srv, sid, msgs, stop_after=18, on_stop=srv.kill9)
         assert srv.proc is None and [a["seq"] for a in acked] == list(range(18))
@@ -224,6 +228,12 @@ def test_kill9_restart_reconnect_nothing_acknowledged_is_lost(tmp_path, frames):
         assert [s["session_id"] for s in listed] == [sid]
         info = listed[0]
         assert info["next_seq"] >= 18, "every acknowledged frame is stored"
+        for _ in range(600):
+            if httpx.get(f"{srv.url}/v1/sessions/{sid}", headers=srv.headers).json()["state"] != "restoring":
+                break
+            time.sleep(0.1)
+        m = re.search(r"restored: checkpoint at frame (\d+), (\d+) frames replayed", srv.log())
+        assert m and int(m.group(1)) >= 8 and int(m.group(1)) + int(m.group(2)) >= 18, srv.log()[-3000:]
         resume = 18  # the client goes on from its own next unacknowledged seq; the server may have answered more
         hello, answers, done = _stream(srv, sid, msgs[resume:])
         assert hello["next_seq"] == info["next_seq"]
