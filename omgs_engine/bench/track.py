@@ -1,6 +1,8 @@
 """``omgs bench track``: tracking only (no mapping) on a dataset -> trajectory, fps, ATE and pointmap depth error.
 
-Prints figures and asserts nothing. Timing covers ``frontend.track`` calls only (reading and decoding frames excluded).
+Prints figures and asserts nothing. Timing covers ``frontend.track`` calls only (reading and decoding frames excluded):
+``fps`` from wall-clock time, ``fps_cpu`` from the process's CPU time (the figure that does not depend on how many
+other jobs share the cores).
 """
 
 from __future__ import annotations
@@ -14,59 +16,64 @@ from pathlib import Path
 import numpy as np
 
 
-def pointmap_depth_error(keyframes, depth_of: dict[int, np.ndarray], scale: float) -> dict[str, float]:
-    """Median relative depth error of keyframe pointmaps against GT depth after scale alignment.
+def pointmap_depth_error(keyframes, depth_of: dict[int, np.ndarray]) -> dict[str, float]:
+    """Median relative depth error of keyframe pointmaps against GT depth [H, W] (0 = missing) after scale alignment.
 
-    keyframes: Keyframe list. depth_of: frame index -> GT depth [H, W] (0 = missing). scale: the Sim(3) scale that maps
-    the estimate to metres (from the trajectory alignment). Reports the dense pixels (confidence < 1) and the sparse
-    ones (confidence 1) apart, plus their coverage of the image.
+    Two alignments: ``per_kf`` (each keyframe's median GT/estimate ratio over its valid pixels: the pointmap's shape)
+    and ``global`` (one median ratio over every keyframe, each keyframe's Sim(3) scale folded in: shape and the
+    consistency of scale across keyframes). Dense pixels (confidence < 1) and sparse triangulated points
+    (confidence 1) are reported apart, with their image coverage.
     """
     from ..tracking.classical.pointmap import SPARSE_CONFIDENCE
 
-    errs = {"dense": [], "sparse": []}
+    rows = []  # (est depth, gt depth, is sparse, keyframe number)
     coverage = {"dense": [], "sparse": []}
-    per_kf_scale_errs = []
-    for kf in keyframes:
+    for n, kf in enumerate(keyframes):
         gt = depth_of.get(kf.frame_index)
         if gt is None:
             continue
-        s_kf = scale * float(np.cbrt(np.linalg.det(kf.T_wc[:3, :3])))  # the keyframe's Sim(3) scale folded in
-        z = kf.points[..., 2] * s_kf
-        for name, sel in (("dense", (kf.confidence > 0) & (kf.confidence < SPARSE_CONFIDENCE)),
-                          ("sparse", kf.confidence >= SPARSE_CONFIDENCE)):
-            v = sel & (gt > 0) & (z > 0)
-            coverage[name].append(float(sel.mean()))
-            if v.any():
-                errs[name].append(np.abs(z[v] - gt[v]) / gt[v])
+        z = kf.points[..., 2] * float(np.cbrt(np.linalg.det(kf.T_wc[:3, :3])))
+        sparse = kf.confidence >= SPARSE_CONFIDENCE
+        dense = (kf.confidence > 0) & ~sparse
+        coverage["dense"].append(float(dense.mean()))
+        coverage["sparse"].append(float(sparse.mean()))
         v = (kf.confidence > 0) & (gt > 0) & (z > 0)
-        if v.sum() >= 10:  # per-keyframe median scale (independent of the trajectory alignment)
-            zz = kf.points[..., 2][v]
-            s = np.median(gt[v] / zz)
-            per_kf_scale_errs.append(np.abs(zz * s - gt[v]) / gt[v])
-    out: dict[str, float] = {}
-    for name in ("dense", "sparse"):
-        e = np.concatenate(errs[name]) if errs[name] else np.zeros(0)
-        out[f"{name}_depth_median_rel_error"] = float(np.median(e)) if len(e) else float("nan")
-        out[f"{name}_pixels"] = int(len(e))
-        out[f"{name}_coverage"] = float(np.mean(coverage[name])) if coverage[name] else 0.0
-    e = np.concatenate(per_kf_scale_errs) if per_kf_scale_errs else np.zeros(0)
-    out["pointmap_depth_median_rel_error_per_kf_scale"] = float(np.median(e)) if len(e) else float("nan")
+        rows.append((z[v], gt[v], sparse[v], np.full(int(v.sum()), n)))
+    out: dict[str, float | None] = {}
+    if not rows:
+        return out
+    z, g, sp, kid = (np.concatenate(c) for c in zip(*rows))
+    s_global = float(np.median(g / z))
+    s_kf = np.ones_like(z)
+    for n in np.unique(kid):
+        sel = kid == n
+        s_kf[sel] = np.median(g[sel] / z[sel])
+    for align, s in (("per_kf", s_kf), ("global", s_global)):
+        rel = np.abs(z * s - g) / g
+        for name, sel in (("dense", ~sp), ("sparse", sp), ("all", np.ones_like(sp))):
+            out[f"pointmap_{name}_median_rel_error_{align}"] = float(np.median(rel[sel])) if sel.any() else None
+    out["pointmap_dense_pixels"] = int((~sp).sum())
+    out["pointmap_sparse_pixels"] = int(sp.sum())
+    out["pointmap_dense_coverage"] = float(np.mean(coverage["dense"]))
+    out["pointmap_sparse_coverage"] = float(np.mean(coverage["sparse"]))
     return out
 
 
 def run_tracking(frames, frontend) -> dict:
     """Feed every frame to ``frontend``; -> results list, total tracking seconds and per-status counts."""
-    results, t_total, status = [], 0.0, {}
+    results, t_total, c_total, status = [], 0.0, 0.0, {}
     init_frames = None
     for fr in frames:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         r = frontend.track(fr)
         t_total += time.perf_counter() - t0
+        c_total += time.process_time() - c0
         results.append(r)
         status[r.status.value] = status.get(r.status.value, 0) + 1
         if init_frames is None and r.T_wc is not None:
             init_frames = len(results)
-    return {"results": results, "seconds": t_total, "status": status, "init_frames": init_frames}
+    return {"results": results, "seconds": t_total, "cpu_seconds": c_total, "status": status,
+            "init_frames": init_frames}
 
 
 def cmd_bench_track(args: argparse.Namespace) -> int:
@@ -89,7 +96,8 @@ def cmd_bench_track(args: argparse.Namespace) -> int:
     out: dict = {"data": args.data, "frontend": args.frontend, "size": f"{frames[0].intrinsics.width}x"
                  f"{frames[0].intrinsics.height}", "frames": len(frames), "frames_with_pose": len(traj),
                  "init_frames": run["init_frames"], "fps": len(frames) / max(run["seconds"], 1e-9),
-                 "tracking_seconds": run["seconds"], "status": run["status"], "keyframes": len(frontend.keyframes())}
+                 "fps_cpu": len(frames) / max(run["cpu_seconds"], 1e-9), "tracking_seconds": run["seconds"],
+                 "status": run["status"], "keyframes": len(frontend.keyframes())}
     if traj:
         ts = np.array([t for _, t, _ in traj])
         Ts = np.stack([T for _, _, T in traj])
@@ -108,9 +116,9 @@ def cmd_bench_track(args: argparse.Namespace) -> int:
             out["ate_rmse_m_static_baseline"] = float(np.sqrt(((gp - gp.mean(0)) ** 2).sum(1).mean()))
             depth_of = {f.index: f.depth for f in frames if f.depth is not None}
             if depth_of:
-                out.update(pointmap_depth_error(frontend.keyframes(), depth_of, res.scale))
+                out.update(pointmap_depth_error(frontend.keyframes(), depth_of))
     if args.json:
-        print(json.dumps(out))
+        print(json.dumps(out, allow_nan=False))
     else:
         for k, v in out.items():
             print(f"{k:>45}: {v}")
