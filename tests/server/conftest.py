@@ -40,6 +40,7 @@ def fake_engine(monkeypatch):
     from .fake_engine import FakeSlamSystem
 
     FakeSlamSystem.track_seconds = 0.0
+    FakeSlamSystem.restored_frames = []
     monkeypatch.setattr(system, "SlamSystem", FakeSlamSystem)
     return FakeSlamSystem
 

@@ -19,6 +19,7 @@ from omgs_engine.tracking.base import TrackResult, TrackStatus
 
 class FakeSlamSystem:
     track_seconds = 0.0  # set by a test to make tracking slow
+    restored_frames: list[int] = []  # frames in each checkpoint restored (class-wide, for assertions)
 
     def __init__(self, cfg=None, device: str = "cpu"):
         self.cfg = cfg
@@ -94,6 +95,7 @@ class FakeSlamSystem:
         s = cls(cfg, device)
         data = json.loads((Path(directory) / "fake.json").read_text())
         s.frames = [tuple(f) for f in data["frames"]]
+        FakeSlamSystem.restored_frames.append(len(s.frames))
         s.state = data["state"]
         s.K = None if data["K"] is None else Intrinsics.from_dict(data["K"])
         return s

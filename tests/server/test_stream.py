@@ -167,7 +167,7 @@ def test_live_mode_rate_limit(make_client):
     assert any(a["type"] == "skipped" and a["reason"] == "rate_limit" for a in answers)
 
 
-def test_restart_restores_and_continues(make_client):
+def test_restart_restores_and_continues(make_client, fake_engine):
     c = make_client(checkpoint_every=4)
     sid = _session(c)
     with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
@@ -180,6 +180,9 @@ def test_restart_restores_and_continues(make_client):
     c2 = make_client(checkpoint_every=4)
     info = c2.get(f"/v1/sessions/{sid}", headers=AUTH).json()
     assert info["next_seq"] == 10
+    while c2.get(f"/v1/sessions/{sid}", headers=AUTH).json()["state"] == "restoring":
+        time.sleep(0.05)
+    assert fake_engine.restored_frames == [10]  # the end-of-stream checkpoint covers all 10 frames
     with c2.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
         assert unpack(ws.receive_bytes())["next_seq"] == 10
         ws.send_bytes(frame_msg(9, jpeg()))  # resend of the last: stored answer
@@ -238,3 +241,20 @@ def test_live_frame_dropped_at_disconnect_can_be_sent_again(make_client, fake_en
         ws.send_bytes(frame_msg(2, jpeg()))
         a = unpack(ws.receive_bytes())
     assert a["type"] == "pose" and a["seq"] == 2, a
+
+
+def test_restore_replays_the_frames_after_the_checkpoint(make_client, fake_engine, tmp_path):
+    c = make_client(checkpoint_every=4, upload_window=1)
+    sid = _session(c)
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+        unpack(ws.receive_bytes())
+        for seq in range(6):  # no `end`: the last checkpoint is the one at frame 4
+            ws.send_bytes(frame_msg(seq, jpeg()))
+            unpack(ws.receive_bytes())
+    c.__exit__(None, None, None)
+    c2 = make_client()
+    while c2.get(f"/v1/sessions/{sid}", headers=AUTH).json()["state"] == "restoring":
+        time.sleep(0.05)
+    assert fake_engine.restored_frames == [4]
+    traj = c2.get(f"/v1/sessions/{sid}/trajectory", headers=AUTH).text.strip().splitlines()
+    assert len(traj) == 5  # frames 1..5: 1..3 from the checkpoint, 4 and 5 replayed from the log
