@@ -109,7 +109,8 @@ def refine_by_descriptors(D_ref: torch.Tensor, D_q: torch.Tensor, p: torch.Tenso
     off = torch.arange(-radius, radius + 1, device=p.device)
     oy, ox = torch.meshgrid(off, off, indexing="ij")
     offsets = torch.stack([ox.reshape(-1), oy.reshape(-1)], -1)  # [K, 2]
-    Dflat = D_ref.reshape(B, H * W, Dd)
+    Dall = D_ref.reshape(B * H * W, Dd)
+    base = (torch.arange(B, device=p.device) * (H * W))[:, None, None]
     p = p.long().clone()
     for d in range(max(dilation_max, 1), 0, -1):
         for s in range(0, p.shape[1], chunk):
@@ -118,8 +119,8 @@ def refine_by_descriptors(D_ref: torch.Tensor, D_q: torch.Tensor, p: torch.Tenso
             inside = (cand[..., 0] >= 0) & (cand[..., 0] < W) & (cand[..., 1] >= 0) & (cand[..., 1] < H)
             lin = (cand[..., 1].clamp(0, H - 1) * W + cand[..., 0].clamp(0, W - 1))  # [B, n, K]
             n, K = lin.shape[1], lin.shape[2]
-            dc = torch.gather(Dflat, 1, lin.reshape(B, n * K, 1).expand(-1, -1, Dd)).reshape(B, n, K, Dd)
-            score = (dc * D_q[:, s: s + chunk, None, :].to(dc.dtype)).sum(-1)
+            dc = Dall.index_select(0, (lin + base).reshape(-1)).view(B, n, K, Dd)
+            score = torch.einsum("bnkd,bnd->bnk", dc, D_q[:, s: s + chunk].to(dc.dtype))
             score = score.masked_fill(~inside, float("-inf"))
             best = score.argmax(-1)  # [B, n]
             p[:, s: s + chunk] = torch.gather(cand, 2, best[..., None, None].expand(-1, -1, 1, 2))[:, :, 0]
