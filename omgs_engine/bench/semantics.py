@@ -95,7 +95,8 @@ def run_setting(name: str, seq, kf_indices: list[int], eval_indices: list[int], 
     cfg = OmgsConfig().merged({
         "mapping": {"map_resolution": max(w, h), "iterations_per_keyframe": args.iterations_per_keyframe,
                     "final_iterations": args.final_iterations, "lr_features": args.lr_features,
-                    "exposure_compensation": False, "renderer": "torch", "device": "cpu"},
+                    "exposure_compensation": False, "renderer": "torch", "device": "cpu",
+                    "pixel_stride": args.pixel_stride},
         "semantics": {"sample_pixels": args.sample_pixels, **SETTINGS[name]},
     })
     present = sorted({int(c) for i in kf_indices for c in np.unique(seq[i].labels) if c >= 0})
@@ -141,7 +142,8 @@ def cmd_bench_semantics(args: argparse.Namespace) -> int:
     from ..semantics.segmenters import GraphSegmenter
 
     defaults = {"frames": 48, "width": 96, "height": 72, "n_objects": 6, "kf_every": 6, "iterations_per_keyframe": 30,
-                "final_iterations": 150, "lr_features": 0.01, "sample_pixels": 1000, "embed_dim": 32}
+                "final_iterations": 150, "lr_features": 0.01, "sample_pixels": 1000, "embed_dim": 32,
+                "pixel_stride": 1}
     for k, v in defaults.items():
         if getattr(args, k, None) is None:
             setattr(args, k, v)

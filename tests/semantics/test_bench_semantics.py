@@ -1,0 +1,71 @@
+"""The semantic module inside the real mapper, and a miniature `omgs bench semantics` run."""
+
+import json
+
+import numpy as np
+import torch
+
+from omgs_engine.bench.semantics import CachedSegmenter, keyframe_of, seed_features
+from omgs_engine.cli import build_parser
+from omgs_engine.config import OmgsConfig
+from omgs_engine.datasets.synthetic import render_sequence
+from omgs_engine.eval.oracle import OracleEncoder
+from omgs_engine.mapping.mapper import ExtraLoss, Mapper
+from omgs_engine.semantics.module import SemanticModule
+from omgs_engine.semantics.segmenters import GraphSegmenter
+
+
+def test_module_trains_through_the_mapper():
+    seq = render_sequence(1, frames=3, width=40, height=30, n_objects=3)
+    cfg = OmgsConfig().merged({"mapping": {"map_resolution": 40, "renderer": "torch", "exposure_compensation": False,
+                                           "prune_opacity": 0.0, "prune_screen_fraction": 100.0},
+                               "semantics": {"sample_pixels": 200}})
+    module = SemanticModule(cfg.semantics, encoder=OracleEncoder(seq.class_names, dim=20), seed=0)
+    assert isinstance(module, ExtraLoss)
+    mapper = Mapper(cfg.mapping, feature_dim=cfg.semantics.feature_dim)
+    mapper.add_loss(module)
+    gen = torch.Generator().manual_seed(0)
+    for kf_id, i in enumerate((0, 2)):
+        kf = keyframe_of(seq[i], kf_id)
+        mapper.add_keyframe(kf)
+        assert seed_features(mapper.gmap, gen) > 0
+        module.add_keyframe_from(kf, labels=seq[i].labels)
+    before = mapper.gmap.features.detach().clone()
+    w_before = module.readout.proj.weight.detach().clone()
+    mapper.optimize(6)
+    assert set(module.last_terms) == {"corr", "lang"}
+    assert len(mapper.gmap) == len(before)  # nothing pruned: rows still line up
+    assert not torch.equal(mapper.gmap.features.detach(), before)
+    assert not torch.equal(module.readout.proj.weight.detach(), w_before)  # W_proj is in the mapper's optimiser
+
+
+def test_cached_segmenter_runs_once():
+    calls = []
+
+    class Counting(GraphSegmenter):
+        def __call__(self, image):
+            calls.append(1)
+            return super().__call__(image)
+
+    seg = CachedSegmenter(Counting())
+    img = np.zeros((20, 20, 3), dtype=np.uint8)
+    img[5:15, 5:15] = 200
+    a = seg(img)
+    b = seg(img.copy())
+    assert len(calls) == 1 and a[0] is b[0]
+
+
+def test_bench_command_prints_one_json_object_per_setting(capsys):
+    args = build_parser().parse_args(
+        ["bench", "semantics", "--json", "--settings", "full", "no_memory", "--frames", "5", "--width", "40",
+         "--height", "30", "--n-objects", "3", "--kf-every", "2", "--iterations-per-keyframe", "2",
+         "--final-iterations", "2", "--sample-pixels", "100", "--embed-dim", "20"])
+    from omgs_engine.bench.semantics import cmd_bench_semantics
+
+    assert cmd_bench_semantics(args) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
+    assert [r["setting"] for r in rows] == ["full", "no_memory"]
+    for r in rows:
+        assert {"setting", "miou", "fwiou", "acc", "psnr"} <= set(r)
+        assert 0.0 <= r["miou"] <= 1.0 and 0.0 <= r["acc"] <= 1.0 and np.isfinite(r["psnr"])
+    assert rows[1]["memory_entries"] == 0
