@@ -82,12 +82,84 @@ class KeyframeGraph:
             yield e.j, e.i, e.idx_i2j, e.valid_i, e.q_i
 
     def optimise(self, poses: dict[int, np.ndarray], points: dict[int, torch.Tensor], confs: dict[int, torch.Tensor],
-                 fixed: int, iterations: int = 10, step_tol: float = 1e-8) -> tuple[dict[int, np.ndarray], float]:
-        """Gauss-Newton over all keyframe poses in the graph.
+                 fixed: int, iterations: int = 10, step_tol: float = 1e-8, max_points: int = 1 << 22
+                 ) -> tuple[dict[int, np.ndarray], float]:
+        """Gauss-Newton over all keyframe poses in the graph, all directed edges batched (chunks of ``max_points``).
 
         poses: id -> [4, 4] Sim(3) T_wc. points: id -> [HW, 3] canonical camera-frame pointmap. confs: id -> [HW]
         average confidence. ``fixed``: the id held constant. Returns (new poses for every id in ``poses``, final cost).
         """
+        ids = sorted(poses)
+        if fixed not in poses:
+            raise ValueError(f"fixed keyframe {fixed} has no pose")
+        pos = {k: n for n, k in enumerate(ids)}
+        directed = [d for d in self._directed() if d[0] in pos and d[1] in pos]
+        if len(ids) < 2 or not directed:
+            return dict(poses), 0.0
+        dev = next(iter(points.values())).device
+        dt = torch.float64
+        N = len(ids)
+        T = torch.stack([torch.as_tensor(poses[k], dtype=dt, device=dev) for k in ids])  # [N, 4, 4]
+        Xs = torch.stack([points[k].to(dt) for k in ids])  # [N, HW, 3]
+        Cs = torch.stack([confs[k].to(dt) for k in ids])  # [N, HW]
+        rd_s = ray_dist(Xs)[0]
+        a = torch.tensor([pos[d[0]] for d in directed], device=dev)
+        b = torch.tensor([pos[d[1]] for d in directed], device=dev)
+        idx = torch.stack([d[2] for d in directed]).to(dev)  # [E, HW]
+        q = torch.stack([d[4] for d in directed]).to(dev, dt)
+        ok = torch.stack([d[3] for d in directed]).to(dev) & (q > self.q_min)
+        ok &= (Cs[b] > self.c_min) & (torch.gather(Cs[a], 1, idx) > self.c_min)
+        m = ok.to(dt) * q.clamp_min(0).sqrt()
+        sqrt_info = torch.stack([m / self.sigma_ray] * 3 + [m / self.sigma_dist * float(self.use_distance)], -1)
+        Xa_all = torch.gather(Xs[a], 1, idx[..., None].expand(-1, -1, 3))  # [E, HW, 3]
+        E, HW = idx.shape
+        step = max(1, max_points // max(HW, 1))
+        free = torch.tensor([n for n, k in enumerate(ids) if k != fixed], device=dev)
+        cost = 0.0
+        for _ in range(iterations):
+            H4 = torch.zeros(N, N, 7, 7, dtype=dt, device=dev)
+            g = torch.zeros(N, 7, dtype=dt, device=dev)
+            cost = 0.0
+            Tinv = torch.linalg.inv(T)
+            for s0 in range(0, E, step):
+                sl = slice(s0, s0 + step)
+                ea, eb = a[sl], b[sl]
+                Ta, Tbi = T[ea], Tinv[eb]
+                w = Xa_all[sl] @ Ta[:, :3, :3].transpose(1, 2) + Ta[:, None, :3, 3]  # world points [e, HW, 3]
+                p = w @ Tbi[:, :3, :3].transpose(1, 2) + Tbi[:, None, :3, 3]
+                rd_p, drd = ray_dist(p, jacobian=True)
+                r = rd_s[eb] - rd_p  # [e, HW, 4]
+                Ja = -drd @ (Tbi[:, None, :3, :3] @ point_jacobian(w))  # dr / d xi_a; dr / d xi_b = -Ja
+                si = sqrt_info[sl]
+                wt = si * huber_weight(si * r, self.huber).sqrt()
+                Aw = wt[..., None] * Ja
+                bw = wt * r
+                Haa = torch.einsum("ehik,ehil->ekl", Aw, Aw)
+                ga = torch.einsum("ehik,ehi->ek", Aw, bw)
+                cost += 0.5 * float((bw * bw).sum())
+                for u, v, sgn in ((ea, ea, 1.0), (ea, eb, -1.0), (eb, ea, -1.0), (eb, eb, 1.0)):
+                    H4.index_put_((u, v), sgn * Haa, accumulate=True)
+                g.index_add_(0, ea, ga)
+                g.index_add_(0, eb, -ga)
+            H = H4[free][:, free].permute(0, 2, 1, 3).reshape(7 * len(free), 7 * len(free))
+            gf = g[free].reshape(-1)
+            n = H.shape[0]
+            H = H + torch.eye(n, dtype=dt, device=dev) * (1e-6 + 1e-9 * H.diagonal().abs().mean())
+            xi = -torch.linalg.solve(H, gf).view(-1, 7)
+            T = T.clone()
+            T[free] = sim3_exp_t(xi) @ T[free]
+            if float(xi.norm()) < step_tol:
+                break
+        out = {k: T[pos[k]].cpu().numpy() for k in ids}
+        for k, v in out.items():
+            if not np.all(np.isfinite(v)):
+                raise FloatingPointError(f"global optimisation diverged (keyframe {k})")
+        return out, cost
+
+    def optimise_reference(self, poses: dict[int, np.ndarray], points: dict[int, torch.Tensor], confs: dict[int, torch.Tensor],
+                 fixed: int, iterations: int = 10, step_tol: float = 1e-8) -> tuple[dict[int, np.ndarray], float]:
+        """The same Gauss-Newton as :meth:`optimise`, one directed edge at a time (the simple, obviously right
+        version, kept as the test oracle of the batched one)."""
         ids = sorted(poses)
         if fixed not in poses:
             raise ValueError(f"fixed keyframe {fixed} has no pose")

@@ -33,28 +33,27 @@ def transform_points(T: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
 
 
 def ray_dist(X: torch.Tensor, jacobian: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """X [N, 3] -> rd [N, 4] = (unit ray, distance) and, if asked, d rd / d X [N, 4, 3]."""
+    """X [..., 3] -> rd [..., 4] = (unit ray, distance) and, if asked, d rd / d X [..., 4, 3]."""
     d = X.norm(dim=-1, keepdim=True).clamp_min(1e-9)
     r = X / d
     rd = torch.cat([r, d], -1)
     if not jacobian:
         return rd, None
     eye = torch.eye(3, dtype=X.dtype, device=X.device)
-    dr = (eye - r[:, :, None] * r[:, None, :]) / d[:, :, None]  # [N, 3, 3]
-    return rd, torch.cat([dr, r[:, None, :]], 1)
+    dr = (eye - r[..., :, None] * r[..., None, :]) / d[..., :, None]  # [..., 3, 3]
+    return rd, torch.cat([dr, r[..., None, :]], -2)
 
 
 def point_jacobian(p: torch.Tensor) -> torch.Tensor:
-    """d(exp(xi) p)/d xi at xi = 0 for p [N, 3] -> [N, 3, 7] = [I, -[p]x, p]."""
-    N = p.shape[0]
-    J = p.new_zeros(N, 3, 7)
-    J[:, 0, 0] = J[:, 1, 1] = J[:, 2, 2] = 1
+    """d(exp(xi) p)/d xi at xi = 0 for p [..., 3] -> [..., 3, 7] = [I, -[p]x, p]."""
+    J = p.new_zeros(p.shape[:-1] + (3, 7))
+    J[..., 0, 0] = J[..., 1, 1] = J[..., 2, 2] = 1
     x, y, z = p.unbind(-1)
     # -[p]x
-    J[:, 0, 4], J[:, 0, 5] = z, -y
-    J[:, 1, 3], J[:, 1, 5] = -z, x
-    J[:, 2, 3], J[:, 2, 4] = y, -x
-    J[:, :, 6] = p
+    J[..., 0, 4], J[..., 0, 5] = z, -y
+    J[..., 1, 3], J[..., 1, 5] = -z, x
+    J[..., 2, 3], J[..., 2, 4] = y, -x
+    J[..., :, 6] = p
     return J
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from mast3r_scene import look_at, pointmap, to_t, world_descriptors
 
@@ -101,3 +102,22 @@ def test_retrieval_ranks_by_pooled_descriptor():
     assert top[0][0] == 2 and top[0][1] > 0.9 and len(top) == 2
     assert retrieve(query, db, k=2, min_similarity=-1.0, exclude={2})[0][0] != 2
     assert all(s >= 0.95 for _, s in retrieve(query, db, k=4, min_similarity=0.95))
+
+
+def test_batched_optimiser_equals_the_per_edge_reference():
+    gt, X, D = _loop_keyframes()
+    bias = se3_exp(np.array([0.003, -0.002, 0.001, 0.005, 0.01, 0.005]))
+    g = KeyframeGraph()
+    init = {0: gt[0].copy()}
+    for k in range(N_KF - 1):
+        T_meas = inv_pose(gt[k]) @ gt[k + 1] @ bias
+        init[k + 1] = init[k] @ T_meas
+        g.add(_edge(k, k + 1, T_meas, X, D))
+    g.add(_edge(N_KF - 1, 0, inv_pose(gt[N_KF - 1]) @ gt[0], X, D))
+    pts = {k: to_t(X[k].reshape(-1, 3)) for k in range(N_KF)}
+    conf = {k: torch.full((X[k].shape[0] * X[k].shape[1],), 2.0) for k in range(N_KF)}
+    fast, c_fast = g.optimise(init, pts, conf, fixed=0, iterations=3, max_points=3 * 64 * 48)  # several chunks
+    ref, c_ref = g.optimise_reference(init, pts, conf, fixed=0, iterations=3)
+    assert c_fast == pytest.approx(c_ref, rel=1e-6)
+    for k in range(N_KF):
+        np.testing.assert_allclose(fast[k], ref[k], atol=1e-8)
