@@ -1,15 +1,19 @@
 """Per-session persistence in the data directory: nothing acknowledged is lost.
 
 ``DATA_DIR/sessions/<session_id>/``
-    ``meta.sqlite``   SQLite (WAL): the session's description (``meta``) and one row per answered seq (``answers``):
-                      the answer as sent (msgpack) and, for frames given to the engine, their engine frame index and
-                      the byte range of the message in ``frames.log``.
-    ``frames.log``    append-only: the WebSocket messages of the frames given to the engine, exactly as received.
+    ``stream.log``    append-only, the source of truth: one record per answered seq, holding the answer as sent and,
+                      for frames given to the engine, the WebSocket message exactly as received. Record:
+                      ``b"OMGS"``, ``<qqiii`` (seq, engine frame index or -1, len kind, len answer, len message),
+                      kind, answer, message.
+    ``meta.sqlite``   SQLite (WAL): the session's description (``meta``) and an index of the log (``answers``: seq,
+                      kind, answer, frame index, where the message lies in the log, where the record ends).
     ``checkpoints/ckpt-<frames>/``  engine checkpoints covering the first ``<frames>`` engine frames, written into
                       ``checkpoints/.tmp-*`` and renamed into place (atomic); older ones are removed after.
 
-Order of a frame's writes: append to ``frames.log`` (fsync), then commit its ``answers`` row (fsync); only then the
-answer goes out. A crash between the two leaves unindexed bytes at the log's end, cut off when the store is opened.
+Per answer: append the record to ``stream.log`` and fsync it (one fsync), then commit the index row (SQLite
+``synchronous=NORMAL``: no fsync); only then the answer goes out. When the store is opened, complete log records that
+the index lacks (a crash, or a power cut that rolled SQLite back) are indexed again, and a torn record at the end is
+cut off.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import os
 import re
 import shutil
 import sqlite3
+import struct
 import threading
 import time
 from dataclasses import dataclass
@@ -26,6 +31,8 @@ from pathlib import Path
 from typing import Any, Iterator
 
 SESSION_ID_RE = re.compile(r"^[A-Za-z0-9_-]{16,64}$")
+_MAGIC = b"OMGS"
+_HEAD = struct.Struct("<qqiii")
 
 
 def session_dir(data_dir: Path, session_id: str) -> Path:
@@ -66,15 +73,19 @@ class SessionStore:
         self._lock = threading.Lock()
         self._db = sqlite3.connect(directory / "meta.sqlite", check_same_thread=False, isolation_level=None)
         self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute(f"PRAGMA synchronous={'FULL' if fsync else 'NORMAL'}")
+        self._db.execute("PRAGMA synchronous=NORMAL")  # the log carries durability; the index can be rebuilt
         self._db.execute("CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
         self._db.execute("CREATE TABLE IF NOT EXISTS answers (seq INTEGER PRIMARY KEY, kind TEXT NOT NULL, "
-                         "answer BLOB NOT NULL, frame_index INTEGER, log_offset INTEGER, log_length INTEGER)")
+                         "answer BLOB NOT NULL, frame_index INTEGER, log_offset INTEGER, log_length INTEGER, "
+                         "record_end INTEGER NOT NULL)")
         self._db.execute("CREATE UNIQUE INDEX IF NOT EXISTS answers_frame ON answers(frame_index) "
                          "WHERE frame_index IS NOT NULL")
-        self._log_path = directory / "frames.log"
+        self._log_path = directory / "stream.log"
+        if create:
+            self._log_path.touch()
+            _fsync_dir(directory)
+        self._recover_log()
         self._log = open(self._log_path, "ab")
-        self._truncate_unindexed()
 
     # ------------------------------------------------------------------------------------------------ meta
 
@@ -92,32 +103,58 @@ class SessionStore:
 
     # ------------------------------------------------------------------------------------------------ answers
 
-    def _truncate_unindexed(self) -> None:
+    def _recover_log(self) -> None:
+        """Index complete log records the index lacks; cut a torn record at the end."""
         with self._lock:
-            row = self._db.execute("SELECT MAX(log_offset + log_length) FROM answers").fetchone()
-        end = int(row[0] or 0)
-        if self._log_path.stat().st_size > end:
-            self._log.close()
+            end = int(self._db.execute("SELECT MAX(record_end) FROM answers").fetchone()[0] or 0)
+        size = self._log_path.stat().st_size
+        if size <= end:
+            return
+        rows, good = [], end
+        with open(self._log_path, "rb") as f:
+            f.seek(end)
+            data = f.read()
+        pos = 0
+        while pos + 4 + _HEAD.size <= len(data) and data[pos:pos + 4] == _MAGIC:
+            seq, idx, nk, na, nm = _HEAD.unpack_from(data, pos + 4)
+            body = pos + 4 + _HEAD.size
+            stop = body + nk + na + nm
+            if min(nk, na, nm) < 0 or stop > len(data):
+                break
+            kind = data[body:body + nk].decode()
+            answer = data[body + nk:body + nk + na]
+            msg_off = end + body + nk + na
+            rows.append((seq, kind, answer, None if idx < 0 else idx, msg_off if nm else None, nm if nm else None,
+                         end + stop))
+            pos = stop
+            good = end + stop
+        with self._lock:
+            self._db.execute("BEGIN")
+            self._db.executemany("INSERT OR IGNORE INTO answers(seq, kind, answer, frame_index, log_offset, "
+                                 "log_length, record_end) VALUES (?, ?, ?, ?, ?, ?, ?)", rows)
+            self._db.execute("COMMIT")
+        if good < size:
             with open(self._log_path, "r+b") as f:
-                f.truncate(end)
+                f.truncate(good)
                 f.flush()
                 os.fsync(f.fileno())
-            self._log = open(self._log_path, "ab")
 
     def record(self, seq: int, kind: str, answer: bytes, frame_index: int | None = None,
                message: bytes | None = None) -> None:
         """Store one answer (and, for an engine frame, its message as received) durably."""
-        offset = length = None
-        if message is not None:
-            offset = self._log.tell()
-            self._log.write(message)
+        k = kind.encode()
+        m = message or b""
+        head = _MAGIC + _HEAD.pack(seq, -1 if frame_index is None else frame_index, len(k), len(answer), len(m))
+        with self._lock:
+            self._log.write(head + k + answer + m)
             self._log.flush()
             if self.fsync:
-                os.fsync(self._log.fileno())
-            length = len(message)
-        with self._lock:
-            self._db.execute("INSERT INTO answers(seq, kind, answer, frame_index, log_offset, log_length) "
-                             "VALUES (?, ?, ?, ?, ?, ?)", (seq, kind, answer, frame_index, offset, length))
+                os.fdatasync(self._log.fileno())
+            end = self._log.tell()
+            msg_off = end - len(m) if message is not None else None
+            self._db.execute("INSERT INTO answers(seq, kind, answer, frame_index, log_offset, log_length, "
+                             "record_end) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                             (seq, kind, answer, frame_index, msg_off, len(m) if message is not None else None, end))
 
     def answer(self, seq: int) -> StoredAnswer | None:
         with self._lock:
@@ -132,10 +169,6 @@ class SessionStore:
         return {"pose": c.get("pose", 0), "skipped": c.get("skipped", 0), "error": c.get("error", 0),
                 "last_seq": -1 if last[0] is None else int(last[0]),
                 "frames_pushed": 0 if last[1] is None else int(last[1]) + 1}
-
-    def answered_seqs(self) -> list[int]:
-        with self._lock:
-            return [r[0] for r in self._db.execute("SELECT seq FROM answers ORDER BY seq")]
 
     def frames_from(self, frame_index: int) -> Iterator[tuple[int, int, bytes]]:
         """(frame index, seq, message as received) of engine frames from ``frame_index`` on, in order."""
