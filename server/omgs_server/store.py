@@ -180,7 +180,7 @@ class SessionStore:
                 f.seek(off)
                 data = f.read(length)
                 if len(data) != length:
-                    raise IOError(f"frames.log is short at frame {idx} (seq {seq})")
+                    raise IOError(f"stream.log is short at frame {idx} (seq {seq})")
                 yield idx, seq, data
 
     # ------------------------------------------------------------------------------------------------ checkpoints
