@@ -82,7 +82,7 @@ class KeyframeGraph:
             yield e.j, e.i, e.idx_i2j, e.valid_i, e.q_i
 
     def optimise(self, poses: dict[int, np.ndarray], points: dict[int, torch.Tensor], confs: dict[int, torch.Tensor],
-                 fixed: int, iterations: int = 10, step_tol: float = 1e-8, max_points: int = 1 << 22
+                 fixed: int, iterations: int = 10, step_tol: float = 1e-8, max_points: int = 1 << 21
                  ) -> tuple[dict[int, np.ndarray], float]:
         """Gauss-Newton over all keyframe poses in the graph, all directed edges batched (chunks of ``max_points``).
 
@@ -103,17 +103,18 @@ class KeyframeGraph:
         Xs = torch.stack([points[k].to(dt) for k in ids])  # [N, HW, 3]
         Cs = torch.stack([confs[k].to(dt) for k in ids])  # [N, HW]
         rd_s = ray_dist(Xs)[0]
-        a = torch.tensor([pos[d[0]] for d in directed], device=dev)
-        b = torch.tensor([pos[d[1]] for d in directed], device=dev)
-        idx = torch.stack([d[2] for d in directed]).to(dev)  # [E, HW]
-        q = torch.stack([d[4] for d in directed]).to(dev, dt)
-        ok = torch.stack([d[3] for d in directed]).to(dev) & (q > self.q_min)
-        ok &= (Cs[b] > self.c_min) & (torch.gather(Cs[a], 1, idx) > self.c_min)
-        m = ok.to(dt) * q.clamp_min(0).sqrt()
-        sqrt_info = torch.stack([m / self.sigma_ray] * 3 + [m / self.sigma_dist * float(self.use_distance)], -1)
-        Xa_all = torch.gather(Xs[a], 1, idx[..., None].expand(-1, -1, 3))  # [E, HW, 3]
-        E, HW = idx.shape
+        HW = Xs.shape[1]
         step = max(1, max_points // max(HW, 1))
+        chunks = []  # per chunk of directed edges: a, b [e]; idx [e, HW]; sqrt(q) masked by validity [e, HW] (float32)
+        for s0 in range(0, len(directed), step):
+            part = directed[s0: s0 + step]
+            a = torch.tensor([pos[d[0]] for d in part], device=dev)
+            b = torch.tensor([pos[d[1]] for d in part], device=dev)
+            idx = torch.stack([d[2] for d in part]).to(dev)
+            q = torch.stack([d[4] for d in part]).to(dev, torch.float32)
+            ok = torch.stack([d[3] for d in part]).to(dev) & (q > self.q_min)
+            ok &= (Cs[b] > self.c_min) & (torch.gather(Cs[a], 1, idx) > self.c_min)
+            chunks.append((a, b, idx, ok.float() * q.clamp_min(0).sqrt()))
         free = torch.tensor([n for n, k in enumerate(ids) if k != fixed], device=dev)
         cost = 0.0
         for _ in range(iterations):
@@ -121,16 +122,16 @@ class KeyframeGraph:
             g = torch.zeros(N, 7, dtype=dt, device=dev)
             cost = 0.0
             Tinv = torch.linalg.inv(T)
-            for s0 in range(0, E, step):
-                sl = slice(s0, s0 + step)
-                ea, eb = a[sl], b[sl]
+            for ea, eb, idx, m in chunks:
                 Ta, Tbi = T[ea], Tinv[eb]
-                w = Xa_all[sl] @ Ta[:, :3, :3].transpose(1, 2) + Ta[:, None, :3, 3]  # world points [e, HW, 3]
+                Xa = torch.gather(Xs[ea], 1, idx[..., None].expand(-1, -1, 3))  # [e, HW, 3]
+                w = Xa @ Ta[:, :3, :3].transpose(1, 2) + Ta[:, None, :3, 3]  # world points
                 p = w @ Tbi[:, :3, :3].transpose(1, 2) + Tbi[:, None, :3, 3]
                 rd_p, drd = ray_dist(p, jacobian=True)
                 r = rd_s[eb] - rd_p  # [e, HW, 4]
                 Ja = -drd @ (Tbi[:, None, :3, :3] @ point_jacobian(w))  # dr / d xi_a; dr / d xi_b = -Ja
-                si = sqrt_info[sl]
+                md = m.to(dt)
+                si = torch.stack([md / self.sigma_ray] * 3 + [md / self.sigma_dist * float(self.use_distance)], -1)
                 wt = si * huber_weight(si * r, self.huber).sqrt()
                 Aw = wt[..., None] * Ja
                 bw = wt * r
