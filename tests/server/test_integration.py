@@ -141,8 +141,10 @@ def test_stream_render_query_export_finalize(server, frames):
     assert r.status_code == 409 and r.json()["detail"]["code"] == "text_queries_unavailable"
 
     traj = httpx.get(f"{server.url}/v1/sessions/{sid}/trajectory?format=tum", headers=h).text.strip().splitlines()
-    assert len(traj) == len(posed)
-    assert all(len(line.split()) == 8 for line in traj)
+    # every posed frame is there (frames answered while initialising may get their pose afterwards)
+    assert len(posed) <= len(traj) <= N and all(len(line.split()) == 8 for line in traj)
+    stamps = {round(float(line.split()[0]), 6) for line in traj}
+    assert {round(a["timestamp"], 6) for a in posed} <= stamps
 
     r = httpx.post(f"{server.url}/v1/sessions/{sid}/finalize", headers=h, timeout=600)
     assert r.status_code == 200, r.text
