@@ -133,7 +133,8 @@ class SlamSystem:
         self._track_intrinsics: Intrinsics | None = None
         feature_dim = self.cfg.semantics.feature_dim
         self._mapper = Mapper(self.cfg.mapping, GaussianMap(feature_dim=feature_dim, device=self.device),
-                              device=self.device, feature_dim=feature_dim)
+                              device=self.device, feature_dim=feature_dim,
+                              densify=self.cfg.tracking.frontend == "classical", seed=self.cfg.seed)
         self._semantics = self._make_semantics()
         if self._semantics is not None:
             self._mapper.add_loss(self._semantics)
@@ -210,10 +211,9 @@ class SlamSystem:
         """Validate a frame against the session camera and downscale it to the tracking resolution."""
         if self._input_intrinsics is None:
             K = frame.intrinsics
-            long_side = self.cfg.system.track_long_side
+            # the MASt3R frontend resizes to its network input itself; the classical one tracks at track_long_side
+            long_side = self.cfg.system.track_long_side if self.cfg.tracking.frontend == "classical" else None
             track_K = K.fit_long_side(long_side) if long_side and max(K.width, K.height) > long_side else K
-            if track_K.has_distortion:
-                track_K = track_K  # the classical frontend undistorts itself
             self._input_intrinsics, self._track_intrinsics = K, track_K
         elif frame.intrinsics != self._input_intrinsics:
             raise ValueError(f"frame {frame.index}: camera changed mid-session "
