@@ -155,14 +155,16 @@ class MappingConfig(_Cfg):
     voxel_size: float = Field(0.0, ge=0, description="de-duplication voxel; 0 = from pixel footprint")
     pixel_stride: int = Field(1, ge=1, description="keep one pointmap pixel in stride x stride (at least the "
                               "tracking-to-map resolution ratio, so one Gaussian per map pixel)")
-    init_opacity: float = Field(0.5, gt=0, lt=1, description="opacity of new Gaussians")
+    init_opacity: float = Field(0.9, gt=0, lt=1, description="opacity of new Gaussians (0.9 with init_scale 0.5: "
+                                "sharper first renders than 0.5 / 1.0, measured on the synthetic scene)")
+    init_scale: float = Field(0.5, gt=0, description="initial Gaussian scale in pixel footprints (depth / focal)")
     prune_opacity: float = Field(0.005, ge=0, le=1)
     prune_screen_fraction: float = Field(0.1, gt=0, description="prune Gaussians larger than this fraction of the view")
     lr_means: float = 0.00016
     lr_quats: float = 0.001
     lr_scales: float = 0.005
     lr_opacities: float = 0.05
-    lr_colors: float = 0.0025
+    lr_colors: float = Field(0.01, description="3DGS uses 0.0025 over 30k iterations; CPU budgets are far smaller")
     lr_features: float = 0.0025
     lr_exposure: float = 0.001
     densify: DensifyConfig = DensifyConfig()

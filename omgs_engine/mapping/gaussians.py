@@ -159,12 +159,13 @@ class GaussianMap(nn.Module):
         conf_threshold: float = 0.0,
         voxel_size: float | None = None,
         init_opacity: float = 0.5,
+        init_scale: float = 1.0,
         optimizer: torch.optim.Optimizer | None = None,
     ) -> int:
         """One isotropic Gaussian per kept point; returns the number added.
 
         Kept: confidence > ``conf_threshold``, finite, and not in a voxel that an existing Gaussian already occupies.
-        Initial scale: the pixel footprint at the point, ``|p - cam_center| / focal``. ``voxel_size`` None (or 0)
+        Initial scale: ``init_scale`` pixel footprints at the point, ``init_scale |p - cam_center| / focal``. ``voxel_size`` None (or 0)
         takes the median footprint of the new points.
         """
         pts = _as_tensor(points, device=self.device)
@@ -187,6 +188,8 @@ class GaussianMap(nn.Module):
         if pts.shape[0] == 0:
             return 0
         footprint = dist / focal
+        if not (math.isfinite(init_scale) and init_scale > 0):
+            raise ValueError(f"init_scale must be positive, got {init_scale}")
         voxel = float(voxel_size) if voxel_size else float(footprint.median())
         if len(self) > 0 and voxel > 0:
             occupied = voxel_keys(self.means.detach(), voxel)
@@ -200,7 +203,7 @@ class GaussianMap(nn.Module):
         quats = torch.zeros(m, 4, device=self.device)
         quats[:, 0] = 1.0
         logit = math.log(init_opacity / (1.0 - init_opacity))
-        self.append(pts, quats, torch.log(footprint)[:, None].repeat(1, 3), torch.full((m,), logit, device=self.device),
+        self.append(pts, quats, torch.log(footprint * init_scale)[:, None].repeat(1, 3), torch.full((m,), logit, device=self.device),
                     col, torch.zeros(m, self.feature_dim, device=self.device),
                     torch.full((m,), int(keyframe), dtype=torch.long), optimizer)
         return m

@@ -120,7 +120,8 @@ class Mapper:
         focal = kf.intrinsics.fx / stride / scale  # footprint = world distance / focal
         self.gmap.add_from_pointmap(pw, col[valid], conf[valid], kf.id, cam_center=T[:3, 3], focal=focal,
                                     conf_threshold=self.cfg.confidence_threshold, voxel_size=self.cfg.voxel_size or None,
-                                    init_opacity=self.cfg.init_opacity, optimizer=self._optimizer)
+                                    init_opacity=self.cfg.init_opacity, init_scale=self.cfg.init_scale,
+                                    optimizer=self._optimizer)
         view = MapView(kf.id, "keyframe", torch.as_tensor(img, device=self.device).float() / 255.0, T, intr,
                        kf.frame_index)
         if kf.id not in self.views:

@@ -1,0 +1,148 @@
+import numpy as np
+import pytest
+import torch
+
+from omgs_engine.camera import Intrinsics
+from omgs_engine.config import MappingConfig
+from omgs_engine.lie import make_pose, so3_exp
+from omgs_engine.mapping.losses import gaussian_window, isotropic_loss, psnr, rgb_loss, ssim
+from omgs_engine.mapping.mapper import ExtraLoss, Mapper, MapView, mapping_view_id
+from omgs_engine.tracking.base import Keyframe
+
+INTR = Intrinsics(30.0, 30.0, 15.5, 11.5, 32, 24)
+
+
+def plane_keyframe(kf_id, T_wc, seed=0, z=2.0):
+    """A fronto-parallel textured plane at depth z seen by a 32x24 camera."""
+    rng = np.random.default_rng(seed)
+    u, v = np.meshgrid(np.arange(32, dtype=np.float32), np.arange(24, dtype=np.float32))
+    pts = np.stack([(u - INTR.cx) / INTR.fx * z, (v - INTR.cy) / INTR.fy * z, np.full_like(u, z)], -1)
+    img = (np.stack([np.sin(u / 3) * 0.4 + 0.5, np.cos(v / 2) * 0.4 + 0.5, rng.random(u.shape) * 0.2 + 0.4], -1)
+           * 255).astype(np.uint8)
+    return Keyframe(kf_id, kf_id * 5, float(kf_id), img, INTR, T_wc, pts.astype(np.float32), np.ones((24, 32), np.float32))
+
+
+def test_ssim_known_answers():
+    a = torch.rand(20, 20, 3, generator=torch.Generator().manual_seed(0))
+    assert float(ssim(a, a)) == pytest.approx(1.0, abs=1e-6)
+    assert float(ssim(a, 1 - a)) < 0
+    w = gaussian_window()
+    assert w.shape == (11, 11) and float(w.sum()) == pytest.approx(1.0) and float(w[5, 5]) == float(w.max())
+    # constant images: SSIM = (2 m1 m2 + C1) / (m1^2 + m2^2 + C1)
+    x, y = torch.full((12, 12, 1), 0.2), torch.full((12, 12, 1), 0.6)
+    assert float(ssim(x, y)) == pytest.approx((2 * 0.12 + 1e-4) / (0.04 + 0.36 + 1e-4), rel=1e-4)
+    with pytest.raises(ValueError):
+        ssim(torch.zeros(5, 5, 3), torch.zeros(5, 5, 3))
+
+
+def test_rgb_loss_formula_and_gradient():
+    a = torch.rand(16, 16, 3, generator=torch.Generator().manual_seed(1), requires_grad=True)
+    b = torch.rand(16, 16, 3, generator=torch.Generator().manual_seed(2))
+    l = rgb_loss(a, b, 0.2)
+    ref = 0.8 * (a - b).abs().mean() + 0.2 * (1 - ssim(a, b))
+    assert float(l) == pytest.approx(float(ref))
+    l.backward()
+    assert torch.isfinite(a.grad).all()
+    assert psnr(b, b) == float("inf") and psnr(torch.zeros(2, 2), torch.full((2, 2), 0.1)) == pytest.approx(20.0)
+    assert float(isotropic_loss(torch.tensor([[1.0, 1.0, 1.0], [1.0, 2.0, 3.0]]))) == pytest.approx((0 + 2 / 3) / 2)
+
+
+def test_mapper_fits_a_plane():
+    cfg = MappingConfig(map_resolution=32, iterations_per_keyframe=15, prune_screen_fraction=0.5)
+    m = Mapper(cfg, feature_dim=0)
+    T0 = np.eye(4)
+    v0 = m.add_keyframe(plane_keyframe(0, T0))
+    assert isinstance(v0, MapView) and v0.kind == "keyframe" and v0.image.shape == (24, 32, 3)
+    assert len(m.gmap) == 24 * 32
+    T1 = make_pose(np.eye(3), np.array([0.05, 0.0, 0.0]))
+    before = m.render_view(v0, features=False).color.detach()
+    st = m.optimize()
+    assert st["iterations"] == 15 and st["gaussians"] == 24 * 32
+    after = m.render_view(v0, features=False).color.detach()
+    assert psnr(after, v0.image) > psnr(before, v0.image) + 1.0
+    held = m.render_view(MapView(99, "keyframe", v0.image, T1, INTR), features=False)  # no exposure for unknown views
+    assert held.color.shape == (24, 32, 3) and float(held.alpha.mean()) > 0.5
+
+
+def test_views_ids_window_and_update_pose_reanchors():
+    cfg = MappingConfig(map_resolution=32, iterations_per_keyframe=2, window_keyframes=2, random_past_keyframes=1)
+    m = Mapper(cfg, feature_dim=0)
+    for k in range(4):
+        m.add_keyframe(plane_keyframe(k, make_pose(np.eye(3), np.array([0.3 * k, 0, 0])), seed=k))
+    mv = m.add_mapping_frame(12, plane_keyframe(9, np.eye(4)).image, np.eye(4), INTR)
+    assert mv.id == mapping_view_id(12) == -13 and mv.kind == "mapping"
+    win = {v.id for v in m._window()}
+    assert {2, 3, -13} <= win and len(win) == 4  # 2 recent + 1 random past + the mapping frame
+    ids = m.gmap.keyframe_ids
+    before = m.gmap.means.detach()[ids == 1].clone()
+    T_new = make_pose(so3_exp(np.array([0.0, 0.1, 0.0])), np.array([0.3, 0.1, 0.0]))
+    m.update_pose(1, T_new)
+    D = T_new @ np.linalg.inv(make_pose(np.eye(3), np.array([0.3, 0, 0])))
+    after = m.gmap.means.detach()[m.gmap.keyframe_ids == 1].double().numpy()
+    assert np.allclose(after, before.double().numpy() @ D[:3, :3].T + D[:3, 3], atol=1e-5)
+    assert np.allclose(m.views[1].T_wc, T_new)
+    with pytest.raises(KeyError):
+        m.update_pose(77, np.eye(4))
+    with pytest.raises(ValueError):
+        m.update_pose(1, np.full((4, 4), np.nan))
+
+
+class CountingLoss:
+    name = "counting"
+    lr = 0.1
+
+    def __init__(self):
+        self.w = torch.nn.Parameter(torch.tensor(1.0))
+        self.calls = 0
+
+    def parameters(self):
+        return [self.w]
+
+    def __call__(self, out, view, gmap):
+        self.calls += 1
+        assert out.feature is not None and out.feature.shape[-1] == gmap.feature_dim
+        return (self.w - 3.0) ** 2 + 0.01 * out.feature.square().mean()
+
+
+def test_extra_loss_is_optimised_without_the_mapper_knowing_it():
+    m = Mapper(MappingConfig(map_resolution=32, iterations_per_keyframe=5, prune_screen_fraction=0.5),
+               feature_dim=4)
+    m.add_keyframe(plane_keyframe(0, np.eye(4)))
+    loss = CountingLoss()
+    assert isinstance(loss, ExtraLoss)
+    m.add_loss(loss)
+    m.optimize()
+    assert loss.calls == 5 and float(loss.w) > 1.2  # moved toward 3 at lr 0.1
+
+
+def test_state_dict_round_trip():
+    m = Mapper(MappingConfig(map_resolution=32, iterations_per_keyframe=3, prune_screen_fraction=0.5), feature_dim=2)
+    m.add_keyframe(plane_keyframe(0, np.eye(4)))
+    m.add_mapping_frame(3, plane_keyframe(1, np.eye(4)).image, np.eye(4), INTR)
+    m.optimize()
+    st = m.state_dict()
+    assert all(isinstance(t, torch.Tensor) for t in st["tensors"].values())
+    import json
+
+    json.dumps(st["meta"])
+    m2 = Mapper(MappingConfig(map_resolution=32), feature_dim=2)
+    m2.load_state_dict(st)
+    assert set(m2.views) == set(m.views) and m2.keyframe_order == [0]
+    a = m.render_view(m.views[0]).color
+    b = m2.render_view(m2.views[0]).color
+    assert torch.allclose(a, b, atol=1e-6)
+    m2.optimize(2)  # training resumes
+
+
+def test_keyframe_at_higher_resolution_is_downsampled_to_map_resolution():
+    big = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
+    u, v = np.meshgrid(np.arange(64, dtype=np.float32), np.arange(48, dtype=np.float32))
+    pts = np.stack([(u - 31.5) / 60 * 2, (v - 23.5) / 60 * 2, np.full_like(u, 2.0)], -1)
+    kf = Keyframe(0, 0, 0.0, np.full((48, 64, 3), 128, np.uint8), big, np.eye(4), pts, np.ones((48, 64), np.float32))
+    m = Mapper(MappingConfig(map_resolution=32), feature_dim=0)
+    view = m.add_keyframe(kf)
+    assert view.intrinsics.width == 32 and len(m.gmap) == 32 * 24
+    # init_scale footprints at the map resolution: init_scale * distance / (f / 2), f / 2 = 30
+    dist = np.linalg.norm(pts[::2, ::2].reshape(-1, 3), axis=1)
+    assert torch.allclose(m.gmap.scales[:, 0].sort().values,
+                          torch.tensor(np.sort(m.cfg.init_scale * dist / 30.0), dtype=torch.float32), rtol=1e-5)
