@@ -4,4 +4,4 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/bootstrap.sh server
-exec .venv/bin/python -m omgs_engine.demo "${1:-demo_out}"
+exec .venv/bin/python -m omgs_client.demo "${1:-demo_out}"
