@@ -1,0 +1,114 @@
+"""SemanticReader: a consistent, read-only snapshot of the semantic state for queries and renders.
+
+The mapper keeps training the read-out (W_proj) and the memory bank grows while a session runs; readers (render,
+query) take a :class:`SemanticReader` under the system's map lock (a copy of a d x D matrix and the bank: cheap) and
+then work without any lock, next to a snapshot of the Gaussian map.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ..camera import Intrinsics
+from .query import point_query, relevancy, selection_from_mask
+
+
+@dataclass
+class ViewSelection:
+    """A 3D selection plus its mask / scores on a view (both None without a view)."""
+
+    indices: np.ndarray
+    box_min: np.ndarray | None
+    box_max: np.ndarray | None
+    centroid: np.ndarray | None
+    mask: np.ndarray | None = None  # [H, W] bool
+    scores: np.ndarray | None = None  # [H, W] float
+
+
+def pca_colors(feature: Tensor, basis_features: Tensor, alpha: Tensor) -> np.ndarray:
+    """Colour a rendered feature map [H, W, d] by its first three principal components -> uint8 [H, W, 3].
+
+    The basis comes from ``basis_features`` [N, d] (all Gaussians of the map, normalised), so one map gives the same
+    colours from every view; the range is that of the Gaussians' projections (1st-99th percentile).
+    """
+    h, w, d = feature.shape
+    g = F.normalize(basis_features.float(), dim=-1, eps=1e-8)
+    if g.shape[0] < 3:
+        return np.zeros((h, w, 3), np.uint8)
+    mean = g.mean(0)
+    sample = g[torch.randperm(len(g), generator=torch.Generator().manual_seed(0))[:20000]]
+    _, _, V = torch.pca_lowrank(sample - mean, q=min(3, d), center=False)
+    proj_g = (sample - mean) @ V
+    lo = torch.quantile(proj_g, 0.01, dim=0)
+    hi = torch.quantile(proj_g, 0.99, dim=0)
+    f = F.normalize(feature.reshape(-1, d).float(), dim=-1, eps=1e-8)
+    p = ((f - mean) @ V - lo) / (hi - lo).clamp_min(1e-6)
+    rgb = p.clamp(0, 1)
+    if rgb.shape[1] < 3:
+        rgb = torch.cat([rgb, rgb.new_zeros(len(rgb), 3 - rgb.shape[1])], 1)
+    rgb = rgb.reshape(h, w, 3) * (alpha[..., None] > 0.5)
+    return (rgb * 255 + 0.5).byte().cpu().numpy()
+
+
+class SemanticReader:
+    """Queries on a snapshot: text (needs an encoder), point (needs nothing but the features)."""
+
+    def __init__(self, module):
+        self.cfg = module.cfg
+        self.encoder = module.encoder  # stateless at inference: shared, not copied
+        self.encoder_reason = module.encoder_reason
+        self.readout = None if module.readout is None else copy.deepcopy(module.readout).eval()
+        self.memory = None if module.bank is None else module.bank.entries.detach().clone()
+
+    # ------------------------------------------------------------------------------------------------ text
+    def _decode(self, features: Tensor) -> Tensor:
+        if self.readout is None or self.encoder is None:
+            raise RuntimeError(f"text queries are unavailable: {self.encoder_reason}")
+        if self.readout.use_memory and (self.memory is None or len(self.memory) == 0):
+            raise RuntimeError("text queries are not ready: no keyframe has been encoded into the memory bank yet")
+        mem = None if self.memory is None else self.memory.to(features.device)
+        return self.readout(F.normalize(features.float(), dim=-1, eps=1e-8), mem)
+
+    def _text(self, text: str) -> tuple[Tensor, Tensor]:
+        q = self.encoder.encode_text([text])[0].float()
+        neg = self.encoder.encode_text(list(self.cfg.relevancy_negatives)).float()
+        return q, neg
+
+    def relevancy_map(self, feature: Tensor, text: str, alpha: Tensor) -> np.ndarray:
+        """Relevancy [H, W] float32 in [0, 1] of a rendered feature map [H, W, d] to ``text`` (0 where empty)."""
+        q, neg = self._text(text)
+        rel = relevancy(self._decode(feature), q, neg) * (alpha > 0.5)
+        return rel.float().cpu().numpy()
+
+    def query_text(self, gmap, text: str, T_wc=None, intrinsics: Intrinsics | None = None) -> ViewSelection:
+        """Per-Gaussian relevancy (read-out of each Gaussian's own feature) > threshold -> 3D selection; with a view,
+        also the relevancy map and its mask."""
+        q, neg = self._text(text)
+        thr = self.cfg.relevancy_threshold
+        rel_g = relevancy(self._decode(gmap.features.detach()), q, neg)
+        sel = selection_from_mask(gmap.means.detach(), rel_g > thr, rel_g)
+        out = ViewSelection(sel.indices, sel.box_min, sel.box_max, sel.centroid)
+        if T_wc is not None and intrinsics is not None:
+            r = gmap.render(T_wc, intrinsics, features=True)
+            rel = (relevancy(self._decode(r.feature), q, neg) * (r.alpha > 0.5)).float().cpu().numpy()
+            out.scores, out.mask = rel, rel > thr
+        return out
+
+    # ------------------------------------------------------------------------------------------------ point
+    def query_point(self, gmap, T_wc, intrinsics: Intrinsics, x: int, y: int, scale: int) -> ViewSelection:
+        r = gmap.render(T_wc, intrinsics, features=True)
+        if float(r.alpha[int(y), int(x)]) < 0.5:
+            raise ValueError(f"pixel ({x}, {y}) shows empty space in this view (no map there)")
+        finest, coarsest = self.cfg.point_query_thresholds
+        sel, mask = point_query(r.feature, int(x), int(y), gmap.features.detach(), gmap.means.detach(), int(scale),
+                                self.cfg.scale_levels, finest, coarsest)
+        mask = (mask & (r.alpha > 0.5)).cpu().numpy()
+        ref = F.normalize(r.feature[int(y), int(x)], dim=-1, eps=1e-8)
+        scores = (F.normalize(r.feature, dim=-1, eps=1e-8) @ ref).float().cpu().numpy()
+        return ViewSelection(sel.indices, sel.box_min, sel.box_max, sel.centroid, mask, scores)
