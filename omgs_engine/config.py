@@ -11,11 +11,15 @@ dict with :meth:`OmgsConfig.merged`.
 from __future__ import annotations
 
 import copy
+import os
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+DEFAULT_WEIGHTS_DIR = "~/.cache/omgs/weights"
 
 
 class _Cfg(BaseModel):
@@ -58,6 +62,8 @@ class ClassicalTrackingConfig(_Cfg):
     triangulation_max_err_px: float = Field(2.0, gt=0)
     ba_window: int = Field(8, ge=2, description="keyframes in the local bundle adjustment")
     ba_iterations: int = Field(10, ge=1)
+    wide_ba_every: int = Field(5, ge=0, description="every N keyframes the BA window widens (0 = never)")
+    wide_ba_window: int = Field(30, ge=2, description="keyframes in the widened BA")
     ba_outlier_px: float = Field(4.0, gt=0, description="observations beyond this after BA are removed")
     ba_fix_two: bool = Field(True, description="hold the two oldest window keyframes when nothing outside anchors it")
     huber_px: float = Field(2.0, gt=0, description="robust loss scale of bundle adjustment, pixels")
@@ -217,8 +223,9 @@ class SystemConfig(_Cfg):
     mapping_queue: int = Field(8, ge=1, description="bounded queue of mapping jobs; see SlamSystem for the policy")
     semantic_queue: int = Field(4, ge=1, description="bounded queue of keyframes awaiting segmentation/encoding")
     threads: int = Field(0, ge=0, description="torch intra-op threads; 0 = leave as is")
-    track_long_side: int | None = Field(320, ge=32, description="frames are downscaled to this long side before "
-                                        "tracking (None keeps the input size)")
+    track_long_side: int | None = Field(320, ge=32, description="classical frontend: frames are downscaled to this "
+                                        "long side before tracking (None keeps the input size); the MASt3R frontend "
+                                        "resizes to its own network input")
     synchronous: bool = Field(False, description="run mapping and semantics inline after each frame instead of in "
                               "background threads (deterministic; for evaluation and tests)")
     heldout_every: int = Field(8, ge=1, description="offline runs: every N-th non-keyframe frame is a held-out view")
@@ -227,7 +234,8 @@ class SystemConfig(_Cfg):
 class OmgsConfig(_Cfg):
     """The whole engine configuration. Defaults are the paper's values on the CPU default backends."""
 
-    weights_dir: str = Field("~/.cache/omgs/weights", description="folder where model weights are looked for")
+    weights_dir: str | None = Field(None, description="folder where model weights are looked for; None: env "
+                                    "OMGS_WEIGHTS_DIR, else ~/.cache/omgs/weights")
     seed: int = 0
     tracking: TrackingConfig = TrackingConfig()
     mapping: MappingConfig = MappingConfig()
@@ -249,11 +257,17 @@ class OmgsConfig(_Cfg):
         return OmgsConfig.model_validate(base)
 
     def resolve_weight(self, path: str | None) -> Path | None:
-        """Resolve a weight path: absolute as is, relative against ``weights_dir``."""
+        """Resolve a weight path: absolute as is, relative against :meth:`weights_root`."""
         if path is None:
             return None
         p = Path(path).expanduser()
-        return p if p.is_absolute() else Path(self.weights_dir).expanduser() / p
+        return p if p.is_absolute() else self.weights_root() / p
+
+    def weights_root(self) -> Path:
+        """The weights folder: ``weights_dir`` when set, else env ``OMGS_WEIGHTS_DIR``, else ~/.cache/omgs/weights."""
+        if self.weights_dir:
+            return Path(self.weights_dir).expanduser()
+        return Path(os.environ.get("OMGS_WEIGHTS_DIR") or DEFAULT_WEIGHTS_DIR).expanduser()
 
 
 def _deep_merge(base: dict, over: dict, prefix: str = "") -> None:

@@ -175,15 +175,21 @@ class SlamSystem:
     def _make_semantics(self):
         if not self.cfg.semantics.enabled:
             return None
+        from .semantics.encoders import load_encoder
         from .semantics.module import SemanticModule
-
-        return SemanticModule(self.cfg.semantics, weights=self.cfg, device=self.device)
+        from .semantics.segmenters import build_segmenter
+        root = self.cfg.weights_root()
+        encoder, reason = load_encoder(self.cfg.semantics, root, device=self.device)
+        return SemanticModule(self.cfg.semantics, segmenter=build_segmenter(self.cfg.semantics, root),
+                              encoder=encoder, encoder_reason=reason, device=self.device, seed=self.cfg.seed)
 
     @property
     def text_query_unavailable_reason(self) -> str | None:
         if self._semantics is None:
             return "semantics are disabled in this session's config (semantics.enabled=false)"
-        return self._semantics.text_unavailable_reason()
+        if self._semantics.encoder is None:
+            return self._semantics.encoder_reason
+        return None
 
     def backends(self) -> dict[str, str]:
         renderer = self.cfg.mapping.renderer
@@ -350,9 +356,9 @@ class SlamSystem:
     def _process_semantic_keyframe(self, kf: Keyframe) -> None:
         assert self._semantics is not None
         with self.timings.time("semantics_keyframe"):
-            prepared = self._semantics.prepare_keyframe(kf, timings=self.timings)  # heavy, no lock
-        with self._map_lock:
-            self._semantics.add_keyframe(prepared)
+            prepared = self._semantics.prepare_keyframe_from(kf)  # segmentation + encoding: heavy, no lock
+            with self._map_lock:
+                self._semantics.commit_keyframe(prepared)  # memory bank, scale levels: under the lock
 
     def _worker(self, which: str, body) -> None:
         while True:
@@ -411,9 +417,11 @@ class SlamSystem:
 
     def snapshot(self):
         """A detached copy of the map (and the semantic readout state) for readers."""
+        from .semantics.reader import SemanticReader
+
         with self._map_lock:
             gmap = self._gmap.snapshot()
-            sem = self._semantics.snapshot() if self._semantics is not None else None
+            sem = SemanticReader(self._semantics) if self._semantics is not None else None
         return gmap, sem
 
     @property
@@ -439,7 +447,7 @@ class SlamSystem:
             "worker_errors": errors,
             "backends": self.backends(),
             "text_queries": {"available": reason is None, "reason": reason},
-            "memory_bank_size": None if self._semantics is None else self._semantics.memory_size(),
+            "semantics": None if self._semantics is None else self._semantics.status(),
         }
 
     def render(self, T_wc: np.ndarray, intrinsics: Intrinsics, output: RenderKind = "rgb",
@@ -465,10 +473,13 @@ class SlamSystem:
                 d = torch.where(a > 0.5, out.depth / a.clamp_min(1e-6), torch.zeros_like(a))
                 return d.float().cpu().numpy()
             if output == "features":
-                from .semantics.query import pca_colors
+                from .semantics.reader import pca_colors
 
                 return pca_colors(out.feature, gmap.features.detach(), out.alpha)
-            return sem.relevancy_map(out.feature, text, out.alpha)
+            try:
+                return sem.relevancy_map(out.feature, text, out.alpha)
+            except RuntimeError as exc:
+                raise TextQueryUnavailable(str(exc)) from None
 
     def _require_text(self) -> None:
         reason = self.text_query_unavailable_reason
@@ -480,9 +491,15 @@ class SlamSystem:
         if not text or not text.strip():
             raise ValueError("query text is empty")
         self._require_text()
+        if (T_wc is None) != (intrinsics is None):
+            raise ValueError("a query view needs both T_wc and intrinsics")
         gmap, sem = self.snapshot()
         with torch.no_grad(), self.timings.time("query_text"):
-            return sem.query_text(gmap, text, T_wc, intrinsics)
+            try:
+                sel = sem.query_text(gmap, text, T_wc, intrinsics)
+            except RuntimeError as exc:
+                raise TextQueryUnavailable(str(exc)) from None
+        return self._result(sel)
 
     def query_point(self, T_wc: np.ndarray, intrinsics: Intrinsics, x: int, y: int, scale: int) -> QueryResult:
         if not (0 <= x < intrinsics.width and 0 <= y < intrinsics.height):
@@ -493,7 +510,11 @@ class SlamSystem:
             raise ValueError("semantics are disabled in this session's config")
         gmap, sem = self.snapshot()
         with torch.no_grad(), self.timings.time("query_point"):
-            return sem.query_point(gmap, T_wc, intrinsics, x, y, scale)
+            return self._result(sem.query_point(gmap, np.asarray(T_wc, np.float64), intrinsics, x, y, scale))
+
+    @staticmethod
+    def _result(sel) -> QueryResult:
+        return QueryResult(len(sel.indices), sel.box_min, sel.box_max, sel.centroid, sel.indices, sel.mask, sel.scores)
 
     def trajectory(self) -> list[tuple[int, float, np.ndarray]]:
         if self._frontend is None:

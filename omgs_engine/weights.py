@@ -42,7 +42,7 @@ def resolve_weights_dir(explicit: str | None = None) -> Path:
         return Path(env).expanduser()
     from .config import OmgsConfig
 
-    return Path(OmgsConfig().weights_dir).expanduser()
+    return OmgsConfig().weights_root()
 
 
 @dataclass(frozen=True)
