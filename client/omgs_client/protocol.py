@@ -43,12 +43,13 @@ Modes (chosen at session creation, default ``upload``)
     - ``upload`` (a recorded video): nothing is skipped. Flow control is a bounded window: at most ``window`` frames
       (from :class:`HelloMessage`) may be unanswered. The server stops reading the socket while ``window`` frames are
       in flight, so a client that sends more simply blocks in TCP backpressure; a well-behaved client keeps its own
-      count and waits for an answer before sending frame ``window + 1``. Answers come in seq order. The server also
-      paces reading to at most ``max_fps`` frames per second (no frame is dropped for that).
+      count and waits for an answer before sending frame ``window + 1``. The server also paces reading to at most
+      ``max_fps`` frames per second (no frame is dropped for that).
     - ``live`` (a phone): the server keeps up by skipping stale frames. When a newer frame arrives while an older one
       is still waiting for the tracker, the older one is answered ``SkippedAnswer(reason="stale")``; frames arriving
-      faster than ``max_fps`` are answered ``SkippedAnswer(reason="rate_limit")``. Skipped answers can overtake the
-      pose of an earlier frame still being tracked; pose answers stay in seq order.
+      faster than ``max_fps`` are answered ``SkippedAnswer(reason="rate_limit")``. If the connection drops while a
+      frame waits, that frame was never answered (nor stored): send it again after reconnecting.
+    In both modes answers leave in the order the messages were read (so in seq order for a well-behaved client).
 
 Durability: an answer is sent only after the frame (as received) and the answer are stored in the session's data
 directory, so every acknowledged frame survives a crash (kill -9 included) and a restart; the server restores the
