@@ -62,7 +62,7 @@ class ClassicalTrackingConfig(_Cfg):
     triangulation_max_err_px: float = Field(2.0, gt=0)
     ba_window: int = Field(8, ge=2, description="keyframes in the local bundle adjustment")
     ba_iterations: int = Field(10, ge=1)
-    wide_ba_every: int = Field(5, ge=0, description="every N keyframes the BA window widens (0 = never)")
+    wide_ba_every: int = Field(0, ge=0, description="every N keyframes the BA window widens (0 = never)")
     wide_ba_window: int = Field(30, ge=2, description="keyframes in the widened BA")
     ba_outlier_px: float = Field(4.0, gt=0, description="observations beyond this after BA are removed")
     ba_fix_two: bool = Field(True, description="hold the two oldest window keyframes when nothing outside anchors it")

@@ -601,8 +601,15 @@ class ClassicalFrontend:
 
     # ------------------------------------------------------------------------------------------------ BA
     def _local_ba(self) -> dict[int, np.ndarray]:
-        """Bundle adjustment over the last ``ba_window`` keyframes -> {keyframe id: new Sim(3) T_wc} of moved ones."""
-        window = self.kf_order[-self.cfg.ba_window:]
+        """Bundle adjustment over the last ``ba_window`` keyframes -> {keyframe id: new Sim(3) T_wc} of moved ones.
+
+        Every ``wide_ba_every`` keyframes the window widens to the last ``wide_ba_window`` keyframes (bounded cost; the
+        loop of a hand-held camera looking back at what it saw is closed by the shared points)."""
+        n = len(self.kf_order)
+        size = self.cfg.ba_window
+        if self.cfg.wide_ba_every and n % self.cfg.wide_ba_every == 0:
+            size = max(size, self.cfg.wide_ba_window)
+        window = self.kf_order[-size:]
         wset = set(window)
         pids = np.array(self.map.seen_by(wset), np.int64)
         if len(pids) < 10:

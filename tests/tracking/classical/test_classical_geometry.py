@@ -115,3 +115,19 @@ def test_rotation_between_and_orthonormalize(rng):
     To = orthonormalize(T)
     np.testing.assert_allclose(To[:3, :3] @ To[:3, :3].T, np.eye(3), atol=1e-12)
     np.testing.assert_allclose(To[:3, :3], R, atol=1e-9)
+
+
+def test_refine_pose_with_rays_at_infinity(rng):
+    """Four map points cannot hold a pose against noise alone; rays of tracked features (points at infinity) pin the
+    rotation, the points the translation."""
+    X = _scene(rng, 4)
+    T_true = _T_cw([0.02, 0.15, -0.03], [0.05, 0.0, 0.02])
+    uv, _ = project(T_true, X, K)
+    rays_cam = bearings(rng.uniform([10, 10], [310, 230], (200, 2)), K)  # far features, in the true camera
+    d_w = rays_cam @ T_true[:3, :3]  # world directions: R_wc b = R_cw^T b
+    uv_d, _ = project(make_pose(T_true[:3, :3], np.zeros(3)), d_w * 1e6, K)
+    start = _T_cw([0.0, 0.1, 0.0], [0.0, 0.0, 0.0])
+    T, inl = refine_pose(start, X, uv, K, 2.0, 20, 2.0, directions=d_w, uv_directions=uv_d)
+    assert inl.all()
+    assert np.degrees(np.linalg.norm(so3_log(T[:3, :3].T @ T_true[:3, :3]))) < 0.01
+    np.testing.assert_allclose(T[:3, 3], T_true[:3, 3], atol=1e-4)
