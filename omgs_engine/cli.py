@@ -106,6 +106,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sample-pixels", dest="sample_pixels", type=int, default=None, help="|P|")
     p.add_argument("--pixel-stride", dest="pixel_stride", type=int, default=None, help="one Gaussian per N x N pixels")
     p.add_argument("--embed-dim", dest="embed_dim", type=int, default=None, help="oracle embedding dimension D")
+    p.add_argument("--oracle-cone", dest="oracle_cone", type=float, default=None,
+                   help="pairwise cosine of the oracle's text vectors (CLIP-like cone; default 0 = orthonormal)")
+    p.add_argument("--oracle-noise", dest="oracle_noise", type=float, default=None,
+                   help="per-region embedding noise of the oracle (default 0)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (0 = torch's default)")
     p.set_defaults(_handler="omgs_engine.bench.semantics:cmd_bench_semantics")
 

@@ -101,7 +101,8 @@ def run_setting(name: str, seq, kf_indices: list[int], eval_indices: list[int], 
     })
     present = sorted({int(c) for i in kf_indices for c in np.unique(seq[i].labels) if c >= 0})
     prompts = [seq.class_names[c] for c in present]
-    encoder = OracleEncoder(seq.class_names, dim=args.embed_dim, seed=args.seed)
+    encoder = OracleEncoder(seq.class_names, dim=args.embed_dim, seed=args.seed, cone=args.oracle_cone,
+                            noise=args.oracle_noise)
     module = SemanticModule(cfg.semantics, segmenter=segmenter, encoder=encoder, encoder_reason="oracle",
                             seed=args.seed)
     mapper = Mapper(cfg.mapping, device="cpu", feature_dim=cfg.semantics.feature_dim, seed=args.seed)
@@ -143,7 +144,7 @@ def cmd_bench_semantics(args: argparse.Namespace) -> int:
 
     defaults = {"frames": 48, "width": 96, "height": 72, "n_objects": 6, "kf_every": 6, "iterations_per_keyframe": 30,
                 "final_iterations": 150, "lr_features": 0.01, "sample_pixels": 1000, "embed_dim": 32,
-                "pixel_stride": 1}
+                "pixel_stride": 1, "oracle_cone": 0.0, "oracle_noise": 0.0}
     for k, v in defaults.items():
         if getattr(args, k, None) is None:
             setattr(args, k, v)

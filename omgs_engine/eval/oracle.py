@@ -7,6 +7,13 @@ maps to that vector; any other text (the canonical negatives, say) maps to its o
 classes. A masked region is the normalised mean of its pixels' class vectors, read from the GT label image, which must
 be set for the image being encoded (``set_labels``) — so the oracle sees the truth, and its numbers measure the fusion,
 never open-vocabulary recognition.
+
+Two optional knobs make the oracle's geometry more CLIP-like (both 0 by default, the plain oracle above):
+- ``cone``: every vector (classes and other texts) is sqrt(cone) * mu + sqrt(1 - cone) * u_k with mu, u_k orthonormal,
+  so any two distinct texts have cosine ``cone`` — CLIP's embeddings sit in a narrow cone, where the relevancy margin
+  between right and wrong prompts is small and imprecise read-outs flip labels.
+- ``noise``: each region embedding is perturbed by an isotropic Gaussian of norm ~``noise`` before normalising,
+  drawn independently per region and call (seeded) — CLIP's view-to-view and crop-to-crop inconsistency.
 """
 
 from __future__ import annotations
@@ -22,16 +29,23 @@ class OracleEncoder:
 
     name = "oracle (GT labels; evaluation only)"
 
-    def __init__(self, class_names: list[str], dim: int = 32, extra_texts: tuple[str, ...] = (), seed: int = 0):
+    def __init__(self, class_names: list[str], dim: int = 32, extra_texts: tuple[str, ...] = (), seed: int = 0,
+                 cone: float = 0.0, noise: float = 0.0):
         names = [str(n) for n in class_names]
         if len(set(names)) != len(names):
             raise ValueError("class names must be unique")
         others = [t for t in dict.fromkeys(("object", "things", "stuff", "texture", *extra_texts)) if t not in names]
-        if dim < len(names) + len(others):
+        if dim < len(names) + len(others) + (1 if cone > 0 else 0):
             raise ValueError(f"dim={dim} is too small for {len(names)} classes + {len(others)} other texts")
+        if not 0.0 <= cone < 1.0 or noise < 0:
+            raise ValueError(f"cone must be in [0, 1) and noise >= 0, got {cone}, {noise}")
         g = torch.Generator().manual_seed(seed)
         q, _ = torch.linalg.qr(torch.randn(dim, dim, generator=g, dtype=torch.float64))
         basis = q.T.to(torch.float32)  # orthonormal rows
+        if cone > 0:  # shared direction mu = the last row; pairwise cosine of the others becomes `cone`
+            basis = (cone ** 0.5) * basis[-1:] + ((1.0 - cone) ** 0.5) * basis[:-1]
+        self.cone, self.noise = float(cone), float(noise)
+        self._noise_gen = torch.Generator().manual_seed(seed + 1)
         self.dim = int(dim)
         self.class_names = names
         self.class_vectors = basis[: len(names)]  # [C, D]
@@ -60,8 +74,12 @@ class OracleEncoder:
         onehot = np.zeros((flat.size, c), dtype=np.float32)
         onehot[np.nonzero(ok)[0], flat[ok]] = 1.0
         hist = masks.reshape(len(masks), -1).astype(np.float32) @ onehot  # [N, C] class pixel counts
-        emb = torch.from_numpy(hist) @ self.class_vectors
-        return F.normalize(emb, dim=-1, eps=1e-12)
+        emb = F.normalize(torch.from_numpy(hist) @ self.class_vectors, dim=-1, eps=1e-12)
+        if self.noise > 0:
+            has = emb.norm(dim=-1, keepdim=True) > 0
+            g = torch.randn(emb.shape, generator=self._noise_gen) * (self.noise / self.dim ** 0.5)
+            emb = torch.where(has, F.normalize(emb + g, dim=-1), emb)
+        return emb
 
     def encode_text(self, texts: list[str]) -> Tensor:
         if isinstance(texts, str):

@@ -30,7 +30,8 @@ from ..camera import Intrinsics, resize_image
 from .contrastive import contrastive_loss_weighted, pair_weights
 from .encoders import ImageTextEncoder
 from .memory import MemoryBank, MemoryReadout, language_loss
-from .query import label_by_text, relevancy_maps
+from .query import (Selection, label_by_text, point_query, relevancy, relevancy_mask, relevancy_maps,
+                    selection_from_mask)
 from .scales import mask_sizes, scale_levels
 from .segmenters import GraphSegmenter, Segmenter
 
@@ -243,6 +244,29 @@ class SemanticModule:
         """Per-pixel index into ``texts`` [H, W] (argmax relevancy; -1 below ``threshold`` when given)."""
         q, neg = self.text_embeddings(texts)
         return label_by_text(self.decode(feature_map), q, neg, threshold)
+
+    @torch.no_grad()
+    def text_selection(self, features: Tensor, means: Tensor, text: str, threshold: float | None = None) -> Selection:
+        """3D selection for a text: Gaussians (features [N, d], means [N, 3]) whose own read-out relevancy passes
+        :func:`~.query.relevancy_mask` at ``threshold`` (default ``relevancy_threshold``); scores are relevancies."""
+        q, neg = self.text_embeddings([text])
+        rel = relevancy(self.decode(features), q[0], neg)
+        thr = self.cfg.relevancy_threshold if threshold is None else float(threshold)
+        return selection_from_mask(means, relevancy_mask(rel, thr), rel)
+
+    @torch.no_grad()
+    def text_mask(self, feature_map: Tensor, text: str, threshold: float | None = None) -> Tensor:
+        """2D mask [H, W] of a text on a rendered feature map [H, W, d] (same rule as ``text_selection``)."""
+        rel = self.text_relevancy(feature_map, [text])[0]
+        return relevancy_mask(rel, self.cfg.relevancy_threshold if threshold is None else float(threshold))
+
+    @torch.no_grad()
+    def point_selection(self, feature_map: Tensor, x: int, y: int, level: int, features: Tensor,
+                        means: Tensor) -> tuple[Selection, Tensor]:
+        """Point query (no language model): pixel (x, y) of a rendered feature map [H, W, d] at a scale level
+        (0 = finest .. S-1 = coarsest) -> (3D selection of matching Gaussians, 2D mask [H, W] on that view)."""
+        finest, coarsest = self.cfg.point_query_thresholds
+        return point_query(feature_map, x, y, features, means, level, self.cfg.scale_levels, finest, coarsest)
 
     @torch.no_grad()
     def closed_set_labels(self, feature_map: Tensor) -> Tensor:

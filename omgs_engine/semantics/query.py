@@ -5,8 +5,11 @@ canonical negatives ("object", "things", "stuff", "texture"), LERF's relevancy i
 
     rel = min_k exp(phi.q) / (exp(phi.q) + exp(phi.n_k)) = min_k sigmoid(phi.q - phi.n_k),
 
-so rel > 0.5 exactly when the text is closer than every negative. A mask is ``rel > threshold``; per-Gaussian
-relevancy (the read-out applied to each Gaussian's own feature) gives the 3D selection.
+so rel > 0.5 exactly when the text is closer than every negative. Raw values are tightly packed around 0.5 for CLIP
+(no temperature), so a mask thresholds the relevancy rescaled per query, (rel - 0.5) / (max rel - 0.5): an element
+is selected when its margin over "indifferent" is more than ``threshold`` of the best element's margin (nothing is
+selected when no element beats the negatives). Per-Gaussian relevancy (the read-out applied to each Gaussian's own
+feature) gives the 3D selection.
 
 Point. A pixel on a rendered view and a scale level: the Gaussians whose normalised features have cosine similarity
 to the pixel's rendered feature above the level's threshold. The map keeps one feature per Gaussian (as in the paper),
@@ -46,6 +49,15 @@ def relevancy(embeddings: Tensor, text: Tensor, negatives: Tensor) -> Tensor:
 def relevancy_maps(embeddings: Tensor, texts: Tensor, negatives: Tensor) -> Tensor:
     """Relevancy of embeddings [..., D] to each of T texts [T, D] -> [T, ...]."""
     return torch.stack([relevancy(embeddings, t, negatives) for t in texts])
+
+
+def relevancy_mask(rel: Tensor, threshold: float = 0.5) -> Tensor:
+    """Selection from relevancies [...] (one query): rescaled (rel - 0.5) / (max - 0.5) > threshold; all False when
+    max rel <= 0.5."""
+    top = rel.max() if rel.numel() else rel.new_tensor(0.5)
+    if float(top) <= 0.5:
+        return torch.zeros_like(rel, dtype=torch.bool)
+    return (rel - 0.5) / (top - 0.5) > threshold
 
 
 def label_by_text(embeddings: Tensor, texts: Tensor, negatives: Tensor, threshold: float | None = None) -> Tensor:

@@ -135,9 +135,19 @@ def test_2d_fusion_learns_text_segmentation(rng):
     pred = mod.text_labels(feat, CLASSES).numpy()
     acc = (pred == labels).mean()
     assert acc > 0.9
-    # relevancy of "ball" is above 0.5 (text beats every negative) on most ball pixels
-    rel = mod.text_relevancy(feat, ["ball"])[0].numpy()
-    assert (rel[labels == 2] > 0.5).mean() > 0.8
+    # the 2D mask of "ball" covers the ball and little else
+    m = mod.text_mask(feat, "ball").numpy()
+    assert (m[labels == 2]).mean() > 0.8 and (labels[m] == 2).mean() > 0.9
+    # 3D: one "Gaussian" per pixel, at the pixel's (x, y, depth); the ball's selection sits on the ball
+    yy, xx = np.mgrid[:48, :64]
+    means = torch.from_numpy(np.stack([xx, yy, depth], -1).reshape(-1, 3)).float()
+    sel = mod.text_selection(feat.reshape(-1, 16), means, "ball")
+    on_ball = (labels.reshape(-1) == 2)[sel.indices]
+    assert sel.count > 0.8 * (labels == 2).sum() and on_ball.mean() > 0.9
+    assert abs(sel.centroid[0] - 45) < 2 and abs(sel.centroid[1] - 24) < 2
+    # point query on the box at the coarsest level: a segment mostly inside the box
+    psel, mask = mod.point_selection(feat, 12, 20, 3, feat.reshape(-1, 16), means)
+    assert mask[20, 12] and (labels[mask.numpy()] == 1).mean() > 0.8
 
 
 def test_closed_set_head_learns_labels(rng):

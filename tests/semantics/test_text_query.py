@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from omgs_engine.eval.oracle import OracleEncoder
-from omgs_engine.semantics.query import label_by_text, point_query, point_threshold, relevancy, selection_from_mask
+from omgs_engine.semantics.query import (label_by_text, point_query, point_threshold, relevancy, relevancy_mask,
+                                         selection_from_mask)
 
 
 def _sig(x: float) -> float:
@@ -21,6 +22,13 @@ def test_relevancy_by_hand():
     assert relevancy(torch.tensor([2.0, 0.0, 0.0]), q, negatives).item() == pytest.approx(_sig(1.0))
     # phi = (0.6, 0.8, 0): s_q = 0.6, s_n = (0.8, 0) -> min(sigmoid(-0.2), sigmoid(0.6)) = sigmoid(-0.2) < 0.5
     assert relevancy(torch.tensor([0.6, 0.8, 0.0]), q, negatives).item() == pytest.approx(_sig(-0.2))
+
+
+def test_relevancy_mask_rescales_per_query():
+    rel = torch.tensor([0.5, 0.65, 0.7, 0.45])  # margins over 0.5: 0, 0.15, 0.2, < 0 -> rescaled 0, 0.75, 1, < 0
+    assert relevancy_mask(rel, 0.5).tolist() == [False, True, True, False]
+    assert relevancy_mask(rel, 0.8).tolist() == [False, False, True, False]
+    assert not relevancy_mask(torch.tensor([0.3, 0.5]), 0.5).any()  # nothing beats the negatives
 
 
 def test_label_by_text_argmax_and_threshold():
@@ -77,3 +85,16 @@ def test_oracle_encoder_regions_and_texts():
     assert torch.allclose(emb[2], torch.zeros(8))
     with pytest.raises(KeyError):
         enc.encode_text(["giraffe"])
+
+
+def test_oracle_cone_and_noise():
+    enc = OracleEncoder(["floor", "chair"], dim=8, cone=0.8, noise=0.3, seed=1)
+    t = enc.encode_text(["floor", "chair", "stuff"])
+    assert torch.allclose(t @ t.T, torch.full((3, 3), 0.8) + 0.2 * torch.eye(3), atol=1e-5)
+    labels = np.zeros((4, 4), dtype=np.int64)
+    masks = np.ones((2, 4, 4), dtype=bool)
+    enc.set_labels(labels)
+    emb = enc.encode_image_regions(np.zeros((4, 4, 3), np.uint8), masks)
+    cos = emb @ enc.class_vectors[0]
+    assert torch.allclose(emb.norm(dim=-1), torch.ones(2)) and not torch.allclose(emb[0], emb[1])  # independent draws
+    assert float(cos.min()) > 0.8 and float(cos.max()) < 1.0  # near the class vector, never exactly on it
