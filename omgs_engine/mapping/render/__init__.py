@@ -126,7 +126,8 @@ def render_torch(means, quats, scales, opacities, colors, features, viewmat, K, 
     """The pure-PyTorch tiled EWA splatter (inputs as ``render``, unvalidated)."""
     width, height = int(width), int(height)
     proj = project_gaussians(means, quats, scales, opacities, viewmat, K, width, height, near=near, far=far)
-    bins = bin_gaussians(proj.means2d.detach(), proj.radii, proj.depths.detach(), width, height, tile_size=tile_size)
+    bins = bin_gaussians(proj.means2d.detach(), proj.radii, proj.depths.detach(), width, height, tile_size=tile_size,
+                         extents=proj.extents)
     d = 0 if features is None else features.shape[1]
     parts = [colors] + ([features] if features is not None else []) + [proj.depths[:, None]]
     feats = torch.cat(parts, dim=1)

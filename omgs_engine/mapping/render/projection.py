@@ -24,7 +24,8 @@ class Projection:
     means2d: Tensor  # [N, 2] pixel coordinates
     conics: Tensor  # [N, 3] inverse 2D covariance (a, b, c) of [[a, b], [b, c]]
     depths: Tensor  # [N] camera-space z
-    radii: Tensor  # [N] int32 footprint radius in pixels
+    radii: Tensor  # [N] int32 footprint radius in pixels (of the bounding circle)
+    extents: Tensor  # [N, 2] half-width and half-height of the footprint ellipse's bounding box, pixels
 
 
 def quat_to_rotmat(quats: Tensor) -> Tensor:
@@ -41,14 +42,12 @@ def quat_to_rotmat(quats: Tensor) -> Tensor:
     ).reshape(quats.shape[:-1] + (3, 3))
 
 
-def footprint_radius(lambda_max: Tensor, opacities: Tensor) -> Tensor:
-    """Radius in pixels outside of which a Gaussian cannot reach ``ALPHA_MIN`` nor lie in its 3-sigma ellipse.
+def footprint_d2(opacities: Tensor) -> Tensor:
+    """[N] squared Mahalanobis radius beyond which a Gaussian cannot reach ``ALPHA_MIN`` nor lie in its 3-sigma ellipse.
 
-    alpha = o exp(-d^2 / 2) >= 1/255 needs d^2 <= 2 ln(255 o); the ellipse needs d^2 <= 9. [N], [N] -> [N] float.
+    alpha = o exp(-d^2 / 2) >= 1/255 needs d^2 <= 2 ln(255 o); the ellipse needs d^2 <= 9. Negative: never visible.
     """
-    d2 = torch.clamp(2.0 * torch.log(opacities.clamp_min(1e-12) / ALPHA_MIN), max=SIGMA_CUT**2)
-    r = torch.ceil(torch.sqrt(d2.clamp_min(0.0) * lambda_max))
-    return torch.where(opacities >= ALPHA_MIN, r, torch.zeros_like(r))
+    return torch.clamp(2.0 * torch.log(opacities.clamp_min(1e-12) / ALPHA_MIN), max=SIGMA_CUT**2)
 
 
 def project_gaussians(
@@ -91,11 +90,13 @@ def project_gaussians(
     conics = torch.stack([cc / det, -cb / det, ca / det], dim=-1)
 
     with torch.no_grad():
+        d2 = footprint_d2(opacities.detach()).clamp_min(0.0)
         half_tr = 0.5 * (ca + cc)
         lambda_max = half_tr + torch.sqrt(torch.clamp(half_tr * half_tr - det, min=0.01))
-        r = footprint_radius(lambda_max, opacities.detach())
-        visible = in_depth & torch.isfinite(lambda_max)
-        visible &= (u + r > 0) & (u - r < width) & (v + r > 0) & (v - r < height)
+        r = torch.ceil(torch.sqrt(d2 * lambda_max))
+        ext = torch.stack([torch.sqrt(d2 * ca), torch.sqrt(d2 * cc)], dim=-1)  # the ellipse's bounding box
+        visible = in_depth & torch.isfinite(lambda_max) & (opacities.detach() >= ALPHA_MIN)
+        visible &= (u + ext[:, 0] > 0) & (u - ext[:, 0] < width) & (v + ext[:, 1] > 0) & (v - ext[:, 1] < height)
         radii = torch.where(visible, r, torch.zeros_like(r)).to(torch.int32)
-    return Projection(means2d=torch.stack([u, v], dim=-1), conics=conics, depths=z, radii=radii)
-
+        ext = torch.where(visible[:, None], ext, torch.zeros_like(ext))
+    return Projection(means2d=torch.stack([u, v], dim=-1), conics=conics, depths=z, radii=radii, extents=ext)

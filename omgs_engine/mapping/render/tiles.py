@@ -1,6 +1,7 @@
 """Binning of screen-space footprints into square tiles, per-tile depth order, and grouping of tiles into chunks.
 
-Every Gaussian with a non-zero radius is listed in each tile its ``[u - r, u + r] x [v - r, v + r]`` box touches. The
+Every Gaussian with a non-zero radius is listed in each tile its footprint box ``[u - ex, u + ex] x [v - ey, v + ey]``
+touches (the bounding box of its cut-off ellipse, or of the bounding circle when no extents are given). The
 lists are sorted by (tile, depth) with one ``torch.sort`` of a combined integer key. Tiles are then ordered by list
 length and cut into chunks whose padded ``[tiles, pixels, list]`` work arrays stay under a memory budget, so a chunk
 wastes little padding and no chunk is large.
@@ -39,7 +40,7 @@ class TileBins:
 @torch.no_grad()
 def bin_gaussians(
     means2d: Tensor,  # [N, 2]
-    radii: Tensor,  # [N] int
+    radii: Tensor,  # [N] int; 0 = culled
     depths: Tensor,  # [N]
     width: int,
     height: int,
@@ -47,6 +48,7 @@ def bin_gaussians(
     subtile: int = 8,
     max_elements: int = 1 << 22,
     block: int = 128,
+    extents: Tensor | None = None,  # [N, 2] half-sizes of the footprint box; default the radius both ways
 ) -> TileBins:
     """Per-tile depth-sorted lists of the Gaussians whose footprint touches the tile.
 
@@ -63,12 +65,15 @@ def bin_gaussians(
     if ids.numel() == 0:
         k = tile_size // subtile
         return TileBins(subtile, tx_n * k, ty_n * k, [], 0)
-    r = radii[ids].to(means2d.dtype)
+    if extents is None:
+        rx = ry = radii[ids].to(means2d.dtype)
+    else:
+        rx, ry = extents[ids, 0].to(means2d.dtype), extents[ids, 1].to(means2d.dtype)
     m = means2d[ids]
-    x0 = torch.floor((m[:, 0] - r) / tile_size).clamp(0, tx_n - 1).long()
-    x1 = torch.floor((m[:, 0] + r) / tile_size).clamp(0, tx_n - 1).long()
-    y0 = torch.floor((m[:, 1] - r) / tile_size).clamp(0, ty_n - 1).long()
-    y1 = torch.floor((m[:, 1] + r) / tile_size).clamp(0, ty_n - 1).long()
+    x0 = torch.floor((m[:, 0] - rx) / tile_size).clamp(0, tx_n - 1).long()
+    x1 = torch.floor((m[:, 0] + rx) / tile_size).clamp(0, tx_n - 1).long()
+    y0 = torch.floor((m[:, 1] - ry) / tile_size).clamp(0, ty_n - 1).long()
+    y1 = torch.floor((m[:, 1] + ry) / tile_size).clamp(0, ty_n - 1).long()
     wx = x1 - x0 + 1
     per = wx * (y1 - y0 + 1)  # tiles per Gaussian
     total = int(per.sum())
@@ -88,10 +93,10 @@ def bin_gaussians(
     k_sub = tile_size // subtile
     sx_n, sy_n = tx_n * k_sub, ty_n * k_sub
     if k_sub > 1:
-        lo_x = torch.floor((m[owner, 0] - r[owner]) / subtile).long()
-        hi_x = torch.floor((m[owner, 0] + r[owner]) / subtile).long()
-        lo_y = torch.floor((m[owner, 1] - r[owner]) / subtile).long()
-        hi_y = torch.floor((m[owner, 1] + r[owner]) / subtile).long()
+        lo_x = torch.floor((m[owner, 0] - rx[owner]) / subtile).long()
+        hi_x = torch.floor((m[owner, 0] + rx[owner]) / subtile).long()
+        lo_y = torch.floor((m[owner, 1] - ry[owner]) / subtile).long()
+        hi_y = torch.floor((m[owner, 1] + ry[owner]) / subtile).long()
         base_x = (sorted_tile % tx_n) * k_sub
         base_y = (sorted_tile // tx_n) * k_sub
         q = torch.arange(k_sub, device=device)
