@@ -142,3 +142,24 @@ def test_distorted_input_is_undistorted(sequence):
     img = fe._prepare(f)
     assert img.shape == f.image.shape and not np.array_equal(img, f.image)
     assert np.array_equal(fe._prepare(sequence[0]), sequence[0].image)  # already pinhole: untouched
+
+
+def test_lost_then_relocalized(sequence):
+    """Blank frames lose every track (status lost, a held pose); the next real view is found again by ORB matching
+    against the keyframes and PnP, close to where the camera truly is."""
+    from omgs_engine.eval.trajectory import umeyama
+
+    fe = ClassicalFrontend(ClassicalTrackingConfig(dense=False), sequence[0].intrinsics)
+    for f in sequence[:30]:
+        fe.track(f)
+    traj = fe.trajectory()
+    s, R, t = umeyama(np.stack([T[:3, 3] for _, _, T in traj]), np.stack([sequence[i].gt_T_wc[:3, 3] for i, _, _ in traj]))
+    for i in range(30, 33):
+        r = fe.track(Frame(i, sequence[i].timestamp, np.zeros_like(sequence[i].image), sequence[i].intrinsics))
+        assert r.status == TrackStatus.LOST and r.T_wc is not None
+    r = fe.track(sequence[40])
+    assert r.status == TrackStatus.RELOCALIZED
+    assert np.linalg.norm(s * R @ r.T_wc[:3, 3] + t - sequence[40].gt_T_wc[:3, 3]) < 0.03
+    r = fe.track(sequence[41])
+    assert r.status == TrackStatus.TRACKING
+    assert [i for i, _, _ in fe.trajectory()] == list(range(33)) + [40, 41]
