@@ -728,12 +728,16 @@ class ClassicalFrontend:
                                 "init_frames": self.init_frames, "next_track": self.next_track,
                                 "ref_buffer_pos": self.ref_buffer_pos, "kf_order": self.kf_order,
                                 "last_kf_index": self.last_kf_index, "lost": self.lost,
-                                "ref_kf_tracked": self.ref_kf_tracked,
+                                "ref_kf_tracked": self.ref_kf_tracked, "lost_since": self.lost_since,
                                 "intrinsics": self.source_intrinsics.to_dict()}),
             "trk_uv": self.trk_uv, "trk_id": self.trk_id, "trk_mp": self.trk_mp,
             "trk_first_kf": np.array([[t, k, u, v] for t, (k, u, v) in self.trk_first_kf.items()],
                                      np.float64).reshape(-1, 4),
             "prev_gray": self.prev_gray if self.prev_gray is not None else np.zeros((0, 0), np.uint8),
+            "prev_ids": self.prev_ids if self.prev_ids is not None else np.zeros(0, np.int64),
+            "prev_uv": self.prev_uv if self.prev_uv is not None else np.zeros((0, 2), np.float32),
+            "init_candidate": np.concatenate([[self.init_candidate[0]], self.init_candidate[1].ravel()])
+            if self.init_candidate is not None else np.zeros(0),
             "last_T_wc": self.last_T_wc if self.last_T_wc is not None else np.zeros((0, 4)),
             "prev_T_wc": self.prev_T_wc if self.prev_T_wc is not None else np.zeros((0, 4)),
         }
@@ -767,12 +771,18 @@ class ClassicalFrontend:
         self.next_track, self.ref_buffer_pos = meta["next_track"], meta["ref_buffer_pos"]
         self.kf_order, self.last_kf_index = [int(k) for k in meta["kf_order"]], meta["last_kf_index"]
         self.lost, self.ref_kf_tracked = meta["lost"], meta["ref_kf_tracked"]
+        self.lost_since = int(meta["lost_since"])
+        ic = np.asarray(state["init_candidate"], np.float64)
+        self.init_candidate = (int(ic[0]), ic[1:].reshape(4, 4)) if ic.size else None
         self.trk_uv = np.asarray(state["trk_uv"], np.float32)
         self.trk_id = np.asarray(state["trk_id"], np.int64)
         self.trk_mp = np.asarray(state["trk_mp"], np.int64)
         self.trk_first_kf = {int(t): (int(k), float(u), float(v)) for t, k, u, v in state["trk_first_kf"]}
         pg = np.asarray(state["prev_gray"])
         self.prev_gray = pg if pg.size else None
+        if pg.size:
+            self.prev_ids = np.asarray(state["prev_ids"], np.int64)
+            self.prev_uv = np.asarray(state["prev_uv"], np.float32)
         self.prev_pyr = self.klt.pyramid(pg) if pg.size else None
         lt, pt = np.asarray(state["last_T_wc"]), np.asarray(state["prev_T_wc"])
         self.last_T_wc = lt.copy() if lt.size else None

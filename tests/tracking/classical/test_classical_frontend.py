@@ -89,20 +89,24 @@ def test_keyframes_and_pointmaps(tracked, sequence):
     assert max(((k.confidence > 0) & (k.confidence < 1)).sum() for k in kfs) > 1000
 
 
-def test_state_dict_round_trip(sequence):
+@pytest.mark.parametrize("split", [4, 25])  # while initialising, and with a map
+def test_state_dict_round_trip(sequence, split):
     cfg = ClassicalTrackingConfig(dense=False)
     a = ClassicalFrontend(cfg, sequence[0].intrinsics)
-    for f in sequence[:25]:
+    for f in sequence[:split]:
         a.track(f)
     state = a.state_dict()
     for k, v in state.items():
         assert isinstance(v, (np.ndarray, str, int, float)), k
     b = ClassicalFrontend(cfg, sequence[0].intrinsics)
     b.load_state_dict(state)
-    for f in sequence[25:32]:
+    for f in sequence[split:split + 12]:
         ra, rb = a.track(f), b.track(f)
         assert ra.status == rb.status
-        np.testing.assert_allclose(ra.T_wc, rb.T_wc, atol=1e-9)
+        if ra.T_wc is None:
+            assert rb.T_wc is None
+        else:
+            np.testing.assert_allclose(ra.T_wc, rb.T_wc, atol=1e-9)
     assert [i for i, _, _ in a.trajectory()] == [i for i, _, _ in b.trajectory()]
     other = ClassicalFrontend(cfg, Intrinsics(100, 100, 50, 50, 320, 240))
     with pytest.raises(ValueError):
