@@ -2,7 +2,7 @@
 writes a synthetic scene (``omgs synth``), uploads it with the ``omgs-client`` CLI, then queries, renders and exports
 with the SDK, and stops the server.
 
-    python -m omgs_client.demo [OUT_DIR] [--frames 60] [--size 320x240]
+    python -m omgs_client.demo [OUT_DIR] [--frames 40] [--size 160x120] [--final-iterations 30]
 
 Needs the server install (``pip install omgs[server]``) for ``omgs-server`` and ``omgs``; the client itself imports
 neither (they run as processes).
@@ -43,8 +43,10 @@ def _free_port() -> int:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m omgs_client.demo", description=__doc__.split("\n\n")[0])
     p.add_argument("out", nargs="?", default="client_demo_out")
-    p.add_argument("--frames", type=int, default=60)
-    p.add_argument("--size", default="320x240")
+    p.add_argument("--frames", type=int, default=40)
+    p.add_argument("--size", default="160x120")
+    p.add_argument("--final-iterations", type=int, default=30,
+                   help="final map refinement budget (the engine default, 300, takes minutes on a CPU)")
     args = p.parse_args(argv)
 
     from .cli import main as cli
@@ -82,7 +84,8 @@ def main(argv: list[str] | None = None) -> int:
 
         common = ["--server", url, "--api-key", key]
         print("demo: omgs-client upload", flush=True)
-        rc = cli(["upload", str(scene), "--out", str(out / "session"), *common])
+        rc = cli(["upload", str(scene), "--out", str(out / "session"), "--set",
+                  f"mapping.final_iterations={args.final_iterations}", *common])
         if rc != 0:
             return rc
         with OmgsClient(url, key) as c:

@@ -26,6 +26,10 @@ from omgs_client import FrameStreamer, OmgsClient, TextQueriesUnavailable, open_
 from omgs_client.cli import main as cli_main
 
 N_FRAMES, W, H = 30, 160, 120
+# The embedded default engine with small optimisation budgets: the full defaults (300 final iterations) take minutes
+# on a shared CPU, and these tests are about the client, not map quality.
+FAST = {"mapping": {"iterations_per_keyframe": 3, "final_iterations": 3}}
+FAST_SETS = [a for k, v in FAST["mapping"].items() for a in ("--set", f"mapping.{k}={v}")]
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +74,8 @@ def uploaded(server, video, tmp_path_factory):
     out = tmp_path_factory.mktemp("upload")
     path, yaml = video
     proc = subprocess.run([str(Path(sys.executable).with_name("omgs-client")), "upload", str(path), "--intrinsics",
-                           str(yaml), "--out", str(out), "--server", server.url, "--api-key", API_KEY, "--json"],
+                           str(yaml), "--out", str(out), "--server", server.url, "--api-key", API_KEY, "--json",
+                           *FAST_SETS],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:] + server.log_tail()
     return json.loads(proc.stdout), out, proc.stderr
@@ -137,7 +142,7 @@ def test_network_cut_mid_stream_loses_nothing(server, video):
     proxy = CuttableProxy(server.port)
     try:
         with OmgsClient(server.url, API_KEY) as c:
-            sid = c.create_session(name="cut", intrinsics=src.intrinsics).session_id
+            sid = c.create_session(name="cut", intrinsics=src.intrinsics, config=FAST).session_id
         answers = []
         with FrameStreamer(f"ws://127.0.0.1:{proxy.port}/v1/sessions/{sid}/stream", api_key=API_KEY,
                            backoff=(0.05, 0.5)) as st:
@@ -167,7 +172,7 @@ def test_ctrl_c_leaves_session_resumable(server, video, tmp_path):
     path, yaml = video
     exe = str(Path(sys.executable).with_name("omgs-client"))
     base = [exe, "upload", str(path), "--intrinsics", str(yaml), "--out", str(tmp_path / "out"), "--no-progress",
-            "--server", server.url, "--api-key", API_KEY]
+            "--server", server.url, "--api-key", API_KEY, *FAST_SETS]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(base, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
     try:
