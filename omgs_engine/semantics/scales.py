@@ -1,11 +1,11 @@
 """Multi-scale masks: 3D mask sizes, the S scale levels, the scale-conditioned identity V(s, p) and Corr_m.
 
 OpenMonoGS-SLAM Sec. 3.2. Each 2D mask is lifted to 3D with the keyframe's depth and intrinsics; its 3D size (scale)
-is ``2 * || std of its points per axis ||``. The scale axis is cut into S levels taken from the distribution of sizes.
-At level s a pixel p activates mask M_i when p is in M_i and no smaller mask M_j with ``s <= size(M_j) < size(M_i)``
-contains p. Read literally, masks smaller than s are never suppressed: at a coarse level two pixels correspond when
-they share any small mask or the smallest mask of size >= s, which is the "coarse grouping" of the paper; at the
-finest level (s = smallest size) each pixel keeps only its smallest masks.
+is ``2 * || std of its points per axis ||``. The scale axis is cut into S levels taken from the distribution of sizes
+(the centres of S equal-count bins). At level s a pixel p activates mask M_i when p is in M_i and no smaller mask M_j
+with ``s <= size(M_j) < size(M_i)`` contains p. Read literally, masks smaller than s are never suppressed: two pixels
+correspond at level s when they share a mask smaller than s or their smallest mask of size >= s. Small s keeps pixels
+to their small masks (fine parts); large s lets bigger masks through (coarse grouping).
 """
 
 from __future__ import annotations
@@ -51,10 +51,13 @@ def mask_sizes(masks: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics, min
 
 
 def scale_levels(sizes: np.ndarray, num_levels: int) -> np.ndarray:
-    """The S level values from the distribution of mask sizes: quantiles at k / (S - 1), k = 0..S-1, ascending.
+    """The S level values from the distribution of mask sizes: the quantiles at (k + 1/2) / S, k = 0..S-1, ascending
+    (the centres of S equal-count bins; S = 1 gives the median).
 
-    Level 0 is the smallest size (finest: every pixel keeps its smallest masks), level S-1 the largest (coarsest: every
-    mask containing p is active). With S = 1 the single level is the median size.
+    Level 0 is fine (a pixel keeps its masks smaller than s and its smallest mask of size >= s), level S-1 coarse.
+    The bin centres keep the extremes out: s = the smallest size would make the finest level "smallest mask only",
+    and s = the largest size would activate every mask containing p, so a single image-wide merge (a whole-surface
+    mask that crosses objects) would make everything correspond.
     """
     sizes = np.asarray(sizes, dtype=np.float64)
     sizes = sizes[np.isfinite(sizes)]
@@ -62,9 +65,7 @@ def scale_levels(sizes: np.ndarray, num_levels: int) -> np.ndarray:
         raise ValueError("scale_levels needs at least one finite mask size")
     if num_levels < 1:
         raise ValueError(f"num_levels must be >= 1, got {num_levels}")
-    if num_levels == 1:
-        return np.array([float(np.median(sizes))])
-    q = np.arange(num_levels) / (num_levels - 1)
+    q = (np.arange(num_levels) + 0.5) / num_levels
     return np.quantile(sizes, q)
 
 

@@ -74,10 +74,12 @@ def test_mask_sizes_by_hand():
     assert mask_sizes(masks[:1], depth, k, min_points=2)[0] == pytest.approx(1.0)
 
 
-def test_scale_levels_are_quantiles_from_fine_to_coarse():
+def test_scale_levels_are_bin_centre_quantiles_from_fine_to_coarse():
     sizes = np.array([1.0, 2.0, 3.0, 4.0, 5.0, np.nan])
-    assert np.allclose(scale_levels(sizes, 3), [1.0, 3.0, 5.0])
-    assert np.allclose(scale_levels(sizes, 5), [1.0, 2.0, 3.0, 4.0, 5.0])
+    # S = 2: quantiles 0.25 and 0.75 of 1..5 (linear interpolation): 2 and 4
+    assert np.allclose(scale_levels(sizes, 2), [2.0, 4.0])
+    # S = 4: quantiles 0.125, 0.375, 0.625, 0.875 -> 1 + 4q = 1.5, 2.5, 3.5, 4.5
+    assert np.allclose(scale_levels(sizes, 4), [1.5, 2.5, 3.5, 4.5])
     assert np.allclose(scale_levels(sizes, 1), [3.0])
     with pytest.raises(ValueError):
         scale_levels(np.array([np.nan]), 4)

@@ -52,7 +52,8 @@ def test_keyframe_masks_levels_and_memory(rng):
     assert ks.masks.shape[1:] == (48, 64) and len(ks.sizes) == len(ks.masks) > 4
     assert np.all(np.isfinite(ks.sizes)) and ks.embeddings.shape == (len(ks.masks), 8)
     assert len(mod.levels) == 4 and np.all(np.diff(mod.levels) >= 0)
-    assert mod.levels[0] == pytest.approx(ks.sizes.min()) and mod.levels[-1] == pytest.approx(ks.sizes.max())
+    assert mod.levels[0] == pytest.approx(np.quantile(ks.sizes, 0.125))
+    assert mod.levels[-1] == pytest.approx(np.quantile(ks.sizes, 0.875))
     # every class shows up in the bank; no two entries closer than tau_m
     bank = mod.bank.entries
     assert 4 <= len(bank) <= len(ks.masks)
