@@ -5,7 +5,7 @@ read-out, queries) against ground-truth labels on synthetic scenes, where no CLI
 fixed unit vector (orthonormal, so classes are perfectly separable in the embedding space); the text of a class name
 maps to that vector; any other text (the canonical negatives, say) maps to its own fixed unit vector orthogonal to all
 classes. A masked region is the normalised mean of its pixels' class vectors, read from the GT label image, which must
-be set for the image being encoded (``set_labels``) — so the oracle sees the truth, and its numbers measure the fusion,
+be set for the image being encoded (``set_labels``): the oracle sees the truth, and its numbers measure the fusion,
 never open-vocabulary recognition.
 
 Two optional knobs make the oracle's geometry more CLIP-like (both 0 by default, the plain oracle above):
@@ -83,7 +83,7 @@ class OracleEncoder:
 
     def encode_text(self, texts: list[str]) -> Tensor:
         if isinstance(texts, str):
-            raise ValueError("texts must be a list of strings")
+            raise TypeError("texts must be a list of strings")
         rows = []
         for t in texts:
             if t in self.class_names:

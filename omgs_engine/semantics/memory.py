@@ -1,4 +1,4 @@
-"""Language-embedded semantic memory bank, its attention readout and the language loss (OpenMonoGS-SLAM Sec. 3.3, 3.4 c).
+"""Language-embedded memory bank, its attention read-out and the language loss (OpenMonoGS-SLAM Sec. 3.3, 3.4 c).
 
 - ``MemoryBank``: a bank M [M, D] of unit CLIP embeddings. A new embedding is appended when its cosine similarity to
   every entry is below tau_m (0.9): diverse but compact coverage of the semantic space.
@@ -80,7 +80,7 @@ class MemoryBank:
                   metadata={"omgs_memory_bank": json.dumps(meta)})
 
     @classmethod
-    def load(cls, path: str | Path) -> "MemoryBank":
+    def load(cls, path: str | Path) -> MemoryBank:
         from safetensors import safe_open
 
         with safe_open(str(path), framework="pt") as f:

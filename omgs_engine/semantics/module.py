@@ -18,8 +18,8 @@ and resampled (nearest) to each view's ``intrinsics.width x height`` on first us
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Iterable
 
 import numpy as np
 import torch
@@ -30,8 +30,7 @@ from ..camera import Intrinsics, resize_image
 from .contrastive import contrastive_loss_weighted, pair_weights
 from .encoders import ImageTextEncoder
 from .memory import MemoryBank, MemoryReadout, language_loss
-from .query import (Selection, label_by_text, point_query, relevancy, relevancy_mask, relevancy_maps,
-                    selection_from_mask)
+from .query import Selection, label_by_text, point_query, relevancy, relevancy_maps, relevancy_mask, selection_from_mask
 from .scales import mask_sizes, scale_levels
 from .segmenters import GraphSegmenter, Segmenter
 
@@ -128,7 +127,8 @@ class SemanticModule:
             embeddings = self.encoder.encode_image_regions(image, masks).to(torch.float32)
             if self.cfg.use_memory:
                 self.bank.update(embeddings)
-        ks = KeyframeSemantics(int(kf_id), masks, sizes, embeddings, None if labels is None else labels.astype(np.int64))
+        gt = None if labels is None else labels.astype(np.int64)
+        ks = KeyframeSemantics(int(kf_id), masks, sizes, embeddings, gt)
         self.keyframes[int(kf_id)] = ks
         all_sizes = np.concatenate([k.sizes for k in self.keyframes.values()])
         if all_sizes.size:

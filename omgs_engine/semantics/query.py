@@ -82,7 +82,7 @@ class Selection:
 
     @property
     def count(self) -> int:
-        return int(len(self.indices))
+        return len(self.indices)
 
     def to_dict(self) -> dict:
         f = (lambda a: None if a is None else [float(v) for v in a])

@@ -77,7 +77,8 @@ def identity_vectors(membership: Tensor, sizes: Tensor, level: float) -> Tensor:
     the smallest size >= s among p's masks.
     """
     if membership.ndim != 2 or sizes.shape != (membership.shape[1],):
-        raise ValueError(f"membership [P, N] and sizes [N] expected, got {tuple(membership.shape)} {tuple(sizes.shape)}")
+        raise ValueError(f"membership [P, N] and sizes [N] expected, got {tuple(membership.shape)} "
+                         f"{tuple(sizes.shape)}")
     sizes = sizes.to(torch.float64)
     eligible = membership & (sizes >= level)[None, :]  # [P, N] masks that can suppress larger ones at this level
     inf = torch.tensor(float("inf"), dtype=torch.float64, device=sizes.device)

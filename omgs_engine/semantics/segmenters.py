@@ -143,7 +143,7 @@ class GraphSegmenter:
         lab = rgb2lab(image)
         feat = lab * np.array([self.lightness_weight, 1.0, 1.0])
         size_factor = max(h, w) / 160.0
-        min_px = max(4, int(round(self.min_area * h * w)))
+        min_px = max(4, round(self.min_area * h * w))
         partitions = [felzenszwalb(image, scale=k * size_factor, sigma=self.sigma, min_size=max(4, min_px // 2))
                       for k in self.scales]
         partitions += hierarchical_merge(feat, partitions[0], self.merge_thresholds)
@@ -284,7 +284,7 @@ class SamSegmenter:
         h, w = image.shape[:2]
         enc = self.processor(images=image, return_tensors="pt")
         pixel_values = enc["pixel_values"].to(self.device)
-        reshaped = enc["reshaped_input_sizes"] if "reshaped_input_sizes" in enc else None
+        reshaped = enc.get("reshaped_input_sizes")
         embeddings = self.model.get_image_embeddings(pixel_values)
         target = self.processor.image_processor.size["longest_edge"]
         scale = target / max(h, w)

@@ -10,8 +10,8 @@ import torch
 from omgs_engine.config import SemanticsConfig
 from omgs_engine.semantics.encoders import ClipEncoder, ImageTextEncoder, SiglipEncoder, load_encoder, region_crops
 
-VISION = dict(hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2, image_size=32,
-              patch_size=8)
+VISION = {"hidden_size": 16, "intermediate_size": 32, "num_hidden_layers": 1, "num_attention_heads": 2,
+          "image_size": 32, "patch_size": 8}
 
 
 def _tiny_clip(path):
@@ -22,8 +22,9 @@ def _tiny_clip(path):
         vocab[ch] = len(vocab)
         vocab[ch + "</w>"] = len(vocab)
     tok = CLIPTokenizer(vocab=vocab, merges=[])
-    text = dict(vocab_size=len(vocab), hidden_size=16, intermediate_size=32, num_hidden_layers=1,
-                num_attention_heads=2, max_position_embeddings=32, bos_token_id=0, eos_token_id=1, pad_token_id=1)
+    text = {"vocab_size": len(vocab), "hidden_size": 16, "intermediate_size": 32, "num_hidden_layers": 1,
+            "num_attention_heads": 2, "max_position_embeddings": 32, "bos_token_id": 0, "eos_token_id": 1,
+            "pad_token_id": 1}
     torch.manual_seed(0)
     CLIPModel(CLIPConfig(text_config=text, vision_config=VISION, projection_dim=12)).save_pretrained(str(path))
     tok.save_pretrained(str(path))
@@ -43,8 +44,9 @@ def _tiny_siglip(path):
     path.mkdir(parents=True)
     (path / "spiece.model").write_bytes(buf.getvalue())
     tok = SiglipTokenizer(vocab_file=str(path / "spiece.model"), model_max_length=8)
-    text = dict(vocab_size=32, hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2,
-                max_position_embeddings=8, bos_token_id=None, eos_token_id=1, pad_token_id=0)
+    text = {"vocab_size": 32, "hidden_size": 16, "intermediate_size": 32, "num_hidden_layers": 1,
+            "num_attention_heads": 2, "max_position_embeddings": 8, "bos_token_id": None, "eos_token_id": 1,
+            "pad_token_id": 0}
     torch.manual_seed(0)
     SiglipModel(SiglipConfig(text_config=text, vision_config=VISION)).save_pretrained(str(path))
     tok.save_pretrained(str(path))

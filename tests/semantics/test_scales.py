@@ -5,8 +5,7 @@ import pytest
 import torch
 
 from omgs_engine.camera import Intrinsics
-from omgs_engine.semantics.scales import (backproject, identity_vectors, mask_correspondence, mask_sizes,
-                                          scale_levels)
+from omgs_engine.semantics.scales import backproject, identity_vectors, mask_correspondence, mask_sizes, scale_levels
 
 # Four pixels p0..p3 and three nested masks: A = {p0, p1} size 1, B = {p0, p1, p2} size 2, C = all, size 4.
 MEMBERSHIP = torch.tensor([[1, 1, 1], [1, 1, 1], [0, 1, 1], [0, 0, 1]], dtype=torch.bool)  # [P=4, N=3]

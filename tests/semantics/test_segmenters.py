@@ -5,8 +5,17 @@ import pytest
 import torch
 
 from omgs_engine.config import SemanticsConfig
-from omgs_engine.semantics.segmenters import (GraphSegmenter, SamSegmenter, box_iou, box_nms, build_segmenter,
-                                              mask_boxes, mask_nms, point_grid, stability_score)
+from omgs_engine.semantics.segmenters import (
+    GraphSegmenter,
+    SamSegmenter,
+    box_iou,
+    box_nms,
+    build_segmenter,
+    mask_boxes,
+    mask_nms,
+    point_grid,
+    stability_score,
+)
 
 
 def test_box_nms_by_hand():
@@ -75,12 +84,12 @@ def _tiny_sam(path):
     from transformers.models.sam import SamImageProcessorPil
 
     cfg = SamConfig(
-        vision_config=dict(hidden_size=32, output_channels=32, num_hidden_layers=2, num_attention_heads=2,
-                           image_size=64, patch_size=8, window_size=4, global_attn_indexes=[1], num_pos_feats=16,
-                           mlp_dim=64),
-        prompt_encoder_config=dict(hidden_size=32, image_size=64, patch_size=8, mask_input_channels=4),
-        mask_decoder_config=dict(hidden_size=32, mlp_dim=64, num_hidden_layers=2, num_attention_heads=2,
-                                 iou_head_hidden_dim=32),
+        vision_config={"hidden_size": 32, "output_channels": 32, "num_hidden_layers": 2, "num_attention_heads": 2,
+                       "image_size": 64, "patch_size": 8, "window_size": 4, "global_attn_indexes": [1],
+                       "num_pos_feats": 16, "mlp_dim": 64},
+        prompt_encoder_config={"hidden_size": 32, "image_size": 64, "patch_size": 8, "mask_input_channels": 4},
+        mask_decoder_config={"hidden_size": 32, "mlp_dim": 64, "num_hidden_layers": 2, "num_attention_heads": 2,
+                                 "iou_head_hidden_dim": 32},
     )
     torch.manual_seed(0)
     SamModel(cfg).save_pretrained(str(path))

@@ -104,7 +104,7 @@ def test_ablation_switches(rng):
 
 
 def test_no_encoder_still_trains_contrastive_and_says_why_for_text(rng):
-    img, depth, labels, k = _scene(rng)
+    img, depth, _, k = _scene(rng)
     mod = SemanticModule(SemanticsConfig(sample_pixels=300), encoder=None, encoder_reason="no CLIP configured")
     mod.add_keyframe(0, img, depth, k)
     terms = mod.loss_terms(_out(torch.randn(48, 64, 16)), SimpleNamespace(id=0, kind="keyframe", intrinsics=k))
@@ -147,7 +147,7 @@ def test_2d_fusion_learns_text_segmentation(rng):
     assert sel.count > 0.8 * (labels == 2).sum() and on_ball.mean() > 0.9
     assert abs(sel.centroid[0] - 45) < 2 and abs(sel.centroid[1] - 24) < 2
     # point query on the box at the coarsest level: a segment mostly inside the box
-    psel, mask = mod.point_selection(feat, 12, 20, 3, feat.reshape(-1, 16), means)
+    _, mask = mod.point_selection(feat, 12, 20, 3, feat.reshape(-1, 16), means)
     assert mask[20, 12] and (labels[mask.numpy()] == 1).mean() > 0.8
 
 

@@ -7,8 +7,14 @@ import pytest
 import torch
 
 from omgs_engine.eval.oracle import OracleEncoder
-from omgs_engine.semantics.query import (label_by_text, point_query, point_threshold, relevancy, relevancy_mask,
-                                         selection_from_mask)
+from omgs_engine.semantics.query import (
+    label_by_text,
+    point_query,
+    point_threshold,
+    relevancy,
+    relevancy_mask,
+    selection_from_mask,
+)
 
 
 def _sig(x: float) -> float:
