@@ -280,10 +280,10 @@ class ClassicalFrontend:
                 T_wc = T_guess.copy()
                 source = "motion_fallback"
                 if len(a) >= 8:
-                    # b_nb ~ R b_this with R = R_nb^T R_this (pure rotation between the two frames)
+                    # b_nb ~ R b_this: R = R_cw(nb) R_wc(this), so R_wc(this) = R_wc(nb) R (pure rotation between them)
                     R = rotation_between(bearings(b["uv"][c].astype(np.float64), self.K),
                                          bearings(nbb["uv"][a].astype(np.float64), self.K))
-                    T_wc[:3, :3] = T_guess[:3, :3] @ R.T
+                    T_wc[:3, :3] = T_guess[:3, :3] @ R
                     source = "rotation_only_fallback"
             posed[pos] = T_wc
             self._attach(b["index"], b["timestamp"], kf_ref, inv_pose(self.kfs[kf_ref].T_wc) @ T_wc, source)

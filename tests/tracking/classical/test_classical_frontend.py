@@ -63,6 +63,12 @@ def test_ate_under_one_percent_of_path(tracked, sequence):
     assert res.n_matched == N_FRAMES
     assert res.ate_rmse_m < 0.01 * path, (res.ate_rmse_m, path)
     assert sum(r.status == TrackStatus.TRACKING for r in results) >= N_FRAMES - fe.init_frames - 2
+    # orientations too (the buffered pre-initialisation frames included), relative to the first frame
+    traj = fe.trajectory()
+    R0, G0 = traj[0][2][:3, :3], sequence[0].gt_T_wc[:3, :3]
+    for (i, _, T), f in zip(traj, sequence):
+        dR = (R0.T @ T[:3, :3]).T @ (G0.T @ f.gt_T_wc[:3, :3])
+        assert np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) < 0.5, i
 
 
 def test_keyframes_and_pointmaps(tracked, sequence):
