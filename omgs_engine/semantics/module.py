@@ -100,7 +100,13 @@ class SemanticModule:
     # ---------------------------------------------------------------------------------------------- keyframes
     def add_keyframe(self, kf_id: int, image: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics,
                      labels: np.ndarray | None = None, world_scale: float = 1.0) -> KeyframeSemantics:
-        """Segment, lift, embed one keyframe. image [H, W, 3] uint8; depth [H, W] (0 = no point) in the keyframe's
+        """:meth:`prepare_keyframe` then :meth:`commit_keyframe` (see there)."""
+        return self.commit_keyframe(self.prepare_keyframe(kf_id, image, depth, intrinsics, labels, world_scale))
+
+    def prepare_keyframe(self, kf_id: int, image: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics,
+                         labels: np.ndarray | None = None, world_scale: float = 1.0) -> KeyframeSemantics:
+        """Segment, lift, embed one keyframe, without changing the module (the heavy part: the system runs it
+        outside its map lock; :meth:`commit_keyframe` then stores it). image [H, W, 3] uint8; depth [H, W] (0 = no point) in the keyframe's
         camera units, times ``world_scale`` (the Sim(3) scale of T_wc) for world sizes; labels [H, W] GT class ids
         for the closed-set head and the oracle encoder (-1 unlabelled)."""
         h, w = image.shape[:2]
@@ -125,11 +131,14 @@ class SemanticModule:
                     raise ValueError("the oracle encoder needs the keyframe's GT labels")
                 self.encoder.set_labels(labels)
             embeddings = self.encoder.encode_image_regions(image, masks).to(torch.float32)
-            if self.cfg.use_memory:
-                self.bank.update(embeddings)
         gt = None if labels is None else labels.astype(np.int64)
-        ks = KeyframeSemantics(int(kf_id), masks, sizes, embeddings, gt)
-        self.keyframes[int(kf_id)] = ks
+        return KeyframeSemantics(int(kf_id), masks, sizes, embeddings, gt)
+
+    def commit_keyframe(self, ks: KeyframeSemantics) -> KeyframeSemantics:
+        """Store a prepared keyframe: memory-bank update with its embeddings, scale levels from all mask sizes."""
+        if ks.embeddings is not None and self.cfg.use_memory and self.bank is not None:
+            self.bank.update(ks.embeddings)
+        self.keyframes[int(ks.id)] = ks
         all_sizes = np.concatenate([k.sizes for k in self.keyframes.values()])
         if all_sizes.size:
             self.levels = scale_levels(all_sizes, self.cfg.scale_levels)
@@ -137,9 +146,13 @@ class SemanticModule:
 
     def add_keyframe_from(self, kf, labels: np.ndarray | None = None) -> KeyframeSemantics:
         """From a tracking Keyframe: depth = z of its pointmap where confidence > 0, scale from its T_wc."""
+        return self.commit_keyframe(self.prepare_keyframe_from(kf, labels))
+
+    def prepare_keyframe_from(self, kf, labels: np.ndarray | None = None) -> KeyframeSemantics:
+        """:meth:`prepare_keyframe` for a tracking Keyframe."""
         depth = np.where(kf.confidence > 0, kf.points[..., 2], 0.0).astype(np.float32)
         scale = float(np.cbrt(abs(np.linalg.det(np.asarray(kf.T_wc)[:3, :3]))))
-        return self.add_keyframe(kf.id, kf.image, depth, kf.intrinsics, labels, world_scale=scale)
+        return self.prepare_keyframe(kf.id, kf.image, depth, kf.intrinsics, labels, world_scale=scale)
 
     def active_levels(self) -> list[float]:
         if self.levels is None:
