@@ -331,9 +331,8 @@ class SlamSystem:
         for _ in range(iterations):
             if self._stop:
                 return
-            with self._map_lock:
-                with self.timings.time("mapping_iteration"):
-                    self._mapper.optimize(1)
+            with self._map_lock, self.timings.time("mapping_iteration"):
+                self._mapper.optimize(1)
             with self._cv:
                 self.counters["mapping_iterations"] += 1
 
@@ -369,7 +368,7 @@ class SlamSystem:
                 continue
             try:
                 body(jobs)
-            except Exception as exc:  # reported in status and re-raised by finish(); the worker stops
+            except Exception as exc:  # noqa: BLE001  reported in status, re-raised by finish(); the worker stops
                 msg = f"{which} worker failed: {type(exc).__name__}: {exc}"
                 log.error("%s\n%s", msg, traceback.format_exc())
                 with self._cv:
@@ -554,7 +553,7 @@ class SlamSystem:
         if alive:
             raise RuntimeError(f"worker threads did not stop: {alive}")
 
-    def __enter__(self) -> "SlamSystem":
+    def __enter__(self) -> SlamSystem:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -590,7 +589,7 @@ class SlamSystem:
                 save_state(d, "semantics", self._semantics.state_dict())
 
     @classmethod
-    def restore(cls, directory: str | Path, cfg: OmgsConfig | None = None, device: str = "cpu") -> "SlamSystem":
+    def restore(cls, directory: str | Path, cfg: OmgsConfig | None = None, device: str = "cpu") -> SlamSystem:
         d = Path(directory)
         meta = load_state(d, "system")
         cfg = cfg or OmgsConfig.model_validate(meta["config"])

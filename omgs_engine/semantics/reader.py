@@ -16,7 +16,6 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..camera import Intrinsics
-from .query import point_query, relevancy, selection_from_mask
 
 
 @dataclass
@@ -57,58 +56,53 @@ def pca_colors(feature: Tensor, basis_features: Tensor, alpha: Tensor) -> np.nda
 
 
 class SemanticReader:
-    """Queries on a snapshot: text (needs an encoder), point (needs nothing but the features)."""
+    """Queries on a snapshot of a :class:`~.module.SemanticModule`: text (needs an encoder), point (needs only the
+    features). The learned read-out, the memory bank and the closed-set head are copied; the encoder (stateless at
+    inference) and the segmenter are shared."""
 
     def __init__(self, module):
+        snap = copy.copy(module)
+        snap.readout = None if module.readout is None else copy.deepcopy(module.readout).eval()
+        snap.bank = copy.deepcopy(module.bank)
+        snap.closed_head = None if module.closed_head is None else copy.deepcopy(module.closed_head).eval()
+        snap.keyframes = {}  # training data: not needed to answer queries
+        self.module = snap
         self.cfg = module.cfg
-        self.encoder = module.encoder  # stateless at inference: shared, not copied
-        self.encoder_reason = module.encoder_reason
-        self.readout = None if module.readout is None else copy.deepcopy(module.readout).eval()
-        self.memory = None if module.bank is None else module.bank.entries.detach().clone()
 
-    # ------------------------------------------------------------------------------------------------ text
-    def _decode(self, features: Tensor) -> Tensor:
-        if self.readout is None or self.encoder is None:
-            raise RuntimeError(f"text queries are unavailable: {self.encoder_reason}")
-        if self.readout.use_memory and (self.memory is None or len(self.memory) == 0):
+    def _check_text(self) -> None:
+        m = self.module
+        if m.encoder is None or m.readout is None:
+            raise RuntimeError(f"text queries are unavailable: {m.encoder_reason}")
+        if self.cfg.use_memory and (m.bank is None or len(m.bank) == 0):
             raise RuntimeError("text queries are not ready: no keyframe has been encoded into the memory bank yet")
-        mem = None if self.memory is None else self.memory.to(features.device)
-        return self.readout(F.normalize(features.float(), dim=-1, eps=1e-8), mem)
-
-    def _text(self, text: str) -> tuple[Tensor, Tensor]:
-        q = self.encoder.encode_text([text])[0].float()
-        neg = self.encoder.encode_text(list(self.cfg.relevancy_negatives)).float()
-        return q, neg
 
     def relevancy_map(self, feature: Tensor, text: str, alpha: Tensor) -> np.ndarray:
-        """Relevancy [H, W] float32 in [0, 1] of a rendered feature map [H, W, d] to ``text`` (0 where empty)."""
-        q, neg = self._text(text)
-        rel = relevancy(self._decode(feature), q, neg) * (alpha > 0.5)
+        """LERF relevancy [H, W] float32 in [0, 1] of a rendered feature map [H, W, d] to ``text`` (0 where empty)."""
+        self._check_text()
+        rel = self.module.text_relevancy(feature, [text])[0] * (alpha > 0.5)
         return rel.float().cpu().numpy()
 
     def query_text(self, gmap, text: str, T_wc=None, intrinsics: Intrinsics | None = None) -> ViewSelection:
-        """Per-Gaussian relevancy (read-out of each Gaussian's own feature) > threshold -> 3D selection; with a view,
-        also the relevancy map and its mask."""
-        q, neg = self._text(text)
-        thr = self.cfg.relevancy_threshold
-        rel_g = relevancy(self._decode(gmap.features.detach()), q, neg)
-        sel = selection_from_mask(gmap.means.detach(), rel_g > thr, rel_g)
+        """Per-Gaussian relevancy (the read-out of each Gaussian's own feature) -> 3D selection; with a view, also the
+        relevancy map and the mask by the same rule."""
+        self._check_text()
+        sel = self.module.text_selection(gmap.features.detach(), gmap.means.detach(), text)
         out = ViewSelection(sel.indices, sel.box_min, sel.box_max, sel.centroid)
         if T_wc is not None and intrinsics is not None:
-            r = gmap.render(T_wc, intrinsics, features=True)
-            rel = (relevancy(self._decode(r.feature), q, neg) * (r.alpha > 0.5)).float().cpu().numpy()
-            out.scores, out.mask = rel, rel > thr
+            r = gmap.render(np.asarray(T_wc, np.float64), intrinsics, features=True)
+            covered = r.alpha > 0.5
+            out.scores = (self.module.text_relevancy(r.feature, [text])[0] * covered).float().cpu().numpy()
+            out.mask = (self.module.text_mask(r.feature, text) & covered).cpu().numpy()
         return out
 
-    # ------------------------------------------------------------------------------------------------ point
     def query_point(self, gmap, T_wc, intrinsics: Intrinsics, x: int, y: int, scale: int) -> ViewSelection:
-        r = gmap.render(T_wc, intrinsics, features=True)
+        """Gaussians whose features match the rendered feature at pixel (x, y) at scale level ``scale``."""
+        r = gmap.render(np.asarray(T_wc, np.float64), intrinsics, features=True)
         if float(r.alpha[int(y), int(x)]) < 0.5:
             raise ValueError(f"pixel ({x}, {y}) shows empty space in this view (no map there)")
-        finest, coarsest = self.cfg.point_query_thresholds
-        sel, mask = point_query(r.feature, int(x), int(y), gmap.features.detach(), gmap.means.detach(), int(scale),
-                                self.cfg.scale_levels, finest, coarsest)
-        mask = (mask & (r.alpha > 0.5)).cpu().numpy()
+        sel, mask = self.module.point_selection(r.feature, int(x), int(y), int(scale), gmap.features.detach(),
+                                                gmap.means.detach())
         ref = F.normalize(r.feature[int(y), int(x)], dim=-1, eps=1e-8)
         scores = (F.normalize(r.feature, dim=-1, eps=1e-8) @ ref).float().cpu().numpy()
-        return ViewSelection(sel.indices, sel.box_min, sel.box_max, sel.centroid, mask, scores)
+        return ViewSelection(sel.indices, sel.box_min, sel.box_max, sel.centroid,
+                             (mask & (r.alpha > 0.5)).cpu().numpy(), scores)
