@@ -82,6 +82,10 @@ class GaussianMap(nn.Module):
         self.means, self.quats, self.log_scales = z(0, 3), z(0, 4), z(0, 3)
         self.logit_opacities, self.colors, self.features = z(0), z(0, 3), z(0, self.feature_dim)
         self.register_buffer("keyframe_ids", torch.zeros(0, dtype=torch.long, device=self.device))
+        # new Gaussians get a small random semantic feature: zero is a fixed point of the contrastive loss (its
+        # gradient through <F_p1, F_p2> vanishes), so the symmetry must be broken at creation
+        self._feature_gen = torch.Generator(device="cpu").manual_seed(0)
+        self.feature_init_std = 0.1
 
     def __len__(self) -> int:
         return int(self.means.shape[0])
@@ -204,7 +208,8 @@ class GaussianMap(nn.Module):
         quats[:, 0] = 1.0
         logit = math.log(init_opacity / (1.0 - init_opacity))
         self.append(pts, quats, torch.log(footprint * init_scale)[:, None].repeat(1, 3), torch.full((m,), logit, device=self.device),
-                    col, torch.zeros(m, self.feature_dim, device=self.device),
+                    col, (torch.randn(m, self.feature_dim, generator=self._feature_gen)
+                          * self.feature_init_std).to(self.device),
                     torch.full((m,), int(keyframe), dtype=torch.long), optimizer)
         return m
 
