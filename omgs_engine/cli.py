@@ -78,6 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--feature-dim", type=int, default=16)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--backend", choices=["auto", "torch", "gsplat"], default="auto")
+    p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0 = torch's default)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(_handler="omgs_engine.bench.render:cmd_bench_render")
 

@@ -41,9 +41,12 @@ def random_scene(n: int, width: int, height: int, feature_dim: int, seed: int = 
     return [t.to(device) if t is not None else None for t in out]
 
 
-def run_one(n: int, width: int, height: int, feature_dim: int, repeats: int, backend: str) -> dict:
-    """Time one configuration in this process: medians after one warm-up."""
+def run_one(n: int, width: int, height: int, feature_dim: int, repeats: int, backend: str, threads: int = 0) -> dict:
+    """Time one configuration in this process: medians after one warm-up (wall and process CPU time)."""
     import torch
+
+    if threads:
+        torch.set_num_threads(threads)
 
     from ..mapping.render import render
 
@@ -59,30 +62,34 @@ def run_one(n: int, width: int, height: int, feature_dim: int, repeats: int, bac
         if device == "cuda":
             torch.cuda.synchronize()
 
-    fwd, bwd = [], []
+    fwd, bwd, fwd_cpu, bwd_cpu = [], [], [], []
     for i in range(repeats + 1):
         for p in params:
             p.grad = None
         sync()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = render(*scene, width, height, backend=backend)
         loss = (out.color * w_rgb).sum() + (out.depth * w_d).sum()
         if out.feature is not None:
             loss = loss + (out.feature * w_f).sum()
         sync()
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         loss.backward()
         sync()
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
         if i > 0:
             fwd.append((t1 - t0) * 1e3)
             bwd.append((t2 - t1) * 1e3)
+            fwd_cpu.append((c1 - c0) * 1e3)
+            bwd_cpu.append((c2 - c1) * 1e3)
     rss_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return {
         "gaussians": n, "width": width, "height": height, "feature_dim": feature_dim, "backend": backend,
         "device": device, "threads": torch.get_num_threads(), "repeats": repeats,
         "forward_ms": round(statistics.median(fwd), 2), "backward_ms": round(statistics.median(bwd), 2),
         "total_ms": round(statistics.median([a + b for a, b in zip(fwd, bwd)]), 2),
+        # process CPU time (all threads): less sensitive than wall time to other processes on a shared machine
+        "forward_cpu_ms": round(statistics.median(fwd_cpu), 2), "backward_cpu_ms": round(statistics.median(bwd_cpu), 2),
         "visible": int((out.radii > 0).sum()), "peak_rss_mb": round(rss_kb / 1024.0, 1),
     }
 
@@ -99,7 +106,8 @@ def cmd_bench_render(args: argparse.Namespace) -> int:
     sizes = [_parse_size(s) for s in args.size]
     for width, height in sizes:
         for n in args.gaussians:
-            cfg = json.dumps([n, width, height, args.feature_dim, args.repeats, args.backend])
+            cfg = json.dumps([n, width, height, args.feature_dim, args.repeats, args.backend,
+                              getattr(args, "threads", 0)])
             proc = subprocess.run([sys.executable, "-m", "omgs_engine.bench.render", cfg],
                                   capture_output=True, text=True)
             if proc.returncode != 0:
@@ -111,10 +119,11 @@ def cmd_bench_render(args: argparse.Namespace) -> int:
             else:
                 print(f"{n:>7d} gaussians {width}x{height}: forward {row['forward_ms']:8.1f} ms  backward "
                       f"{row['backward_ms']:8.1f} ms  total {row['total_ms']:8.1f} ms  peak RSS "
-                      f"{row['peak_rss_mb']:7.1f} MB  ({row['visible']} visible, {row['device']})", flush=True)
+                      f"{row['peak_rss_mb']:7.1f} MB  (CPU time {row['forward_cpu_ms']:.0f} + {row['backward_cpu_ms']:.0f}"
+                      f" ms, {row['threads']} threads, {row['visible']} visible, {row['device']})", flush=True)
     return 0
 
 
 if __name__ == "__main__":
-    n, w, h, d, reps, backend = json.loads(sys.argv[1])
-    print(json.dumps(run_one(n, w, h, d, reps, backend)))
+    n, w, h, d, reps, backend, threads = json.loads(sys.argv[1])
+    print(json.dumps(run_one(n, w, h, d, reps, backend, threads)))
