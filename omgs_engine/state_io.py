@@ -23,7 +23,7 @@ def _flatten(obj: Any, prefix: str, tensors: dict[str, torch.Tensor]) -> Any:
     if isinstance(obj, np.ndarray):
         if obj.dtype == object:
             raise TypeError(f"object arrays cannot be saved ({prefix})")
-        tensors[prefix] = torch.from_numpy(np.ascontiguousarray(obj))
+        tensors[prefix] = torch.from_numpy(obj.copy(order="C"))  # (ascontiguousarray would make 0-d arrays 1-d)
         return {"__tensor__": prefix, "kind": "numpy"}
     if isinstance(obj, dict):
         for k in obj:

@@ -8,6 +8,7 @@ from omgs_engine.state_io import load_state, save_state
 def test_nested_state_roundtrip(tmp_path):
     state = {
         "poses": np.arange(32, dtype=np.float64).reshape(2, 4, 4),
+        "scalar": np.array(7),
         "params": {"means": torch.randn(5, 3), "ids": torch.arange(5)},
         "meta": {"n": 3, "name": "kf", "flags": [True, None, 1.5]},
         "list": [np.zeros(2, np.uint8), {"x": torch.ones(1)}],
@@ -15,6 +16,7 @@ def test_nested_state_roundtrip(tmp_path):
     save_state(tmp_path, "s", state)
     back = load_state(tmp_path, "s")
     np.testing.assert_array_equal(back["poses"], state["poses"])
+    assert back["scalar"].shape == () and int(back["scalar"]) == 7
     assert isinstance(back["poses"], np.ndarray) and isinstance(back["params"]["means"], torch.Tensor)
     assert torch.equal(back["params"]["ids"], state["params"]["ids"])
     assert back["meta"] == state["meta"]
