@@ -136,4 +136,4 @@ def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt
     return BundleResult(poses, points, inlier, c0, cur, it)
 
 
-__all__ = ["bundle_adjust", "BundleResult", "huber_cost"]
+__all__ = ["BundleResult", "bundle_adjust", "huber_cost"]

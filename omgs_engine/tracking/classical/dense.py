@@ -90,12 +90,13 @@ def _winner(cost: np.ndarray, inv_depths: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 def plane_sweep_depth(ref: np.ndarray, sources: list[tuple[np.ndarray, np.ndarray]], K: np.ndarray, d_min: float,
-                      d_max: float, params: SweepParams = SweepParams()) -> tuple[np.ndarray, np.ndarray]:
+                      d_max: float, params: SweepParams | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Dense depth of the reference view with its checks -> (depth [H, W] float32, confidence [H, W] in [0, 1]).
 
     ref / sources: [H, W] uint8 or float gray images at the same size as K describes; sources carry T_sr [4, 4]
     (reference camera -> source camera, metric of the map). Pixels that fail a check get depth 0 and confidence 0.
     """
+    params = params if params is not None else SweepParams()
     if not sources:
         raise ValueError("plane sweep needs at least one source view")
     if not (0 < d_min < d_max):
@@ -158,4 +159,4 @@ def lr_consistent(depth_r: np.ndarray, depth_s: np.ndarray, K: np.ndarray, T_sr:
     return inside & (np.abs(ds - z) <= tol * z)
 
 
-__all__ = ["SweepParams", "plane_homography", "sweep_costs", "plane_sweep_depth", "disparity_span", "lr_consistent"]
+__all__ = ["SweepParams", "disparity_span", "lr_consistent", "plane_homography", "plane_sweep_depth", "sweep_costs"]

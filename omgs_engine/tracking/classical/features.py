@@ -20,7 +20,7 @@ def detect_corners(gray: np.ndarray, max_corners: int, min_distance: float, exis
     mask = np.zeros((h, w), np.uint8)
     mask[border:h - border, border:w - border] = 255
     if existing is not None and len(existing):
-        r = max(1, int(round(min_distance)))
+        r = max(1, round(min_distance))
         for x, y in np.round(existing).astype(int):
             cv2.circle(mask, (int(x), int(y)), r, 0, -1)
     pts = cv2.goodFeaturesToTrack(gray, maxCorners=int(max_corners), qualityLevel=quality,
@@ -99,4 +99,4 @@ class OrbMatcher:
         return np.array(out, int).reshape(-1, 2)
 
 
-__all__ = ["to_gray", "detect_corners", "KLTTracker", "OrbMatcher"]
+__all__ = ["KLTTracker", "OrbMatcher", "detect_corners", "to_gray"]

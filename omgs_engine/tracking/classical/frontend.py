@@ -33,8 +33,17 @@ from ...lie import inv_pose
 from ..base import Keyframe, TrackResult, TrackStatus
 from .bundle import bundle_adjust
 from .features import KLTTracker, OrbMatcher, detect_corners, to_gray
-from .geometry import (bearings, check_triangulated, orthonormalize, project, refine_pose, rotation_between, solve_pnp,
-                       triangulate, two_view_init)
+from .geometry import (
+    bearings,
+    check_triangulated,
+    orthonormalize,
+    project,
+    refine_pose,
+    rotation_between,
+    solve_pnp,
+    triangulate,
+    two_view_init,
+)
 from .map import KeyframeState, SparseMap
 from .pointmap import build_pointmap, dense_depth
 
@@ -44,7 +53,7 @@ class ClassicalFrontend:
 
     def __init__(self, cfg: ClassicalTrackingConfig, intrinsics: Intrinsics):
         if not isinstance(intrinsics, Intrinsics):
-            raise ValueError(f"intrinsics must be an Intrinsics, got {type(intrinsics).__name__}")
+            raise ValueError(f"intrinsics must be an Intrinsics, got {type(intrinsics).__name__}")  # noqa: TRY004
         self.cfg = cfg
         self.source_intrinsics = intrinsics
         self.undistorter = Undistorter(intrinsics) if intrinsics.has_distortion else None
@@ -101,7 +110,7 @@ class ClassicalFrontend:
         self.prev_ids, self.prev_uv = self.trk_id.copy(), self.trk_uv.copy()
         self.n_frames += 1
         res.info["time_s"] = time.perf_counter() - t0
-        res.info["tracks"] = int(len(self.trk_id))
+        res.info["tracks"] = len(self.trk_id)
         res.info["map_points"] = len(self.map)
         return res
 
@@ -164,7 +173,7 @@ class ClassicalFrontend:
                             "gray": gray, "ids": self.trk_id.copy(), "uv": self.trk_uv.copy()})
         ref = self.buffer[self.ref_buffer_pos]
         common_ref, common_cur = _common(ref["ids"], self.trk_id)
-        info: dict[str, Any] = {"init_candidates": int(len(common_ref))}
+        info: dict[str, Any] = {"init_candidates": len(common_ref)}
         if len(self.buffer) - 1 > self.ref_buffer_pos and len(common_ref) >= self.cfg.init_min_inliers:
             tv = two_view_init(ref["uv"][common_ref].astype(np.float64), self.trk_uv[common_cur].astype(np.float64),
                                self.K, self.cfg.init_min_inliers, self.cfg.init_min_parallax_deg,
@@ -244,7 +253,7 @@ class ClassicalFrontend:
         self._top_up(cur["gray"], force=True)
         self.buffer = []
         info = {"init_frames": self.init_frames, "init_parallax_deg": tv.median_parallax_deg,
-                "init_points": int(len(tv.points)), "new_keyframes": [self._public_keyframe(kf0),
+                "init_points": len(tv.points), "new_keyframes": [self._public_keyframe(kf0),
                                                                       self._public_keyframe(kf1)]}
         moved.pop(kf1.id, None)
         moved.pop(kf0.id, None)
@@ -387,7 +396,7 @@ class ClassicalFrontend:
         h, w = self.intrinsics.height, self.intrinsics.width
         z = T_wc[:3, 2]
         order = sorted(self.kf_order, key=lambda k: -float(self.kfs[k].T_wc[:3, 2] @ z))[:self.cfg.reacquire_keyframes]
-        tracked = set(int(m) for m in self.trk_mp if m >= 0)
+        tracked = {int(m) for m in self.trk_mp if m >= 0}
         added = 0
         for k in order:
             kf = self.kfs[k]

@@ -268,5 +268,17 @@ def rotation_between(b1: np.ndarray, b2: np.ndarray) -> np.ndarray:
     return Vt.T @ D @ U.T
 
 
-__all__ = ["orthonormalize", "project", "bearings", "triangulate", "parallax_deg", "check_triangulated", "TwoViewResult",
-           "two_view_init", "refine_pose", "solve_pnp", "rotation_between", "hat"]
+__all__ = [
+    "TwoViewResult",
+    "bearings",
+    "check_triangulated",
+    "hat",
+    "orthonormalize",
+    "parallax_deg",
+    "project",
+    "refine_pose",
+    "rotation_between",
+    "solve_pnp",
+    "triangulate",
+    "two_view_init",
+]

@@ -89,7 +89,7 @@ class SparseMap:
                 "obs": o, "next_id": np.array(self.next_id)}
 
     @classmethod
-    def from_arrays(cls, a: dict[str, np.ndarray]) -> "SparseMap":
+    def from_arrays(cls, a: dict[str, np.ndarray]) -> SparseMap:
         m = cls()
         for pid, X, c in zip(a["ids"], a["xyz"], a["color"]):
             m.xyz[int(pid)] = np.asarray(X, np.float64)

@@ -40,7 +40,7 @@ def dense_depth(gray: np.ndarray, neighbours: list[tuple[np.ndarray, np.ndarray]
     Ks[1] *= hs / h
     Ks[0, 2] = (K[0, 2] + 0.5) * ws / w - 0.5
     Ks[1, 2] = (K[1, 2] + 0.5) * hs / h - 0.5
-    small = lambda g: cv2.resize(g, (ws, hs), interpolation=cv2.INTER_AREA)  # noqa: E731
+    small = lambda g: cv2.resize(g, (ws, hs), interpolation=cv2.INTER_AREA)
     depth, conf = plane_sweep_depth(small(gray), [(small(g), T) for g, T in neighbours], Ks, d_min, d_max,
                                     SweepParams(planes=planes))
     depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
@@ -66,4 +66,4 @@ def build_pointmap(depth: np.ndarray, confidence: np.ndarray, sparse_uv: np.ndar
     return unproject_depth(depth, K), conf
 
 
-__all__ = ["unproject_depth", "dense_depth", "build_pointmap", "SPARSE_CONFIDENCE", "DENSE_CONFIDENCE_SCALE"]
+__all__ = ["DENSE_CONFIDENCE_SCALE", "SPARSE_CONFIDENCE", "build_pointmap", "dense_depth", "unproject_depth"]

@@ -17,7 +17,7 @@ def _problem(rng, n_cams=5, n_pts=150):
                       for i in range(n_cams)])
     ci, pi, uv = [], [], []
     for c in range(n_cams):
-        p, z = project(poses[c], X, K)
+        p, _ = project(poses[c], X, K)
         for j in range(n_pts):
             ci.append(c)
             pi.append(j)

@@ -50,7 +50,7 @@ def test_plane_sweep_recovers_plane_depth(rng):
 
 def test_plane_sweep_refuses_zero_baseline(rng):
     ref = _texture(rng)
-    depth, conf = plane_sweep_depth(ref, [(ref.copy(), np.eye(4))], K, 1.5, 6.0)
+    _, conf = plane_sweep_depth(ref, [(ref.copy(), np.eye(4))], K, 1.5, 6.0)
     assert not (conf > 0).any()  # no parallax: no measurable depth anywhere
 
 

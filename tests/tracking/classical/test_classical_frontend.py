@@ -10,7 +10,7 @@ from omgs_engine.config import ClassicalTrackingConfig
 from omgs_engine.datasets.synthetic import make_scene, render_sequence, render_view, synthetic_intrinsics
 from omgs_engine.eval.trajectory import ate
 from omgs_engine.frame import Frame
-from omgs_engine.lie import make_pose, so3_exp
+from omgs_engine.lie import so3_exp
 from omgs_engine.tracking.base import Frontend, TrackStatus
 from omgs_engine.tracking.classical import ClassicalFrontend
 

@@ -6,9 +6,18 @@ import numpy as np
 import pytest
 
 from omgs_engine.lie import make_pose, so3_exp, so3_log
-from omgs_engine.tracking.classical.geometry import (bearings, check_triangulated, orthonormalize, parallax_deg,
-                                                     project, refine_pose, rotation_between, solve_pnp, triangulate,
-                                                     two_view_init)
+from omgs_engine.tracking.classical.geometry import (
+    bearings,
+    check_triangulated,
+    orthonormalize,
+    parallax_deg,
+    project,
+    refine_pose,
+    rotation_between,
+    solve_pnp,
+    triangulate,
+    two_view_init,
+)
 
 K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
 
