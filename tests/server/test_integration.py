@@ -124,20 +124,13 @@ def test_stream_render_query_export_finalize(server, frames):
         assert img.shape[:2] == (H, W) and (img.ndim == 2) == (channels == 1)
         if output == "depth":
             assert img.dtype == np.uint16 and (img > 0).mean() > 0.2, "the map covers the last view"
+            ys, xs = np.nonzero(img)
+            near = np.argmin((xs - W / 2) ** 2 + (ys - H / 2) ** 2)
+            px, py = int(xs[near]), int(ys[near])  # a pixel the map covers, for the point query
         if output == "rgb":
             assert img.std() > 5, "not a blank render"
     r = httpx.post(f"{server.url}/v1/sessions/{sid}/render", headers=h, timeout=60,
                    json={"T_wc": T_last, "width": W, "height": H, "output": "relevancy", "text": "chair"})
-    assert r.status_code == 409 and r.json()["detail"]["code"] == "text_queries_unavailable"
-
-    r = httpx.post(f"{server.url}/v1/sessions/{sid}/query", headers=h, timeout=120,
-                   json={"point": {"T_wc": T_last, "x": W // 2, "y": H // 2, "scale": 1},
-                         "view": {"T_wc": T_last, "width": W, "height": H}})
-    assert r.status_code == 200, r.text
-    q = r.json()
-    assert q["count"] > 0 and len(q["centroid"]) == 3 and q["mask_width"] == W and q["mask_pixels"] > 0
-    assert all(lo <= c <= hi for lo, c, hi in zip(q["bbox_min"], q["centroid"], q["bbox_max"]))
-    r = httpx.post(f"{server.url}/v1/sessions/{sid}/query", headers=h, json={"text": "chair"}, timeout=60)
     assert r.status_code == 409 and r.json()["detail"]["code"] == "text_queries_unavailable"
 
     traj = httpx.get(f"{server.url}/v1/sessions/{sid}/trajectory?format=tum", headers=h).text.strip().splitlines()
@@ -149,6 +142,17 @@ def test_stream_render_query_export_finalize(server, frames):
     r = httpx.post(f"{server.url}/v1/sessions/{sid}/finalize", headers=h, timeout=600)
     assert r.status_code == 200, r.text
     assert r.json()["state"] == "ready"
+
+    # semantic features are trained by the mapper; after finalize the queues are drained
+    r = httpx.post(f"{server.url}/v1/sessions/{sid}/query", headers=h, timeout=120,
+                   json={"point": {"T_wc": T_last, "x": px, "y": py, "scale": 3},  # coarsest level
+                         "view": {"T_wc": T_last, "width": W, "height": H}})
+    assert r.status_code == 200, r.text
+    q = r.json()
+    assert q["count"] > 0 and len(q["centroid"]) == 3 and q["mask_width"] == W and q["mask_pixels"] > 0
+    assert all(lo <= c <= hi for lo, c, hi in zip(q["bbox_min"], q["centroid"], q["bbox_max"]))
+    r = httpx.post(f"{server.url}/v1/sessions/{sid}/query", headers=h, json={"text": "chair"}, timeout=60)
+    assert r.status_code == 409 and r.json()["detail"]["code"] == "text_queries_unavailable"
 
     from plyfile import PlyData
 
