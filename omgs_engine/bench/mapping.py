@@ -3,7 +3,8 @@
     python -m omgs_engine.bench.mapping --data synthetic:0 --size 160x120 --frames 60
     python -m omgs_engine.bench.mapping --data tum:../shared/data/tum_fr1_rpy_200 --size 160x120 --frames 100
 
-Every ``--keyframe-every``-th frame is a keyframe (its GT depth back-projected is its pointmap, GT pose its pose);
+Every ``--keyframe-every``-th frame is a keyframe (its GT depth back-projected is its pointmap, GT pose its pose;
+pixels without sensor depth take the nearest valid depth unless ``--no-fill-holes``);
 every ``--mapping-every``-th of the others is a mapping frame; all remaining frames are held out and only evaluated
 (rendered without exposure compensation, compared with the real image). Prints one JSON object; asserts nothing.
 """
@@ -35,17 +36,33 @@ def depth_to_points(depth: np.ndarray, intr: Intrinsics) -> np.ndarray:
     return np.stack([x, y, depth], axis=-1).astype(np.float32)
 
 
-def keyframe_from_frame(kf_id: int, frame: Frame) -> Keyframe:
+def fill_depth_holes(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Depth with every missing (0) pixel set to its nearest valid pixel's depth, and the [H, W] mask of filled ones."""
+    from scipy.ndimage import distance_transform_edt
+
+    missing = ~(depth > 0)
+    if not missing.any() or missing.all():
+        return depth, missing & ~missing.all()
+    _, (iy, ix) = distance_transform_edt(missing, return_indices=True)
+    return depth[iy, ix], missing
+
+
+def keyframe_from_frame(kf_id: int, frame: Frame, fill_holes: bool = False) -> Keyframe:
+    """A keyframe whose pointmap is the back-projected GT depth (confidence 1; 0.5 for filled holes)."""
     if frame.depth is None or frame.gt_T_wc is None:
         raise ValueError(f"frame {frame.index} needs depth and a GT pose")
     depth = np.nan_to_num(frame.depth.astype(np.float32), nan=0.0)
+    conf = (depth > 0).astype(np.float32)
+    if fill_holes:
+        depth, filled = fill_depth_holes(depth)
+        conf[filled] = 0.5
     return Keyframe(id=kf_id, frame_index=frame.index, timestamp=frame.timestamp, image=frame.image,
                     intrinsics=frame.intrinsics, T_wc=frame.gt_T_wc, points=depth_to_points(depth, frame.intrinsics),
-                    confidence=(depth > 0).astype(np.float32))
+                    confidence=conf)
 
 
 def run(data: str, size: tuple[int, int], frames: int, keyframe_every: int, mapping_every: int,
-        cfg: MappingConfig, threads: int = 0, log=None) -> dict:
+        cfg: MappingConfig, threads: int = 0, log=None, fill_holes: bool = True) -> dict:
     from ..datasets import open_dataset
 
     if threads:
@@ -61,7 +78,7 @@ def run(data: str, size: tuple[int, int], frames: int, keyframe_every: int, mapp
         if frame.gt_T_wc is None:
             continue
         if frame.index % keyframe_every == 0 and frame.depth is not None:
-            mapper.add_keyframe(keyframe_from_frame(n_kf, frame))
+            mapper.add_keyframe(keyframe_from_frame(n_kf, frame, fill_holes))
             n_kf += 1
             since_kf = 0
             st = mapper.optimize()
@@ -94,7 +111,7 @@ def run(data: str, size: tuple[int, int], frames: int, keyframe_every: int, mapp
         "data": data, "size": f"{size[0]}x{size[1]}", "frames": len(ds), "keyframes": n_kf,
         "mapping_frames": sum(v.kind == "mapping" for v in mapper.views.values()), "held_out": len(held_out),
         "gaussians": len(mapper.gmap), "iterations_per_keyframe": cfg.iterations_per_keyframe,
-        "final_iterations": cfg.final_iterations, "map_resolution": cfg.map_resolution,
+        "final_iterations": cfg.final_iterations, "map_resolution": cfg.map_resolution, "fill_holes": fill_holes,
         "psnr": round(float(np.mean(psnrs)), 2) if psnrs else None,
         "ssim": round(float(np.mean(ssims)), 4) if ssims else None,
         "psnr_min": round(float(np.min(psnrs)), 2) if psnrs else None,
@@ -110,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--keyframe-every", type=int, default=5)
     p.add_argument("--mapping-every", type=int, default=0, help="0: every non-keyframe is held out")
     p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--no-fill-holes", action="store_true",
+                   help="leave pixels without sensor depth empty (default: nearest valid depth, confidence 0.5)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="mapping config override, e.g. --set iterations_per_keyframe=50")
     p.add_argument("--verbose", action="store_true")
@@ -120,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = cfg.model_copy(update={"map_resolution": max(w, h)})
     log = (lambda m: print(m, file=sys.stderr, flush=True)) if args.verbose else None
     print(json.dumps(run(args.data, (w, h), args.frames, args.keyframe_every, args.mapping_every, cfg,
-                         args.threads, log)))
+                         args.threads, log, not args.no_fill_holes)))
     return 0
 
 

@@ -119,8 +119,8 @@ def cmd_bench_render(args: argparse.Namespace) -> int:
             else:
                 print(f"{n:>7d} gaussians {width}x{height}: forward {row['forward_ms']:8.1f} ms  backward "
                       f"{row['backward_ms']:8.1f} ms  total {row['total_ms']:8.1f} ms  peak RSS "
-                      f"{row['peak_rss_mb']:7.1f} MB  (CPU time {row['forward_cpu_ms']:.0f} + {row['backward_cpu_ms']:.0f}"
-                      f" ms, {row['threads']} threads, {row['visible']} visible, {row['device']})", flush=True)
+                      f"{row['peak_rss_mb']:7.1f} MB  (CPU time {row['forward_cpu_ms']:.0f} + "
+                      f"{row['backward_cpu_ms']:.0f} ms, {row['threads']} threads, {row['visible']} visible, {row['device']})", flush=True)
     return 0
 
 

@@ -169,8 +169,8 @@ class GaussianMap(nn.Module):
         """One isotropic Gaussian per kept point; returns the number added.
 
         Kept: confidence > ``conf_threshold``, finite, and not in a voxel that an existing Gaussian already occupies.
-        Initial scale: ``init_scale`` pixel footprints at the point, ``init_scale |p - cam_center| / focal``. ``voxel_size`` None (or 0)
-        takes the median footprint of the new points.
+        Initial scale: ``init_scale`` pixel footprints at the point, ``init_scale |p - cam_center| / focal``.
+        ``voxel_size`` None (or 0) takes the median footprint of the new points.
         """
         pts = _as_tensor(points, device=self.device)
         col = _as_tensor(colors, device=self.device)
@@ -207,8 +207,8 @@ class GaussianMap(nn.Module):
         quats = torch.zeros(m, 4, device=self.device)
         quats[:, 0] = 1.0
         logit = math.log(init_opacity / (1.0 - init_opacity))
-        self.append(pts, quats, torch.log(footprint * init_scale)[:, None].repeat(1, 3), torch.full((m,), logit, device=self.device),
-                    col, (torch.randn(m, self.feature_dim, generator=self._feature_gen)
+        log_scales = torch.log(footprint * init_scale)[:, None].repeat(1, 3)
+        self.append(pts, quats, log_scales, torch.full((m,), logit, device=self.device), col, (torch.randn(m, self.feature_dim, generator=self._feature_gen)
                           * self.feature_init_std).to(self.device),
                     torch.full((m,), int(keyframe), dtype=torch.long), optimizer)
         return m

@@ -66,7 +66,8 @@ def _to_map_resolution(image: np.ndarray, intrinsics: Intrinsics, long_side: int
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"image must be [H, W, 3] uint8, got {image.shape} {image.dtype}")
     if (image.shape[1], image.shape[0]) != (intrinsics.width, intrinsics.height):
-        raise ValueError(f"image is {image.shape[1]}x{image.shape[0]}, intrinsics {intrinsics.width}x{intrinsics.height}")
+        raise ValueError(f"image is {image.shape[1]}x{image.shape[0]}, "
+                         f"intrinsics {intrinsics.width}x{intrinsics.height}")
     target = intrinsics.fit_long_side(long_side) if max(intrinsics.width, intrinsics.height) > long_side else intrinsics
     return resize_image(image, target.width, target.height, "area"), target
 
@@ -97,7 +98,8 @@ class Mapper:
             p = torch.nn.Parameter(torch.zeros(2, device=self.device))
             self.exposure[view.id] = p
             if self._optimizer is not None:
-                self._optimizer.add_param_group({"params": [p], "lr": self.cfg.lr_exposure, "name": f"exposure{view.id}"})
+                self._optimizer.add_param_group({"params": [p], "lr": self.cfg.lr_exposure,
+                                                 "name": f"exposure{view.id}"})
         return view
 
     def add_keyframe(self, kf: Keyframe) -> MapView:
@@ -119,7 +121,8 @@ class Mapper:
         scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
         focal = kf.intrinsics.fx / stride / scale  # footprint = world distance / focal
         self.gmap.add_from_pointmap(pw, col[valid], conf[valid], kf.id, cam_center=T[:3, 3], focal=focal,
-                                    conf_threshold=self.cfg.confidence_threshold, voxel_size=self.cfg.voxel_size or None,
+                                    conf_threshold=self.cfg.confidence_threshold,
+                                    voxel_size=self.cfg.voxel_size or None,
                                     init_opacity=self.cfg.init_opacity, init_scale=self.cfg.init_scale,
                                     optimizer=self._optimizer)
         view = MapView(kf.id, "keyframe", torch.as_tensor(img, device=self.device).float() / 255.0, T, intr,
@@ -134,8 +137,8 @@ class Mapper:
         T = np.asarray(T_wc, dtype=np.float64)
         if T.shape != (4, 4) or not np.isfinite(T).all():
             raise ValueError("T_wc must be a finite 4x4 matrix")
-        view = MapView(mapping_view_id(frame_index), "mapping", torch.as_tensor(img, device=self.device).float() / 255.0,
-                       T, intr, int(frame_index))
+        image_t = torch.as_tensor(img, device=self.device).float() / 255.0
+        view = MapView(mapping_view_id(frame_index), "mapping", image_t, T, intr, int(frame_index))
         return self._register(view)
 
     def update_pose(self, view_id: int, T_wc) -> None:

@@ -19,7 +19,8 @@ def plane_keyframe(kf_id, T_wc, seed=0, z=2.0):
     pts = np.stack([(u - INTR.cx) / INTR.fx * z, (v - INTR.cy) / INTR.fy * z, np.full_like(u, z)], -1)
     img = (np.stack([np.sin(u / 3) * 0.4 + 0.5, np.cos(v / 2) * 0.4 + 0.5, rng.random(u.shape) * 0.2 + 0.4], -1)
            * 255).astype(np.uint8)
-    return Keyframe(kf_id, kf_id * 5, float(kf_id), img, INTR, T_wc, pts.astype(np.float32), np.ones((24, 32), np.float32))
+    conf = np.ones((24, 32), np.float32)
+    return Keyframe(kf_id, kf_id * 5, float(kf_id), img, INTR, T_wc, pts.astype(np.float32), conf)
 
 
 def test_ssim_known_answers():

@@ -89,9 +89,14 @@ def test_gradcheck_few_gaussians():
     vm[:3, :3] = torch.eye(3, dtype=dt)
     vm[:3, 3] = 0
 
+    g = torch.Generator().manual_seed(11)
+    w = [torch.randn(6, 16, 16, c, generator=g, dtype=dt) for c in (3, 2, 1, 1)]
+
     def f(means, quats, scales, op, col, feat, viewmat):
+        # six random projections of every output: each backward pass checks all outputs at once
         o = render(means, quats, scales, op, col, feat, viewmat, K, 16, 16)
-        return o.color, o.feature, o.depth, o.alpha
+        outs = [o.color, o.feature, o.depth[..., None], o.alpha[..., None]]
+        return sum((x[None] * wi).sum(dim=(1, 2, 3)) for x, wi in zip(outs, w))
 
     inputs = tuple(t.clone().requires_grad_(True) for t in scene) + (vm.clone().requires_grad_(True),)
     assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)

@@ -16,7 +16,8 @@ def render_gsplat(means, quats, scales, opacities, colors, features, viewmat, K,
     try:
         from gsplat import rasterization
     except Exception as exc:  # noqa: BLE001 - any import failure means the backend is unavailable
-        raise RuntimeError(f"the gsplat backend needs the gsplat package with CUDA ({exc}); use backend='torch'") from exc
+        raise RuntimeError(f"the gsplat backend needs the gsplat package with CUDA ({exc}); "
+                           "use backend='torch'") from exc
     from . import RenderOutput
 
     if not means.is_cuda:
