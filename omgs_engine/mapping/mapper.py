@@ -118,8 +118,7 @@ class Mapper:
         conf = kf.confidence[::stride, ::stride].reshape(-1)
         valid = conf > 0
         pw = pts[valid] @ T[:3, :3].T + T[:3, 3]  # a Sim(3) T_wc folds its scale into the points
-        scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
-        focal = kf.intrinsics.fx / stride / scale  # footprint = world distance / focal
+        focal = kf.intrinsics.fx / stride  # footprint = world distance / focal (a Sim(3) scale is in the distance)
         self.gmap.add_from_pointmap(pw, col[valid], conf[valid], kf.id, cam_center=T[:3, 3], focal=focal,
                                     conf_threshold=self.cfg.confidence_threshold,
                                     voxel_size=self.cfg.voxel_size or None,

@@ -147,3 +147,17 @@ def test_keyframe_at_higher_resolution_is_downsampled_to_map_resolution():
     dist = np.linalg.norm(pts[::2, ::2].reshape(-1, 3), axis=1)
     assert torch.allclose(m.gmap.scales[:, 0].sort().values,
                           torch.tensor(np.sort(m.cfg.init_scale * dist / 30.0), dtype=torch.float32), rtol=1e-5)
+
+
+def test_sim3_keyframe_scales_points_and_footprints():
+    s = 2.0
+    T = make_pose(np.eye(3), np.array([0.0, 0.0, 1.0]), s=s)
+    m = Mapper(MappingConfig(map_resolution=32), feature_dim=0)
+    kf = plane_keyframe(0, T)
+    m.add_keyframe(kf)
+    pw = kf.points.reshape(-1, 3).astype(np.float64) * s + [0, 0, 1]
+    assert np.allclose(np.sort(m.gmap.means.detach().numpy()[:, 2]), np.sort(pw[:, 2]), atol=1e-5)
+    # footprint in world units: init_scale * world distance / focal
+    dist = np.linalg.norm(pw - [0, 0, 1], axis=1)
+    assert np.allclose(np.sort(m.gmap.scales.detach().numpy()[:, 0]), np.sort(m.cfg.init_scale * dist / INTR.fx),
+                       rtol=1e-5)

@@ -73,16 +73,19 @@ def _block_alpha(mx: Tensor, my: Tensor, con: Tensor, op: Tensor, grid: Tensor) 
     return alpha
 
 
-def _block_weights(alpha: Tensor, T0: Tensor, done: Tensor | None):
+def _block_weights(alpha: Tensor, T0: Tensor | None, done: Tensor | None):
     """Early-terminated alpha, exclusive transmittance T_i, weights w_i = alpha_i T_i (all [T, P, L]) and the [T, P]
     mask of pixels that terminate in this block (None if none does).
 
-    alpha is modified in place. T0 [T, P] is the transmittance entering the block; done [T, P] pixels are finished.
+    alpha is modified in place. T0 [T, P] is the transmittance entering the block (None: all ones, the first block);
+    done [T, P] pixels are finished.
     """
     if done is not None:
         alpha.masked_fill_(done[:, :, None], 0.0)
     oma = 1.0 - alpha
-    t_incl = torch.cumprod(oma, dim=-1).mul_(T0[:, :, None])
+    t_incl = torch.cumprod(oma, dim=-1)
+    if T0 is not None:
+        t_incl.mul_(T0[:, :, None])
     term = t_incl[:, :, -1] <= T_MIN
     if bool(term.any()):
         alpha.masked_fill_(t_incl <= T_MIN, 0.0)
@@ -158,7 +161,8 @@ def _walk(bins: TileBins, means2d, conics, opac, feats, block: int, backward_sta
                 w = alpha * t_excl
             else:
                 alpha = _block_alpha(mx, my, con, op, grid)
-                alpha, t_excl, w, term = _block_weights(alpha, T[act], done[act] if any_done else None)
+                alpha, t_excl, w, term = _block_weights(alpha, T[act] if start > 0 else None,
+                                                        done[act] if any_done else None)
             if blocks_out is not None:
                 blocks_out.append((alpha, t_excl, term))
             T[act] = T[act] - w.sum(-1)
@@ -171,9 +175,11 @@ def _walk(bins: TileBins, means2d, conics, opac, feats, block: int, backward_sta
             go = g_out[act]
             d_f.index_add_(0, gid.reshape(-1), torch.bmm(w.transpose(1, 2), go).reshape(-1, ch))
             fdotg = torch.bmm(go, fg.transpose(1, 2))  # [Ta, P, Lb]
-            incl = torch.cumsum(w.mul_(fdotg), dim=-1).add_(run[act][:, :, None])
+            incl = torch.cumsum(w.mul_(fdotg), dim=-1)
+            if start > 0:
+                incl.add_(run[act][:, :, None])
             run[act] = incl[:, :, -1]
-            after = incl.neg_().add_(base[act][:, :, None])  # S_i - g_A T_final
+            after = torch.sub(base[act][:, :, None], incl, out=incl)  # S_i - g_A T_final
             d_alpha = fdotg.mul_(t_excl).sub_(after.div_(1.0 - alpha))
             d_a = d_alpha.mul_(alpha)  # dL/dalpha * alpha = -dL/dsigma = o dL/do; 0 wherever alpha was dropped
             if bool((op >= ALPHA_MAX).any()):
