@@ -71,7 +71,7 @@ round(255 * relevancy));
 from __future__ import annotations
 
 import math
-from typing import Any, Literal, Optional, Union
+from typing import Any, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -146,10 +146,10 @@ class SessionCreate(_Wire):
     """``POST /v1/sessions``. ``config`` is a nested dict of engine config overrides (validated, unknown keys -> 422
     ``invalid_config``). ``intrinsics`` apply to every frame that carries none (scaled if the frame's size differs)."""
 
-    name: Optional[str] = Field(None, max_length=200)
+    name: str | None = Field(None, max_length=200)
     mode: Mode = "upload"
-    intrinsics: Optional[Intrinsics] = None
-    config: Optional[dict[str, Any]] = None
+    intrinsics: Intrinsics | None = None
+    config: dict[str, Any] | None = None
 
 
 class StageTiming(BaseModel):
@@ -158,19 +158,19 @@ class StageTiming(BaseModel):
     count: int
     mean: float
     last: float
-    p50: Optional[float] = None
-    p95: Optional[float] = None
+    p50: float | None = None
+    p95: float | None = None
 
 
 class SessionInfo(BaseModel):
     """A session's description and status (``POST``/``GET /v1/sessions/{id}``, ``finalize``)."""
 
     session_id: str
-    name: Optional[str] = None
+    name: str | None = None
     mode: Mode
     state: SessionState
     created_at: float = Field(description="unix time")
-    intrinsics: Optional[Intrinsics] = None
+    intrinsics: Intrinsics | None = None
     window: int = Field(description="upload-mode flow-control window (frames in flight)")
     next_seq: int = Field(description="one more than the highest seq answered (0 if none)")
     frames_received: int = Field(0, description="frames answered with a pose, skipped or error")
@@ -184,7 +184,7 @@ class SessionInfo(BaseModel):
     worker_errors: list[str] = Field(default_factory=list)
     backends: dict[str, str] = Field(default_factory=dict)
     text_queries: dict[str, Any] = Field(default_factory=dict)
-    error: Optional[str] = Field(None, description="why the session failed (state 'failed')")
+    error: str | None = Field(None, description="why the session failed (state 'failed')")
 
 
 class SessionList(BaseModel):
@@ -198,9 +198,9 @@ class RenderRequest(_Wire):
     T_wc: list[float]
     width: int = Field(gt=0)
     height: int = Field(gt=0)
-    intrinsics: Optional[Intrinsics] = None
+    intrinsics: Intrinsics | None = None
     output: RenderOutput = "rgb"
-    text: Optional[str] = None
+    text: str | None = None
 
     _pose = field_validator("T_wc")(_check_pose16)
 
@@ -211,7 +211,7 @@ class View(_Wire):
     T_wc: list[float]
     width: int = Field(gt=0)
     height: int = Field(gt=0)
-    intrinsics: Optional[Intrinsics] = None
+    intrinsics: Intrinsics | None = None
 
     _pose = field_validator("T_wc")(_check_pose16)
 
@@ -232,21 +232,21 @@ class QueryRequest(_Wire):
     """``POST /v1/sessions/{id}/query``: exactly one of ``text`` and ``point``. With ``view`` (or for a point query)
     the answer carries the 2D mask on that view as a PNG (8-bit, 0 / 255) in base64 when ``return_mask``."""
 
-    text: Optional[str] = None
-    point: Optional[PointQuery] = None
-    view: Optional[View] = None
+    text: str | None = None
+    point: PointQuery | None = None
+    view: View | None = None
     return_mask: bool = True
 
 
 class QueryResponse(BaseModel):
     count: int = Field(description="selected Gaussians")
-    bbox_min: Optional[list[float]] = None
-    bbox_max: Optional[list[float]] = None
-    centroid: Optional[list[float]] = None
-    mask_png_base64: Optional[str] = None
-    mask_width: Optional[int] = None
-    mask_height: Optional[int] = None
-    mask_pixels: Optional[int] = Field(None, description="pixels set in the mask")
+    bbox_min: list[float] | None = None
+    bbox_max: list[float] | None = None
+    centroid: list[float] | None = None
+    mask_png_base64: str | None = None
+    mask_width: int | None = None
+    mask_height: int | None = None
+    mask_pixels: int | None = Field(None, description="pixels set in the mask")
 
 
 class ErrorDetail(BaseModel):
@@ -279,7 +279,7 @@ class FrameMessage(_Wire):
     seq: int = Field(ge=0, le=2**62)
     timestamp: float
     image: bytes
-    intrinsics: Optional[list[float]] = None
+    intrinsics: list[float] | None = None
 
     @field_validator("timestamp", mode="before")
     @classmethod
@@ -325,7 +325,7 @@ class PoseAnswer(BaseModel):
     type: Literal["pose"] = "pose"
     seq: int
     timestamp: float
-    T_wc: Optional[list[float]] = Field(description="16 floats row-major; None only while initializing")
+    T_wc: list[float] | None = Field(description="16 floats row-major; None only while initializing")
     status: TrackStatusName
     keyframe: bool = False
 
@@ -338,7 +338,7 @@ class SkippedAnswer(BaseModel):
 
 class ErrorAnswer(BaseModel):
     type: Literal["error"] = "error"
-    seq: Optional[int] = Field(description="None when the message had no valid seq")
+    seq: int | None = Field(description="None when the message had no valid seq")
     code: str
     message: str
 
@@ -387,9 +387,35 @@ def decode(data: bytes) -> Any:
 
 
 __all__ = [
-    "PROTOCOL_VERSION", "ERROR_CODES", "Intrinsics", "Mode", "SessionState", "RenderOutput", "SessionCreate",
-    "StageTiming", "SessionInfo", "SessionList", "RenderRequest", "View", "PointQuery", "QueryRequest",
-    "QueryResponse", "ErrorDetail", "ErrorResponse", "Health", "FrameMessage", "EndMessage", "HelloMessage",
-    "PoseAnswer", "SkippedAnswer", "ErrorAnswer", "DoneMessage", "ClientMessage", "ServerMessage", "FrameAnswer",
-    "parse_server_message", "encode", "decode",
+    "ERROR_CODES",
+    "PROTOCOL_VERSION",
+    "ClientMessage",
+    "DoneMessage",
+    "EndMessage",
+    "ErrorAnswer",
+    "ErrorDetail",
+    "ErrorResponse",
+    "FrameAnswer",
+    "FrameMessage",
+    "Health",
+    "HelloMessage",
+    "Intrinsics",
+    "Mode",
+    "PointQuery",
+    "PoseAnswer",
+    "QueryRequest",
+    "QueryResponse",
+    "RenderOutput",
+    "RenderRequest",
+    "ServerMessage",
+    "SessionCreate",
+    "SessionInfo",
+    "SessionList",
+    "SessionState",
+    "SkippedAnswer",
+    "StageTiming",
+    "View",
+    "decode",
+    "encode",
+    "parse_server_message",
 ]

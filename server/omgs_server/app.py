@@ -7,7 +7,6 @@ import logging
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
-
 from omgs_client import protocol as P
 
 from .auth import KeyRing, load_or_generate_key

@@ -36,6 +36,12 @@ def main(argv: list[str] | None = None) -> int:
     except StartupError as exc:
         print(f"omgs-server: {exc}", file=sys.stderr)
         return 2
+    if settings.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            print("omgs-server: --device cuda, but torch sees no CUDA device (use --device cpu)", file=sys.stderr)
+            return 2
     import uvicorn
 
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=args.log_level,

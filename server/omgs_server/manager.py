@@ -8,9 +8,9 @@ import threading
 import time
 from pathlib import Path
 
+from omgs_client import protocol as P
 from pydantic import ValidationError
 
-from omgs_client import protocol as P
 from omgs_engine.config import OmgsConfig, load_config
 
 from .errors import ApiError, validation_message

@@ -17,7 +17,7 @@ LATENCY_BUCKETS = (0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 1
 class _SessionCollector:
     """Per-session gauges read from the sessions at scrape time."""
 
-    def __init__(self, manager: "SessionManager"):
+    def __init__(self, manager: SessionManager):
         self.manager = manager
 
     def collect(self):
@@ -54,10 +54,10 @@ class Metrics:
                               buckets=LATENCY_BUCKETS, registry=self.registry)
         self.streams = Gauge("omgs_streams", "connected WebSocket streams", registry=self.registry)
 
-    def watch(self, manager: "SessionManager") -> None:
+    def watch(self, manager: SessionManager) -> None:
         self.registry.register(_SessionCollector(manager))
 
-    def answer(self, ans: "Answer") -> None:
+    def answer(self, ans: Answer) -> None:
         import time
 
         self.frames.labels(ans.kind).inc()

@@ -11,10 +11,10 @@ from typing import Literal
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import FileResponse, PlainTextResponse, Response
+from omgs_client import protocol as P
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.background import BackgroundTask
 
-from omgs_client import protocol as P
 from omgs_engine.camera import Intrinsics
 
 from .auth import require_owner

@@ -11,15 +11,16 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import msgpack
 import numpy as np
+from omgs_client import protocol as P
 from pydantic import ValidationError
 
-from omgs_client import protocol as P
 from omgs_engine.camera import Intrinsics
 from omgs_engine.config import OmgsConfig
 from omgs_engine.frame import Frame

@@ -26,9 +26,10 @@ import sqlite3
 import struct
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 SESSION_ID_RE = re.compile(r"^[A-Za-z0-9_-]{16,64}$")
 _MAGIC = b"OMGS"
@@ -180,7 +181,7 @@ class SessionStore:
                 f.seek(off)
                 data = f.read(length)
                 if len(data) != length:
-                    raise IOError(f"stream.log is short at frame {idx} (seq {seq})")
+                    raise OSError(f"stream.log is short at frame {idx} (seq {seq})")
                 yield idx, seq, data
 
     # ------------------------------------------------------------------------------------------------ checkpoints

@@ -20,7 +20,6 @@ from typing import Any
 import msgpack
 from fastapi import WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse
-
 from omgs_client import protocol as P
 
 from .auth import websocket_owner

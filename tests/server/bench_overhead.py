@@ -21,7 +21,7 @@ import numpy as np
 import uvicorn
 from websockets.sync.client import connect
 
-import omgs_engine.system as system
+from omgs_engine import system
 
 from .conftest import K320, jpeg
 from .fake_engine import FakeSlamSystem

@@ -35,7 +35,7 @@ def unpack(data: bytes) -> dict:
 
 @pytest.fixture
 def fake_engine(monkeypatch):
-    import omgs_engine.system as system
+    from omgs_engine import system
 
     from .fake_engine import FakeSlamSystem
 
@@ -49,7 +49,6 @@ def fake_engine(monkeypatch):
 def make_client(tmp_path, fake_engine):
     """make_client(**settings) -> a started TestClient on a fresh app (same data dir across calls = a restart)."""
     from fastapi.testclient import TestClient
-
     from omgs_server.app import create_app
     from omgs_server.settings import ServerSettings
 

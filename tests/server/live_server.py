@@ -44,7 +44,7 @@ class ServerProcess:
     def headers(self) -> dict[str, str]:
         return {"Authorization": f"Bearer {self.key}"}
 
-    def start(self, timeout: float = 90.0) -> "ServerProcess":
+    def start(self, timeout: float = 90.0) -> ServerProcess:
         env = {**os.environ, "OMGS_API_KEYS": self.key, **self.extra_env}
         log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(server_command() + ["--host", "127.0.0.1", "--port", str(self.port),

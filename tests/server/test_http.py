@@ -149,7 +149,6 @@ def test_no_request_path_reaches_the_filesystem(make_client, tmp_path):
 
 def test_keys_generated_when_none_and_no_auth_off_loopback(tmp_path):
     import pytest
-
     from omgs_server.app import StartupError, resolve_keys
     from omgs_server.settings import ServerSettings
 

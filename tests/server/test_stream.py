@@ -7,6 +7,7 @@ import time
 
 import msgpack
 import pytest
+from starlette.testclient import WebSocketDenialResponse
 from starlette.websockets import WebSocketDisconnect
 
 from .conftest import AUTH, END, K320, OTHER_KEY, frame_msg, jpeg, unpack
@@ -54,12 +55,14 @@ def test_token_in_query_and_auth_refusals(make_client):
     sid = _session(c)
     with c.websocket_connect(f"/v1/sessions/{sid}/stream?token=test-key-1") as ws:
         assert unpack(ws.receive_bytes())["type"] == "hello"
-    for url, headers in ((f"/v1/sessions/{sid}/stream", {}),
-                         (f"/v1/sessions/{sid}/stream", {"Authorization": f"Bearer {OTHER_KEY}"}),
-                         ("/v1/sessions/not-a-session-id-at-all/stream", AUTH)):
-        with pytest.raises(Exception):
-            with c.websocket_connect(url, headers=headers) as ws:
-                ws.receive_bytes()
+    for url, headers, status, code in (
+            (f"/v1/sessions/{sid}/stream", {}, 401, "unauthorized"),
+            (f"/v1/sessions/{sid}/stream?token=wrong", {}, 401, "unauthorized"),
+            (f"/v1/sessions/{sid}/stream", {"Authorization": f"Bearer {OTHER_KEY}"}, 404, "session_not_found"),
+            ("/v1/sessions/not-a-session-id-at-all/stream", AUTH, 404, "session_not_found")):
+        with pytest.raises(WebSocketDenialResponse) as denied, c.websocket_connect(url, headers=headers) as ws:
+            ws.receive_bytes()
+        assert denied.value.status_code == status and denied.value.json()["detail"]["code"] == code
 
 
 def test_bad_messages_get_errors_and_the_session_goes_on(make_client):
@@ -258,3 +261,18 @@ def test_restore_replays_the_frames_after_the_checkpoint(make_client, fake_engin
     assert fake_engine.restored_frames == [4]
     traj = c2.get(f"/v1/sessions/{sid}/trajectory", headers=AUTH).text.strip().splitlines()
     assert len(traj) == 5  # frames 1..5: 1..3 from the checkpoint, 4 and 5 replayed from the log
+
+
+def test_upload_reads_are_paced_to_max_fps(make_client):
+    c = make_client(max_fps=20)
+    sid = _session(c)
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+        unpack(ws.receive_bytes())
+        t0 = time.monotonic()
+        for seq in range(10):
+            ws.send_bytes(frame_msg(seq, jpeg()))
+        ws.send_bytes(END)
+        answers, _ = _answers_until_done(ws)
+        elapsed = time.monotonic() - t0
+    assert [a["type"] for a in answers] == ["pose"] * 10  # paced, never skipped
+    assert elapsed >= 8 / 20  # 10 frames at 20 fps, one frame of burst allowed
