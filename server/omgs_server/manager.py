@@ -88,6 +88,10 @@ class SessionManager:
 
     def create(self, owner: str, body: P.SessionCreate) -> Session:
         """Blocking (run it in a thread): validates, makes the folder and the engine."""
+        bad = _path_overrides(body.config or {}, self.base_cfg.model_dump())
+        if bad:
+            raise ApiError(422, "invalid_config", f"config: {', '.join(bad)} name files on the server and cannot be set "
+                           "per session (set them in the server's OMGS_ENGINE_CONFIG)")
         try:
             cfg = self.base_cfg.merged(body.config or {})
         except ValidationError as exc:
@@ -126,3 +130,20 @@ class SessionManager:
         with self._lock:
             self._sessions.pop(sess.id, None)
         sess.close(remove=True)
+
+
+#: engine config keys that name files or folders on the server: never taken from a request
+PATH_KEYS = frozenset({"weights_dir", "checkpoint", "retrieval_checkpoint", "sam_path", "encoder_path"})
+
+
+def _path_overrides(over: dict, base: dict, prefix: str = "") -> list[str]:
+    """Dotted names of path-valued keys that ``over`` would change (no request path reaches the filesystem)."""
+    out = []
+    for key, value in over.items():
+        name = f"{prefix}{key}"
+        here = base.get(key) if isinstance(base, dict) else None
+        if isinstance(value, dict):
+            out += _path_overrides(value, here if isinstance(here, dict) else {}, name + ".")
+        elif key in PATH_KEYS and value != here:
+            out.append(name)
+    return out

@@ -58,6 +58,10 @@ def test_config_overrides_are_validated(make_client):
     _err(c.post("/v1/sessions", json={"config": {"mapping": {"iterations_per_keyframe": -3}}}, headers=AUTH), 422,
          "invalid_config")
     assert _create(c, config={"mapping": {"iterations_per_keyframe": 2}})["state"] == "active"
+    for cfg in ({"weights_dir": "/etc"}, {"semantics": {"encoder": "clip", "encoder_path": "/tmp/x"}},
+                {"tracking": {"mast3r": {"checkpoint": "../../x.pth"}}}):
+        msg = _err(c.post("/v1/sessions", json={"config": cfg}, headers=AUTH), 422, "invalid_config")
+        assert "cannot be set per session" in msg
 
 
 def test_validation_errors_use_the_error_shape(make_client):
