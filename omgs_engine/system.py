@@ -257,7 +257,10 @@ class SlamSystem:
         if result.moved_keyframes:
             jobs.append(_MapJob("pose", moved=dict(result.moved_keyframes)))
         if result.new_keyframe is not None:
-            jobs.append(_MapJob("keyframe", keyframe=result.new_keyframe))
+            # a frontend may make several keyframes in one call (the classical one makes both views of its
+            # two-view initialisation): they come in order in info["new_keyframes"]
+            for kf in result.info.get("new_keyframes") or [result.new_keyframe]:
+                jobs.append(_MapJob("keyframe", keyframe=kf))
             self._frames_since_map = 0
         elif result.T_wc is not None:
             self._frames_since_map += 1

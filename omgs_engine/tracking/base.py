@@ -51,7 +51,9 @@ class TrackResult:
 
     T_wc is None only while initialising (no map yet); every later frame gets a pose. ``new_keyframe`` is set when this
     frame became a keyframe; ``moved_keyframes`` maps keyframe id -> new T_wc for keyframes that bundle adjustment or
-    the backend moved during this call (the mapper re-anchors their Gaussians).
+    the backend moved during this call (the mapper re-anchors their Gaussians). A call that makes several keyframes
+    at once (a two-view initialisation makes both views) lists them, in order, in ``info["new_keyframes"]``;
+    ``new_keyframe`` is then the last of them.
     """
 
     index: int
