@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import httpx
+import numpy as np
 
 
 def _exe(name: str) -> list[str]:
@@ -93,11 +94,22 @@ def main(argv: list[str] | None = None) -> int:
             traj = c.trajectory(sid)
             T = traj.matrices()[-1]
             k = c.get_session(sid).intrinsics
-            hit = c.query_point(sid, T, k.width // 2, k.height // 2, view=(T, k.width, k.height))
+            depth = c.render(sid, T, k.width, k.height, output="depth")
+            ys, xs = np.nonzero(depth)
+            if len(xs) == 0:
+                raise SystemExit("demo: the last view renders empty")
+            i = int(np.argmin((xs - k.width / 2) ** 2 + (ys - k.height / 2) ** 2))  # covered pixel nearest the centre
+            x, y = int(xs[i]), int(ys[i])
+            from .errors import BadRequest
+
+            try:
+                hit = c.query_point(sid, T, x, y, scale=3, view=(T, k.width, k.height))  # coarsest of S = 4 levels
+            except BadRequest:
+                hit = c.query_point(sid, T, x, y, scale=0, view=(T, k.width, k.height))
             hit.save_mask(out / "point_mask.png")
-            print(f"demo: point query at the image centre of the last view: {hit.count} Gaussians, "
-                  f"centroid {None if hit.centroid is None else hit.centroid.round(3).tolist()}, "
-                  f"mask -> {out / 'point_mask.png'}")
+            print(f"demo: point query at pixel ({x}, {y}) of the last view: {hit.count} Gaussians, "
+                  f"{hit.response.mask_pixels} mask pixels, centroid "
+                  f"{None if hit.centroid is None else hit.centroid.round(3).tolist()} -> {out / 'point_mask.png'}")
             for output in ("rgb", "depth", "features"):
                 png = c.render(sid, T, k.width, k.height, output=output, as_png=True)
                 (out / f"render_{output}.png").write_bytes(png)
