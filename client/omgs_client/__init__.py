@@ -13,8 +13,22 @@
 
 from .camera import CameraIntrinsics
 from .client import AsyncOmgsClient, OmgsClient, QueryResult, Trajectory, make_view
-from .errors import (AuthError, BadRequest, Conflict, ConnectionFailed, NotFound, NotReady, OmgsError, RateLimited,
-                     ServerBusy, ServerError, SessionBusy, SessionFinalized, StreamError, TextQueriesUnavailable)
+from .errors import (
+    AuthError,
+    BadRequest,
+    Conflict,
+    ConnectionFailed,
+    NotFound,
+    NotReady,
+    OmgsError,
+    RateLimited,
+    ServerBusy,
+    ServerError,
+    SessionBusy,
+    SessionFinalized,
+    StreamError,
+    TextQueriesUnavailable,
+)
 from .sources import FrameSource, ImageFolderSource, SourceFrame, VideoSource, open_source
 from .stream import AsyncFrameStreamer, FrameError, FrameStreamer, Pose, Skipped, StreamStats
 

@@ -31,7 +31,8 @@ class CameraIntrinsics:
     def __post_init__(self) -> None:
         vals = (self.fx, self.fy, self.cx, self.cy)
         if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals):
-            raise ValueError(f"intrinsics must be finite numbers, got fx={self.fx} fy={self.fy} cx={self.cx} cy={self.cy}")
+            raise ValueError(f"intrinsics must be finite numbers, got fx={self.fx} fy={self.fy} cx={self.cx} "
+                             f"cy={self.cy}")
         if self.fx <= 0 or self.fy <= 0:
             raise ValueError(f"focal lengths must be positive, got fx={self.fx} fy={self.fy}")
         if int(self.width) != self.width or int(self.height) != self.height or self.width <= 0 or self.height <= 0:
@@ -45,7 +46,7 @@ class CameraIntrinsics:
             object.__setattr__(self, k, float(getattr(self, k)))
 
     @classmethod
-    def from_fov(cls, width: int, height: int, hfov_deg: float = DEFAULT_HFOV_DEG) -> "CameraIntrinsics":
+    def from_fov(cls, width: int, height: int, hfov_deg: float = DEFAULT_HFOV_DEG) -> CameraIntrinsics:
         """A guess from a horizontal field of view, principal point at the image centre, square pixels."""
         if not 1.0 < hfov_deg < 179.0:
             raise ValueError(f"field of view must be in (1, 179) degrees, got {hfov_deg}")
@@ -54,7 +55,7 @@ class CameraIntrinsics:
                    source=f"guessed from a {hfov_deg:g} degree horizontal field of view")
 
     @classmethod
-    def from_yaml(cls, path: str | Path) -> "CameraIntrinsics":
+    def from_yaml(cls, path: str | Path) -> CameraIntrinsics:
         """Read ``fx fy cx cy width height`` and optional ``distortion`` (top level, or under an ``intrinsics:`` /
         ``camera:`` key)."""
         import yaml
@@ -90,11 +91,11 @@ class CameraIntrinsics:
     def has_distortion(self) -> bool:
         return any(d != 0 for d in self.distortion)
 
-    def undistorted(self) -> "CameraIntrinsics":
+    def undistorted(self) -> CameraIntrinsics:
         """The pinhole camera of undistorted frames (same K, no distortion)."""
         return replace(self, distortion=())
 
-    def scaled(self, width: int, height: int) -> "CameraIntrinsics":
+    def scaled(self, width: int, height: int) -> CameraIntrinsics:
         """The same camera with its images resized to ``width x height`` (pixel-centre convention preserved;
         distortion coefficients are resolution independent)."""
         if (width, height) == (self.width, self.height):

@@ -20,15 +20,16 @@ import os
 import shlex
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
 from .client import OmgsClient, QueryResult, make_view
 from .errors import ConnectionFailed, OmgsError, StreamError
 from .sources import open_source
-from .stream import FrameError, Pose, Skipped
+from .stream import FrameError, Pose
 
 EXIT_OK, EXIT_ERROR, EXIT_INTERRUPTED = 0, 1, 130
 

@@ -20,9 +20,10 @@ from __future__ import annotations
 
 import base64
 import os
+from collections.abc import Generator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Generator, Literal, Sequence
+from typing import Any, Literal
 
 import httpx
 import numpy as np
@@ -78,7 +79,7 @@ class QueryResult:
     response: wire.QueryResponse = field(repr=False)
 
     @classmethod
-    def from_response(cls, r: wire.QueryResponse) -> "QueryResult":
+    def from_response(cls, r: wire.QueryResponse) -> QueryResult:
         arr = lambda v: None if v is None else np.asarray(v, dtype=np.float64)  # noqa: E731
         png = base64.b64decode(r.mask_png_base64) if r.mask_png_base64 else None
         mask = None
@@ -107,7 +108,7 @@ class Trajectory:
         return len(self.timestamps)
 
     @classmethod
-    def from_tum(cls, text: str) -> "Trajectory":
+    def from_tum(cls, text: str) -> Trajectory:
         rows = []
         for n, line in enumerate(text.splitlines(), 1):
             line = line.strip()
@@ -259,7 +260,7 @@ class OmgsClient(_Api):
         self._http = httpx.Client(base_url=self.server, headers=self._headers(), timeout=timeout,
                                   transport=transport, trust_env=False)
 
-    def __enter__(self) -> "OmgsClient":
+    def __enter__(self) -> OmgsClient:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -383,7 +384,7 @@ class AsyncOmgsClient(_Api):
         self._http = httpx.AsyncClient(base_url=self.server, headers=self._headers(), timeout=timeout,
                                        transport=transport, trust_env=False)
 
-    async def __aenter__(self) -> "AsyncOmgsClient":
+    async def __aenter__(self) -> AsyncOmgsClient:
         return self
 
     async def __aexit__(self, *exc) -> None:

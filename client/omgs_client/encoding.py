@@ -49,7 +49,8 @@ def _to_bgr(image: np.ndarray) -> np.ndarray:
 
 
 def encode_jpeg(image: np.ndarray, quality: int = 90) -> bytes:
-    """JPEG bytes of an RGB ``[H, W, 3]`` (or gray ``[H, W]``, RGBA ``[H, W, 4]``) uint8 image; ``quality`` in 1..100."""
+    """JPEG bytes of an RGB ``[H, W, 3]`` (or gray ``[H, W]``, RGBA ``[H, W, 4]``) uint8 image; ``quality``
+    in 1..100."""
     import cv2
 
     if not 1 <= int(quality) <= 100:

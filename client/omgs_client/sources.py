@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Sequence
 
 import numpy as np
 
@@ -164,7 +164,8 @@ class FrameSource:
         return None
 
     def describe(self) -> str:
-        fps = f"{self.native_fps:.3g} fps" + (f" -> {self.fps:g} fps" if self.fps and self.fps < self.native_fps else "")
+        sub = self.fps and self.fps < self.native_fps
+        fps = f"{self.native_fps:.3g} fps" + (f" -> {self.fps:g} fps" if sub else "")
         size = f"{self.native_size[0]}x{self.native_size[1]}" + (
             f" -> {self.size[0]}x{self.size[1]}" if self.size != self.native_size else "")
         return f"{self.path} ({size}, {fps})"

@@ -23,8 +23,9 @@ import asyncio
 import queue as _queue
 import threading
 import time
+from collections.abc import AsyncIterator, Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Any, AsyncIterator, Callable, Iterable, Iterator, Literal
+from typing import Any, Literal
 from urllib.parse import urlsplit, urlunsplit
 
 import numpy as np
@@ -194,7 +195,7 @@ class AsyncFrameStreamer:
 
     # ------------------------------------------------------------------------------------------------ lifecycle
 
-    async def __aenter__(self) -> "AsyncFrameStreamer":
+    async def __aenter__(self) -> AsyncFrameStreamer:
         await self.connect()
         return self
 
@@ -211,7 +212,8 @@ class AsyncFrameStreamer:
 
     async def connect(self) -> None:
         """Open the WebSocket and read the hello. Raises the typed error when the server refuses (bad key:
-        :class:`AuthError`, unknown session: :class:`NotFound`, ...) or cannot be reached (:class:`ConnectionFailed`)."""
+        :class:`AuthError`, unknown session: :class:`NotFound`, ...) or cannot be reached
+        (:class:`ConnectionFailed`)."""
         if self._cond is None:
             self._cond = asyncio.Condition()
             self._send_lock = asyncio.Lock()
@@ -730,7 +732,7 @@ class FrameStreamer:
     def done(self) -> wire.DoneMessage | None:
         return self._async.done
 
-    def __enter__(self) -> "FrameStreamer":
+    def __enter__(self) -> FrameStreamer:
         self.connect()
         return self
 

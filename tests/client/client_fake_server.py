@@ -52,7 +52,7 @@ class FakeStreamServer:
     def url(self, sid: str) -> str:
         return f"ws://127.0.0.1:{self.port}/v1/sessions/{sid}/stream"
 
-    def __enter__(self) -> "FakeStreamServer":
+    def __enter__(self) -> FakeStreamServer:
         self.thread.start()
         asyncio.run_coroutine_threadsafe(self._start(), self.loop).result(10)
         return self

@@ -9,7 +9,6 @@ import httpx
 import numpy as np
 import pytest
 from client_fake_server import FakeStreamServer
-
 from omgs_client import OmgsClient, cli
 from omgs_client.sources import write_video
 

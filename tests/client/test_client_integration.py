@@ -21,7 +21,6 @@ import cv2
 import numpy as np
 import pytest
 from client_live_server import API_KEY, CuttableProxy, ServerProcess
-
 from omgs_client import FrameStreamer, OmgsClient, TextQueriesUnavailable, open_source
 from omgs_client.cli import main as cli_main
 

@@ -7,7 +7,6 @@ import math
 import cv2
 import numpy as np
 import pytest
-
 from omgs_client.camera import CameraIntrinsics
 from omgs_client.encoding import decode_image, encode_frame, encode_jpeg, encode_png, image_format
 from omgs_client.sources import FrameSubsampler, ImageFolderSource, VideoSource, open_source, output_size, write_video

@@ -10,9 +10,18 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-
-from omgs_client import (AsyncOmgsClient, AuthError, BadRequest, CameraIntrinsics, NotFound, OmgsClient, ServerBusy,
-                         TextQueriesUnavailable, Trajectory, make_view)
+from omgs_client import (
+    AsyncOmgsClient,
+    AuthError,
+    BadRequest,
+    CameraIntrinsics,
+    NotFound,
+    OmgsClient,
+    ServerBusy,
+    TextQueriesUnavailable,
+    Trajectory,
+    make_view,
+)
 from omgs_client.errors import ConnectionFailed, SessionBusy, error_from_response
 
 SESSION = {"session_id": "abcdefghijklmnop", "mode": "upload", "state": "active", "created_at": 1.0, "window": 8,

@@ -8,7 +8,6 @@ import asyncio
 import numpy as np
 import pytest
 from client_fake_server import FakeStreamServer
-
 from omgs_client.errors import AuthError, NotFound
 from omgs_client.stream import AsyncFrameStreamer, FrameError, FrameStreamer, Pose, stream_url
 
