@@ -96,7 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--settings", nargs="+", default=None, help="subset of settings to run")
     p.add_argument("--json", action="store_true")
-    p.add_argument("--frames", type=int, default=None, help="synthetic frames (default 48)")
+    p.add_argument("--frames", type=int, default=None,
+                   help="synthetic frames (default 48; the other defaults are listed in omgs_engine/bench/semantics.py)")
     p.add_argument("--width", type=int, default=None)
     p.add_argument("--height", type=int, default=None)
     p.add_argument("--n-objects", dest="n_objects", type=int, default=None)

@@ -142,8 +142,8 @@ def run_setting(name: str, seq, kf_indices: list[int], eval_indices: list[int], 
 def cmd_bench_semantics(args: argparse.Namespace) -> int:
     from ..semantics.segmenters import GraphSegmenter
 
-    defaults = {"frames": 48, "width": 96, "height": 72, "n_objects": 6, "kf_every": 6, "iterations_per_keyframe": 30,
-                "final_iterations": 150, "lr_features": 0.01, "sample_pixels": 1000, "embed_dim": 32,
+    defaults = {"frames": 48, "width": 96, "height": 72, "n_objects": 6, "kf_every": 6, "iterations_per_keyframe": 10,
+                "final_iterations": 40, "lr_features": 0.01, "sample_pixels": 1000, "embed_dim": 32,
                 "pixel_stride": 1, "oracle_cone": 0.0, "oracle_noise": 0.0}
     for k, v in defaults.items():
         if getattr(args, k, None) is None:
