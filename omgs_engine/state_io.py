@@ -18,7 +18,7 @@ from safetensors.torch import load_file, save_file
 
 def _flatten(obj: Any, prefix: str, tensors: dict[str, torch.Tensor]) -> Any:
     if isinstance(obj, torch.Tensor):
-        tensors[prefix] = obj.detach().cpu().contiguous()
+        tensors[prefix] = obj.detach().cpu().clone().contiguous()  # safetensors refuses shared storage
         return {"__tensor__": prefix, "kind": "torch"}
     if isinstance(obj, np.ndarray):
         if obj.dtype == object:

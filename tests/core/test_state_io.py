@@ -23,6 +23,14 @@ def test_nested_state_roundtrip(tmp_path):
     assert back["list"][0].dtype == np.uint8 and torch.equal(back["list"][1]["x"], torch.ones(1))
 
 
+def test_views_sharing_memory(tmp_path):
+    base = torch.arange(10.0)
+    arr = np.arange(6.0)
+    save_state(tmp_path, "v", {"a": base[:5], "b": base[5:], "c": arr[:3], "d": arr[3:]})
+    back = load_state(tmp_path, "v")
+    assert torch.equal(back["b"], base[5:]) and np.array_equal(back["d"], arr[3:])
+
+
 def test_rejects_unsavable(tmp_path):
     with pytest.raises(TypeError):
         save_state(tmp_path, "bad", {"f": object()})
