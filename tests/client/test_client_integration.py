@@ -110,8 +110,12 @@ def test_sessions_and_status(uploaded, env, capsys):
 def test_query_render_export(uploaded, env, capsys, tmp_path):
     sid = uploaded[0]["session_id"]
     mask = tmp_path / "mask.png"
-    rc, data = _cli_json(capsys, ["query", sid, "--point", f"{W // 2},{H // 2}", "--view", "last", "--out",
-                                  str(mask)])
+    with OmgsClient(env.url, API_KEY) as c:  # a pixel the map covers in the last view, nearest the centre
+        depth = c.render(sid, c.trajectory(sid).matrices()[-1], W, H, output="depth")
+    ys, xs = np.nonzero(depth)
+    i = int(np.argmin((xs - W / 2) ** 2 + (ys - H / 2) ** 2))
+    rc, data = _cli_json(capsys, ["query", sid, "--point", f"{xs[i]},{ys[i]}", "--scale", "3", "--view", "last",
+                                  "--out", str(mask)])
     assert rc == 0, data
     m = cv2.imread(str(mask), cv2.IMREAD_UNCHANGED)
     assert m.shape == (H, W) and data["mask_size"] == [W, H]
