@@ -166,6 +166,7 @@ class MappingConfig(_Cfg):
     init_scale: float = Field(0.5, gt=0, description="initial Gaussian scale in pixel footprints (depth / focal)")
     prune_opacity: float = Field(0.005, ge=0, le=1)
     prune_screen_fraction: float = Field(0.1, gt=0, description="prune Gaussians larger than this fraction of the view")
+    prune_interval: int = Field(50, ge=1, description="mapping iterations between pruning passes")
     lr_means: float = 0.00016
     lr_quats: float = 0.001
     lr_scales: float = 0.005

@@ -9,9 +9,10 @@ view drawn from the window: the ``window_keyframes`` most recent keyframes, ``ra
 drawn at random for this call, and the mapping frames at least as recent as the oldest window keyframe. The loss is
     L = L_rgb(exposure(render), image) + isotropic_weight * L_iso + sum of the registered extra losses
 with L_rgb = (1 - ssim_lambda) L1 + ssim_lambda (1 - SSIM) and exposure(c) = exp(a) c + b, one (a, b) per view
-(identity for views not in the map, e.g. held-out evaluation). After each call, Gaussians that became transparent or
-too large on screen are pruned; with density control on, the 3DGS clone / split / prune runs every ``interval``
-iterations.
+(identity for views not in the map, e.g. held-out evaluation). Every ``prune_interval`` iterations (counted over all
+calls, since the system calls ``optimize(1)`` repeatedly; and at the end of the final refinement) Gaussians that became
+transparent or too large on screen are pruned; with density control on, the 3DGS clone / split / prune runs every
+``densify.interval`` iterations.
 """
 
 from __future__ import annotations
@@ -89,6 +90,7 @@ class Mapper:
         self.iteration = 0
         self.rng = random.Random(seed)
         self._optimizer: torch.optim.Optimizer | None = None
+        self._max_screen: Tensor | None = None
 
     # ---------------------------------------------------------------------------------------------------------------
     # views
@@ -192,7 +194,13 @@ class Mapper:
             out.color = torch.exp(e[0]) * out.color + e[1]
         return out
 
-    def _step(self, view: MapView, max_radii: Tensor) -> tuple[float, float]:
+    def _screen_sizes(self) -> Tensor:
+        """[N] largest on-screen radius / image long side of each Gaussian since the last prune (reset on growth)."""
+        if self._max_screen is None or self._max_screen.shape[0] != len(self.gmap):
+            self._max_screen = torch.zeros(len(self.gmap), device=self.device)
+        return self._max_screen
+
+    def _step(self, view: MapView) -> tuple[float, float]:
         opt = self.optimizer
         want_features = any(True for _ in self.extra_losses)
         out = self.render_view(view, features=want_features)
@@ -209,40 +217,44 @@ class Mapper:
         opt.step()
         self.iteration += 1
         with torch.no_grad():
-            r = out.radii.reshape(-1).to(max_radii.dtype)
-            max_radii[: r.shape[0]] = torch.maximum(max_radii[: r.shape[0]], r / max(view.intrinsics.width,
-                                                                                     view.intrinsics.height))
+            sizes = self._screen_sizes()
+            r = out.radii.reshape(-1).to(sizes.dtype) / max(view.intrinsics.width, view.intrinsics.height)
+            torch.maximum(sizes, r, out=sizes)
         if self.densify_enabled:
             self.density.accumulate(out, view.intrinsics.width, view.intrinsics.height)
         return float(loss.detach()), psnr(out.color.detach(), view.image)
 
-    def _run(self, views: list[MapView], iterations: int) -> dict:
+    def _run(self, views: list[MapView], iterations: int, final: bool = False) -> dict:
         t0 = time.perf_counter()
         if not views or len(self.gmap) == 0 or iterations <= 0:
             return {"iterations": 0, "gaussians": len(self.gmap), "seconds": 0.0}
-        max_radii = torch.zeros(len(self.gmap), device=self.device)
         losses, psnrs = [], []
         dens = {"cloned": 0, "split": 0, "pruned": 0}
-        for i in range(iterations):
-            l, p = self._step(views[self.rng.randrange(len(views))], max_radii)
+        pruned = 0
+        for _ in range(iterations):
+            l, p = self._step(views[self.rng.randrange(len(views))])
             losses.append(l)
             psnrs.append(p)
-            if self.densify_enabled and (i + 1) % self.cfg.densify.interval == 0 and i + 1 < iterations:
+            # schedules count the mapper's iterations over all calls (the system calls optimize(1) repeatedly)
+            if self.densify_enabled and self.iteration % self.cfg.densify.interval == 0:
                 st = self.density.step(self.gmap, self._optimizer, self.cfg.prune_opacity)
                 dens = {k: dens[k] + st[k] for k in dens}
-                max_radii = torch.zeros(len(self.gmap), device=self.device)
-        pruned = self.prune(max_radii)
+            if self.iteration % self.cfg.prune_interval == 0:
+                pruned += self.prune()
+        if final:
+            pruned += self.prune()
         tail = max(1, len(losses) // 5)
         return {"iterations": iterations, "loss": float(np.mean(losses[-tail:])), "psnr": float(np.mean(psnrs[-tail:])),
                 "gaussians": len(self.gmap), "pruned": pruned, "densify": dens,
                 "seconds": round(time.perf_counter() - t0, 3)}
 
     @torch.no_grad()
-    def prune(self, max_screen_fraction: Tensor | None = None) -> int:
-        """Drop Gaussians that are near transparent or (per ``max_screen_fraction`` [N]) too large on screen."""
+    def prune(self) -> int:
+        """Drop Gaussians that are near transparent or were rendered larger than ``prune_screen_fraction`` of the
+        view's long side (radius) since the last prune. Returns how many were removed."""
         keep = self.gmap.opacities >= self.cfg.prune_opacity
-        if max_screen_fraction is not None and max_screen_fraction.shape[0] == len(self.gmap):
-            keep &= max_screen_fraction <= self.cfg.prune_screen_fraction
+        keep &= self._screen_sizes() <= self.cfg.prune_screen_fraction
+        self._max_screen = None
         if bool(keep.all()):
             return 0
         return self.gmap.prune(keep, self._optimizer)
@@ -255,7 +267,7 @@ class Mapper:
     def final_refine(self, iterations: int | None = None) -> dict:
         """Refine over every keyframe and mapping frame (``final_iterations`` unless told otherwise)."""
         n = self.cfg.final_iterations if iterations is None else int(iterations)
-        return self._run(list(self.views.values()), n)
+        return self._run(list(self.views.values()), n, final=True)
 
     # ---------------------------------------------------------------------------------------------------------------
     # checkpoints

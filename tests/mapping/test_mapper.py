@@ -161,3 +161,33 @@ def test_sim3_keyframe_scales_points_and_footprints():
     dist = np.linalg.norm(pw - [0, 0, 1], axis=1)
     assert np.allclose(np.sort(m.gmap.scales.detach().numpy()[:, 0]), np.sort(m.cfg.init_scale * dist / INTR.fx),
                        rtol=1e-5)
+
+
+def test_schedules_count_iterations_across_optimize_calls(monkeypatch):
+    from omgs_engine.config import DensifyConfig
+
+    cfg = MappingConfig(map_resolution=32, prune_interval=3, prune_screen_fraction=0.5,
+                        densify=DensifyConfig(enabled=True, interval=2))
+    m = Mapper(cfg, feature_dim=0)
+    m.add_keyframe(plane_keyframe(0, np.eye(4)))
+    calls = {"densify": 0, "prune": 0}
+    real_step, real_prune = m.density.step, m.prune
+
+    def step(*a, **k):
+        calls["densify"] += 1
+        return real_step(*a, **k)
+
+    def prune():
+        calls["prune"] += 1
+        return real_prune()
+
+    monkeypatch.setattr(m.density, "step", step)
+    monkeypatch.setattr(m, "prune", prune)
+    for _ in range(6):
+        m.optimize(1)  # as the system does
+    assert m.iteration == 6 and calls == {"densify": 3, "prune": 2}
+    with torch.no_grad():
+        m.gmap.logit_opacities[:10] = -20.0  # transparent: removed by the final refinement's prune
+    n = len(m.gmap)
+    m.final_refine(1)
+    assert len(m.gmap) <= n - 10
