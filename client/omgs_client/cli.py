@@ -122,15 +122,17 @@ def _view_size(client: OmgsClient, session_id: str, args) -> tuple[int, int]:
 
 
 def _resume_command(argv: Sequence[str], session_id: str) -> str:
+    """The upload command line again, with ``--resume SESSION`` (an old one replaced) and without the API key
+    (it is a secret: give it again, or through ``OMGS_API_KEY``)."""
     out, skip = ["omgs-client"], False
     for a in argv:
         if skip:
             skip = False
             continue
-        if a == "--resume":
+        if a in ("--resume", "--api-key"):
             skip = True
             continue
-        if a.startswith("--resume="):
+        if a.startswith(("--resume=", "--api-key=")):
             continue
         out.append(a)
     return shlex.join([*out, "--resume", session_id])
@@ -253,7 +255,7 @@ def cmd_upload(args, argv: Sequence[str]) -> int:
             why = "interrupted" if isinstance(exc, KeyboardInterrupt) else f"stream failed: {exc}"
             _log(f"\n{why}\nsession {sid} is kept on the server"
                  + (f" ({answered} frames answered so far)" if answered is not None else "")
-                 + f"; resume with:\n  {resume}")
+                 + f"; resume with (API key from OMGS_API_KEY or --api-key):\n  {resume}")
             _emit(args, {"session_id": sid, "interrupted": True, "reason": why, "resume": resume})
             return EXIT_INTERRUPTED if isinstance(exc, KeyboardInterrupt) else EXIT_ERROR
         finally:

@@ -115,8 +115,9 @@ def test_interrupt_then_resume(monkeypatch, tmp_path, video, capsys):
 
 
 def test_resume_command_replaces_an_old_resume():
-    cmd = cli._resume_command(["upload", "v.mp4", "--resume", "old", "--fps", "5"], "new")
+    cmd = cli._resume_command(["upload", "v.mp4", "--resume", "old", "--fps", "5", "--api-key", "secret"], "new")
     assert cmd == "omgs-client upload v.mp4 --fps 5 --resume new"
+    assert cli._resume_command(["--api-key=s", "upload", "a b.mp4"], "x") == "omgs-client upload 'a b.mp4' --resume x"
 
 
 def test_view_parsing(tmp_path):
