@@ -96,11 +96,13 @@ def _block_weights(alpha: Tensor, T0: Tensor | None, done: Tensor | None):
     return alpha, t_excl, alpha * t_excl, term
 
 
-def _walk(bins: TileBins, means2d, conics, opac, feats, block: int, backward_state=None, saved=None):
+def _walk(bins: TileBins, means2d, conics, opac, feats, block: int, backward_state=None, saved=None,
+          keep: bool = True):
     """Shared block traversal of forward and backward.
 
     Forward returns per-tile (accumulated [n_tiles, P, C], T_final [n_tiles, P], saved blocks or None); backward
-    returns the gradients of the four inputs. ``saved`` holds each block's (alpha, T_excl) when memory allowed.
+    returns the gradients of the four inputs. ``saved`` holds each block's (alpha, T_excl, terminated) when memory
+    allowed and ``keep`` (a backward will follow) asked for it.
     """
     dtype, device = means2d.dtype, means2d.device
     n = means2d.shape[0]
@@ -115,7 +117,7 @@ def _walk(bins: TileBins, means2d, conics, opac, feats, block: int, backward_sta
     f_ext = torch.cat([feats, feats.new_zeros(1, ch)])
 
     is_bwd = backward_state is not None
-    keep_blocks = not is_bwd and sum(c.gauss.numel() for c in bins.chunks) * p <= SAVE_ELEMENTS
+    keep_blocks = keep and not is_bwd and sum(c.gauss.numel() for c in bins.chunks) * p <= SAVE_ELEMENTS
     blocks_out: list | None = [] if keep_blocks else None
     if is_bwd:
         out_t, tfin_t, g_out_t, g_a_t = backward_state
@@ -226,7 +228,8 @@ class CompositeTiles(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, means2d, conics, opacities, feats, bins: TileBins, width: int, height: int, block: int):
-        out_t, tfin_t, blocks = _walk(bins, means2d, conics, opacities, feats, block)
+        out_t, tfin_t, blocks = _walk(bins, means2d, conics, opacities, feats, block,
+                                      keep=any(ctx.needs_input_grad[:4]))
         ctx.save_for_backward(means2d, conics, opacities, feats, out_t, tfin_t)
         ctx.bins, ctx.block, ctx.blocks = bins, block, blocks
         return _tiles_to_image(out_t, bins, width, height), _tiles_to_image(1.0 - tfin_t, bins, width, height)
