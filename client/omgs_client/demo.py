@@ -122,7 +122,24 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"demo: text query 'a chair': {r.count} Gaussians -> {out / 'text_mask.png'}")
             except TextQueriesUnavailable as e:
                 print(f"demo: text query refused as expected on the CPU default: {e.message}")
-        print(f"demo: done; trajectory and map in {out / 'session'}")
+        # the trajectory against the scene's exact ground truth (Sim(3)-aligned: monocular scale is free)
+        ev = subprocess.run([*_exe("omgs"), "eval", "--gt", str(scene / "groundtruth.txt"),
+                             "--est", str(out / "session" / "trajectory.txt"), "--out", str(out / "eval"), "--json"],
+                            check=True, capture_output=True, text=True)
+        import json
+
+        report = json.loads(ev.stdout)
+        print(f"demo: omgs eval: ATE RMSE {report['ate_rmse_m'] * 100:.2f} cm over {report['n_matched']} poses "
+              f"-> {out / 'eval'}/report.json, trajectory.png")
+        (out / "SUMMARY.md").write_text(
+            "# omgs demo (embedded default: CPU backends, synthetic scene)\n\n"
+            f"- scene: {scene} ({args.frames} frames, {args.size}), uploaded as session {sid}\n"
+            f"- trajectory, map: {out / 'session'}/trajectory.txt, map.ply\n"
+            f"- ATE RMSE (Sim(3)-aligned): {report['ate_rmse_m'] * 100:.2f} cm over {report['n_matched']} poses\n"
+            f"- point query at ({x}, {y}): {hit.count} Gaussians, mask {out / 'point_mask.png'}\n"
+            f"- renders: render_rgb.png, render_depth.png (16-bit mm), render_features.png (PCA)\n"
+            "- text query: refused on the CPU default (no image-text model configured)\n")
+        print(f"demo: done; trajectory and map in {out / 'session'}, summary in {out / 'SUMMARY.md'}")
         return 0
     finally:
         server.terminate()
