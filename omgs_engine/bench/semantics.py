@@ -136,7 +136,8 @@ def run_setting(name: str, seq, kf_indices: list[int], eval_indices: list[int], 
     return {"setting": name, "miou": rep["miou"], "fwiou": rep["fwiou"], "acc": rep["pixel_accuracy"],
             "psnr": float(np.mean(psnrs)), "gaussians": len(mapper.gmap), "memory_entries": len(module.bank),
             "keyframes": len(kf_indices), "eval_views": len(eval_indices), "prompts": len(prompts),
-            "seconds": round(time.perf_counter() - t0, 1), "train_seconds": round(train_s, 1)}
+            "seconds": round(time.perf_counter() - t0, 1), "train_seconds": round(train_s, 1),
+            "per_class_iou": {seq.class_names[c]: rep["per_class_iou"][seq.class_names[c]] for c in present}}
 
 
 def cmd_bench_semantics(args: argparse.Namespace) -> int:
