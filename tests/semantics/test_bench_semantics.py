@@ -28,7 +28,8 @@ def test_module_trains_through_the_mapper():
     for kf_id, i in enumerate((0, 2)):
         kf = keyframe_of(seq[i], kf_id)
         mapper.add_keyframe(kf)
-        assert seed_features(mapper.gmap, gen) > 0
+        seed_features(mapper.gmap, gen)  # a guard: the map may already start features at random
+        assert bool((mapper.gmap.features.abs().sum(1) > 0).all())
         module.add_keyframe_from(kf, labels=seq[i].labels)
     before = mapper.gmap.features.detach().clone()
     w_before = module.readout.proj.weight.detach().clone()
@@ -37,6 +38,14 @@ def test_module_trains_through_the_mapper():
     assert len(mapper.gmap) == len(before)  # nothing pruned: rows still line up
     assert not torch.equal(mapper.gmap.features.detach(), before)
     assert not torch.equal(module.readout.proj.weight.detach(), w_before)  # W_proj is in the mapper's optimiser
+
+
+def test_seed_features_fills_only_zero_rows():
+    gmap = type("G", (), {})()
+    gmap.features = torch.nn.Parameter(torch.tensor([[0.0, 0.0], [1.0, 2.0], [0.0, 0.0]]))
+    assert seed_features(gmap, torch.Generator().manual_seed(0)) == 2
+    assert torch.equal(gmap.features[1].detach(), torch.tensor([1.0, 2.0]))
+    assert bool((gmap.features.detach().abs().sum(1) > 0).all())
 
 
 def test_cached_segmenter_runs_once():
