@@ -6,7 +6,9 @@
 Every ``--keyframe-every``-th frame is a keyframe (its GT depth back-projected is its pointmap, GT pose its pose;
 pixels without sensor depth take the nearest valid depth unless ``--no-fill-holes``);
 every ``--mapping-every``-th of the others is a mapping frame; all remaining frames are held out and only evaluated
-(rendered without exposure compensation, compared with the real image). Prints one JSON object; asserts nothing.
+(rendered without exposure compensation, compared with the real image). ``psnr`` / ``ssim`` are over whole frames;
+``psnr_covered`` only over pixels the map covers (alpha > 0.9), ``coverage`` their fraction. Prints one JSON object;
+asserts nothing.
 """
 
 from __future__ import annotations
@@ -96,7 +98,7 @@ def run(data: str, size: tuple[int, int], frames: int, keyframe_every: int, mapp
         log(f"final refinement: {fin}")
     t_total = time.perf_counter() - t0
 
-    psnrs, ssims = [], []
+    psnrs, ssims, covered, coverage = [], [], [], []
     with torch.no_grad():
         for frame in held_out:
             img = torch.as_tensor(frame.image).float() / 255.0
@@ -107,6 +109,11 @@ def run(data: str, size: tuple[int, int], frames: int, keyframe_every: int, mapp
                 raise RuntimeError("render size mismatch")
             psnrs.append(psnr(pred, img))
             ssims.append(float(ssim(pred, img)))
+            seen = out.alpha > 0.9  # pixels the map covers: separates fidelity from coverage of the held-out view
+            coverage.append(float(seen.float().mean()))
+            if bool(seen.any()):
+                mse = float(((pred - img)[seen] ** 2).mean())
+                covered.append(-10.0 * np.log10(max(mse, 1e-12)))
     return {
         "data": data, "size": f"{size[0]}x{size[1]}", "frames": len(ds), "keyframes": n_kf,
         "mapping_frames": sum(v.kind == "mapping" for v in mapper.views.values()), "held_out": len(held_out),
@@ -115,6 +122,8 @@ def run(data: str, size: tuple[int, int], frames: int, keyframe_every: int, mapp
         "psnr": round(float(np.mean(psnrs)), 2) if psnrs else None,
         "ssim": round(float(np.mean(ssims)), 4) if ssims else None,
         "psnr_min": round(float(np.min(psnrs)), 2) if psnrs else None,
+        "psnr_covered": round(float(np.mean(covered)), 2) if covered else None,
+        "coverage": round(float(np.mean(coverage)), 4) if coverage else None,
         "online_s": round(t_online, 1), "total_s": round(t_total, 1), "threads": torch.get_num_threads(),
     }
 
