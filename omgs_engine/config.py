@@ -201,7 +201,8 @@ class SemanticsConfig(_Cfg):
     memory_max: int = Field(4096, ge=1, description="bank size bound; see MemoryBank for the eviction policy")
     readout_temperature: float = Field(1.0, gt=0)
     relevancy_negatives: list[str] = ["object", "things", "stuff", "texture"]
-    relevancy_threshold: float = Field(0.5, ge=0, le=1)
+    relevancy_threshold: float = Field(0.5, ge=0, le=1, description="text mask / 3D selection: margin of relevancy "
+                                       "over 0.5, as a fraction of the best element's margin (semantics/query.py)")
     # ablations (Table 5 of the paper)
     use_contrastive: bool = True
     use_regression: bool = True
