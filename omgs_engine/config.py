@@ -172,7 +172,7 @@ class MappingConfig(_Cfg):
     lr_scales: float = 0.005
     lr_opacities: float = 0.05
     lr_colors: float = Field(0.01, description="3DGS uses 0.0025 over 30k iterations; CPU budgets are far smaller")
-    lr_features: float = 0.0025
+    lr_features: float = Field(0.01, description="3DGS-style 0.0025 is too slow for CPU iteration budgets")
     lr_exposure: float = 0.001
     densify: DensifyConfig = DensifyConfig()
 

@@ -85,7 +85,7 @@ class GaussianMap(nn.Module):
         # new Gaussians get a small random semantic feature: zero is a fixed point of the contrastive loss (its
         # gradient through <F_p1, F_p2> vanishes), so the symmetry must be broken at creation
         self._feature_gen = torch.Generator(device="cpu").manual_seed(0)
-        self.feature_init_std = 0.1
+        self.feature_init_std = 0.01  # only breaks the symmetry; the learned signal dominates within a few steps
 
     def __len__(self) -> int:
         return int(self.means.shape[0])

@@ -61,7 +61,7 @@ def test_every_frame_answered_and_readers_work(seq):
             system.query_text("a chair")
         with pytest.raises(TextQueryUnavailable):
             system.render(T, K, "relevancy", text="a chair")
-        q = system.query_point(T, K, K.width // 2, K.height // 2, scale=1)
+        q = system.query_point(T, K, K.width // 2, K.height // 2, scale=3)  # coarsest level
         assert q.count > 0 and q.mask is not None and q.mask[K.height // 2, K.width // 2]
         assert np.all(q.bbox_min <= q.centroid) and np.all(q.centroid <= q.bbox_max)
 
