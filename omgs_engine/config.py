@@ -157,6 +157,11 @@ class MappingConfig(_Cfg):
     ssim_lambda: float = Field(0.2, ge=0, le=1, description="L_rgb = (1-l) L1 + l (1 - SSIM)")
     isotropic_weight: float = Field(10.0, ge=0, description="isotropic-scale regulariser weight (0 disables)")
     exposure_compensation: bool = True
+    fill_holes: bool = Field(True, description="interpolate depth into pointmap pixels without a point (push-pull, "
+                             "low confidence) so sparse pointmaps cover whole surfaces; dense MASt3R pointmaps have "
+                             "no holes to fill")
+    fill_max_hole_px: float = Field(160.0, gt=0, description="pixels farther than this (at 320 px width) from a real "
+                                    "point stay empty")
     confidence_threshold: float = Field(0.0, ge=0, description="pointmap pixels with confidence <= this are dropped")
     voxel_size: float = Field(0.0, ge=0, description="de-duplication voxel; 0 = from pixel footprint")
     pixel_stride: int = Field(1, ge=1, description="keep one pointmap pixel in stride x stride (at least the "

@@ -30,6 +30,7 @@ from ..camera import Intrinsics, resize_image
 from ..config import MappingConfig
 from ..tracking.base import Keyframe
 from .densify import DensityControl
+from .depth_fill import fill_pointmap
 from .gaussians import GaussianMap
 from .losses import isotropic_loss, psnr, rgb_loss
 from .render import RenderOutput
@@ -115,9 +116,13 @@ class Mapper:
             raise ValueError(f"keyframe {kf.id}: points {kf.points.shape} / confidence {kf.confidence.shape} do not "
                              f"match the {kf.intrinsics.width}x{kf.intrinsics.height} image")
         stride = max(self.cfg.pixel_stride, int(round(kf.intrinsics.width / intr.width)))
-        pts = kf.points[::stride, ::stride].reshape(-1, 3).astype(np.float64)
+        points, confidence = kf.points, kf.confidence
+        if self.cfg.fill_holes:  # sparse pointmaps: interpolate depth into holes (low confidence), see depth_fill
+            points, confidence = fill_pointmap(points, confidence, kf.intrinsics,
+                                               max_hole_px=self.cfg.fill_max_hole_px * kf.intrinsics.width / 320)
+        pts = points[::stride, ::stride].reshape(-1, 3).astype(np.float64)
         col = kf.image[::stride, ::stride].reshape(-1, 3).astype(np.float32) / 255.0
-        conf = kf.confidence[::stride, ::stride].reshape(-1)
+        conf = confidence[::stride, ::stride].reshape(-1)
         valid = conf > 0
         pw = pts[valid] @ T[:3, :3].T + T[:3, 3]  # a Sim(3) T_wc folds its scale into the points
         focal = kf.intrinsics.fx / stride  # footprint = world distance / focal (a Sim(3) scale is in the distance)
