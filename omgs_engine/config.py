@@ -228,7 +228,7 @@ class SemanticsConfig(_Cfg):
 
 class SystemConfig(_Cfg):
     mapping_queue: int = Field(8, ge=1, description="bounded queue of mapping jobs; see SlamSystem for the policy")
-    semantic_queue: int = Field(4, ge=1, description="bounded queue of keyframes awaiting segmentation/encoding")
+    semantic_queue: int = Field(64, ge=1, description="bounded queue of keyframes awaiting segmentation/encoding")
     threads: int = Field(0, ge=0, description="torch intra-op threads; 0 = leave as is")
     track_long_side: int | None = Field(320, ge=32, description="classical frontend: frames are downscaled to this "
                                         "long side before tracking (None keeps the input size); the MASt3R frontend "
