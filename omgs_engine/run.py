@@ -18,23 +18,12 @@ from pathlib import Path
 import numpy as np
 
 from .config import OmgsConfig, load_config
+from .datasets.base import parse_size
 
 
 def peak_rss_mb() -> float:
     """Peak resident set size of this process in MiB (Linux reports ru_maxrss in KiB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def _parse_size(text: str | None) -> tuple[int, int] | None:
-    if not text:
-        return None
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise ValueError(f"size must look like WxH, got {text!r}") from None
-    if w <= 0 or h <= 0:
-        raise ValueError(f"size must be positive, got {text!r}")
-    return w, h
 
 
 def run_offline(data: str, out: str | Path, cfg: OmgsConfig, *, size: tuple[int, int] | None = None,
@@ -145,7 +134,7 @@ def run_offline(data: str, out: str | Path, cfg: OmgsConfig, *, size: tuple[int,
 
 def cmd_run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, args.overrides)
-    metrics = run_offline(args.data, args.out, cfg, size=_parse_size(args.size), max_frames=args.max_frames,
+    metrics = run_offline(args.data, args.out, cfg, size=parse_size(args.size) if args.size else None, max_frames=args.max_frames,
                           stride=args.stride, progress=not args.no_progress)
     keys = ["frames", "frames_with_pose", "keyframes", "gaussians", "ate_rmse_m", "psnr", "ssim", "fps",
             "peak_rss_mb"]

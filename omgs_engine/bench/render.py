@@ -19,6 +19,8 @@ import subprocess
 import sys
 import time
 
+from ..datasets.base import parse_size
+
 
 def random_scene(n: int, width: int, height: int, feature_dim: int, seed: int = 0, device: str = "cpu"):
     """(means, quats, scales, opacities, colors, features, viewmat, K) of a random scene in front of the camera."""
@@ -94,16 +96,8 @@ def run_one(n: int, width: int, height: int, feature_dim: int, repeats: int, bac
     }
 
 
-def _parse_size(s: str) -> tuple[int, int]:
-    try:
-        w, h = s.lower().split("x")
-        return int(w), int(h)
-    except ValueError:
-        raise ValueError(f"--size must look like WxH, got {s!r}") from None
-
-
 def cmd_bench_render(args: argparse.Namespace) -> int:
-    sizes = [_parse_size(s) for s in args.size]
+    sizes = [parse_size(s) for s in args.size]
     for width, height in sizes:
         for n in args.gaussians:
             cfg = json.dumps([n, width, height, args.feature_dim, args.repeats, args.backend,
