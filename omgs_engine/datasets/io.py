@@ -27,30 +27,31 @@ def nearest_within(t_ref: np.ndarray, t_query: np.ndarray, max_dt: float) -> np.
     return np.where(np.abs(t_ref[j] - t_query) <= max_dt, j, -1)
 
 
-def read_image_rgb(path: Path) -> np.ndarray:
-    """[H, W, 3] uint8 RGB from any image file OpenCV reads; FileNotFoundError / ValueError naming the file."""
+def _imread(path: Path, flag: int) -> np.ndarray:
+    """cv2.imread with FileNotFoundError / ValueError naming the file."""
     import cv2
 
     if not path.is_file():
         raise FileNotFoundError(f"image not found: {path}")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    img = cv2.imread(str(path), flag)
     if img is None:
         raise ValueError(f"cannot decode image {path}")
-    return np.ascontiguousarray(img[:, :, ::-1])
+    return img
+
+
+def read_image_rgb(path: Path) -> np.ndarray:
+    """[H, W, 3] uint8 RGB from any image file OpenCV reads; FileNotFoundError / ValueError naming the file."""
+    import cv2
+
+    return np.ascontiguousarray(_imread(path, cv2.IMREAD_COLOR)[:, :, ::-1])
 
 
 def read_png_uint16(path: Path) -> np.ndarray:
     """[H, W] uint16 (depth or label PNG)."""
     import cv2
 
-    if not path.is_file():
-        raise FileNotFoundError(f"image not found: {path}")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ValueError(f"cannot decode image {path}")
-    if img.ndim == 3:
-        img = img[:, :, 0]
-    return img
+    img = _imread(path, cv2.IMREAD_UNCHANGED)
+    return img[:, :, 0] if img.ndim == 3 else img
 
 
 def read_list(path: Path) -> tuple[np.ndarray, list[str]]:
