@@ -151,6 +151,9 @@ def cmd_config(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from .allocator import tune_allocator
+
+    tune_allocator()
     module_name, func_name = args._handler.split(":")
     handler = getattr(importlib.import_module(module_name), func_name)
     try:

@@ -120,9 +120,11 @@ class SlamSystem:
     """One mapping session's engine. Drive it with :meth:`push`, read it with render / query / export / status."""
 
     def __init__(self, cfg: OmgsConfig | None = None, device: str = "cpu"):
+        from .allocator import tune_allocator
         from .mapping.gaussians import GaussianMap
         from .mapping.mapper import Mapper
 
+        tune_allocator()
         self.cfg = cfg or OmgsConfig()
         self.device = self._resolve_device(device)
         if self.cfg.system.threads:

@@ -178,6 +178,9 @@ def run(data: str, size: tuple[int, int], frames: int, keyframe_every: int, mapp
 
 
 def main(argv: list[str] | None = None) -> int:
+    from ..allocator import tune_allocator
+
+    tune_allocator()
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", default="synthetic:0")
     p.add_argument("--size", default="160x120")

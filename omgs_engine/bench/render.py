@@ -50,7 +50,10 @@ def run_one(n: int, width: int, height: int, feature_dim: int, repeats: int, bac
     if threads:
         torch.set_num_threads(threads)
 
+    from ..allocator import tune_allocator
     from ..mapping.render import render
+
+    tune_allocator()
 
     device = "cuda" if backend == "gsplat" or (backend == "auto" and torch.cuda.is_available()) else "cpu"
     scene = random_scene(n, width, height, feature_dim, device=device)

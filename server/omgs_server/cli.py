@@ -23,6 +23,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from omgs_engine.allocator import tune_allocator
+
     from .app import StartupError, create_app, resolve_keys
     from .settings import ServerSettings
 
@@ -30,6 +32,7 @@ def main(argv: list[str] | None = None) -> int:
                                    "data_dir": args.data_dir, "engine_config": args.engine_config}.items()
                  if v is not None}
     settings = ServerSettings(**overrides)
+    tune_allocator()
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         resolve_keys(settings)  # refuse early (before binding) when auth would be off on a public address

@@ -69,9 +69,9 @@ def _weights(pairs: PixelPairs, ratio: bool) -> tuple[Tensor, Tensor | None]:
     """Weights w_i = alpha_i T_i after early termination and (if ``ratio``) alpha_i / (1 - alpha_i), [M] pixel-major."""
     alpha = pairs.alpha
     log_oma = torch.log1p(-alpha)
-    cs = torch.cumsum(log_oma, 0, dtype=torch.float64)
+    cs = torch.cumsum(log_oma.double(), 0)  # (cumsum's own dtype= cast is ~5x slower than casting first, on CPU)
     log_t_incl = cs.sub_(_segment_start(cs, pairs.crow, pairs.pix)).to(alpha.dtype)
-    alpha = alpha.masked_fill(log_t_incl <= LOG_T_MIN, 0.0)
+    alpha = alpha * (log_t_incl > LOG_T_MIN)  # (a product with the mask: ~4x faster than masked_fill on CPU)
     w = log_t_incl.sub_(log_oma).exp_().mul_(alpha)
     return w, (alpha / (1.0 - alpha) if ratio else None)
 
@@ -112,13 +112,13 @@ class CompositePairs(torch.autograd.Function):
         # f_i . g_p at every pair; S_i = sum over the pixel's later pairs of w f.g = (segment total) - (inclusive sum)
         fdotg = torch.sparse.sampled_addmm(_csr(pairs.crow, pairs.rank, w, (hw, v)), g, f_rank.T, beta=0.0).values()
         wf = fdotg.mul_(w)
-        cs = torch.cumsum(wf, 0, dtype=torch.float64)
+        cs = torch.cumsum(wf.double(), 0)
         end = _segment_end(cs, pairs.crow).sub_(g_a * t_final)  # per pixel, minus g_A T_final
         after = _take(end, pairs.pix).sub_(cs).to(dtype)  # S_i - g_A T_final
         # dL/dalpha * alpha = w f.g - (S_i - g_A T_final) alpha / (1 - alpha) = -dL/dsigma; 0 where alpha was dropped
         d_a = torch.addcmul(wf, after, ratio, value=-1.0)
         if ctx.clamped:
-            d_a.masked_fill_(pairs.alpha >= ALPHA_MAX, 0.0)
+            d_a.mul_(pairs.alpha < ALPHA_MAX)
 
         # to Gaussian-major order, where dL/df = W^T g and the moments of -dL/dsigma are CSR matmuls: the moments are
         # taken against the pixel basis [1, X, Y, X^2, XY, Y^2] (image-centred, float64) and then moved to each
