@@ -41,6 +41,41 @@ from .tracking.base import Frontend, Keyframe, TrackResult, TrackStatus
 
 log = logging.getLogger("omgs.system")
 
+_preloaded: set[str] = set()
+
+
+def preload(cfg: OmgsConfig) -> None:
+    """Import, once per process, what the workers would otherwise import in the middle of a stream.
+
+    Imports run Python module code while holding the GIL: torch.optim's first step alone imports torch._dynamo
+    (sympy and inductor included, ~1 s), the graph segmenter pulls in scikit-image and SciPy. Left to the first
+    mapping iteration and the first semantic keyframe they stalled the tracking thread for 100-250 ms, two to three
+    seconds into a live stream (measured: the worst pose latencies of a run). Here they happen before the first frame.
+    """
+    wanted = {f"frontend:{cfg.tracking.frontend}", "optim"}
+    if cfg.semantics.enabled:
+        wanted.add(f"segmenter:{cfg.semantics.segmenter}")
+    for item in sorted(wanted - _preloaded):
+        if item == "optim":
+            p = torch.zeros(1, requires_grad=True)
+            opt = torch.optim.Adam([p], lr=1e-3)
+            p.sum().backward()
+            opt.step()  # its first step imports torch._dynamo
+        elif item == "frontend:classical":
+            from .tracking.classical import frontend  # noqa: F401
+
+            try:
+                import threadpoolctl  # noqa: F401
+            except ImportError:
+                pass
+        elif item == "segmenter:graph":
+            import scipy.linalg  # noqa: F401
+            import skimage.color  # noqa: F401
+            import skimage.exposure  # noqa: F401
+            import skimage.measure  # noqa: F401
+            import skimage.segmentation  # noqa: F401
+        _preloaded.add(item)
+
 RenderKind = Literal["rgb", "depth", "features", "relevancy"]
 
 
@@ -126,6 +161,7 @@ class SlamSystem:
 
         tune_allocator()
         self.cfg = cfg or OmgsConfig()
+        preload(self.cfg)
         self.device = self._resolve_device(device)
         if self.cfg.system.threads:
             torch.set_num_threads(self.cfg.system.threads)
