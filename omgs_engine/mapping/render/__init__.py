@@ -58,8 +58,11 @@ def _check(name: str, t: Tensor, shape: tuple) -> None:
     if t.dim() != len(shape) or any(s is not None and t.shape[i] != s for i, s in enumerate(shape)):
         want = "[" + ", ".join("N" if s is None else str(s) for s in shape) + "]"
         raise ValueError(f"{name} must have shape {want}, got {list(t.shape)}")
-    if not torch.isfinite(t).all():
-        raise ValueError(f"{name} contains NaN or inf")
+    # a NaN or inf entry makes the sum non-finite: one reduction instead of isfinite's five elementwise passes; only a
+    # non-finite sum (a bad entry, or finite values overflowing it) looks at every entry
+    with torch.no_grad():
+        if not bool(torch.isfinite(t.sum())) and not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{name} contains NaN or inf")
 
 
 def _validate(means, quats, scales, opacities, colors, features, viewmat, K, width, height, near, far, background):
