@@ -40,6 +40,9 @@ class ClassicalTrackingConfig(_Cfg):
     klt_window: int = Field(21, ge=5, description="pyramidal KLT window size in pixels")
     klt_levels: int = Field(3, ge=0, description="pyramid levels for KLT")
     klt_fb_threshold_px: float = Field(1.0, gt=0, description="forward-backward KLT agreement needed, pixels")
+    rolling_shutter_readout_s: float = Field(0.0, ge=0, description="rolling-shutter read-out time, first to last row"
+                                             ", seconds: each frame is resampled to the middle row's time with the "
+                                             "previous frames' angular velocity (0 = global shutter, no correction)")
     init_min_parallax_deg: float = Field(1.5, gt=0, description="median triangulation angle needed to initialise")
     init_min_inliers: int = Field(60, ge=8)
     init_ransac_px: float = Field(1.0, gt=0, description="essential-matrix RANSAC threshold, pixels")
@@ -47,6 +50,8 @@ class ClassicalTrackingConfig(_Cfg):
                                         "on the translation direction this well")
     init_reset_ratio: float = Field(0.3, ge=0, le=1, description="restart the init pair when fewer of the reference's "
                                     "tracks survive")
+    init_backward_keyframe: bool = Field(False, description="at initialisation, the earliest frame before the pair that "
+                                         "triangulates enough new points with the reference becomes a keyframe too")
     pnp_reprojection_px: float = Field(2.0, gt=0, description="RANSAC threshold of PnP in pixels")
     min_tracked_points: int = Field(15, ge=6, description="below this many PnP inliers the frame is lost")
     hybrid_min_points: int = Field(6, ge=3, description="map-point inliers a hybrid (points + rays) pose needs")

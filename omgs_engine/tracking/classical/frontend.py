@@ -37,7 +37,7 @@ import numpy as np
 from ...camera import Intrinsics, Undistorter
 from ...config import ClassicalTrackingConfig
 from ...frame import Frame
-from ...lie import inv_pose
+from ...lie import hat, inv_pose, so3_log
 from ...threads import lower_thread_priority
 from ..base import Keyframe, TrackResult, TrackStatus
 from .bundle import bundle_adjust
@@ -97,6 +97,12 @@ class ClassicalFrontend:
         self.prev_pyr: np.ndarray | None = None
         self.prev_ids: np.ndarray | None = None
         self.prev_uv: np.ndarray | None = None
+        # the frame before the previous one (tracks, timestamp) and the previous timestamp: the angular velocity the
+        # rolling-shutter correction assumes
+        self.prev2_ids: np.ndarray | None = None
+        self.prev2_uv: np.ndarray | None = None
+        self.prev_ts: float | None = None
+        self.prev2_ts: float | None = None
         self.buffer: list[dict[str, Any]] = []  # pre-initialisation frames: index, timestamp, image, ids, uv
         self.ref_buffer_pos = 0
         self.init_candidate: tuple[int, np.ndarray] | None = None
@@ -137,7 +143,8 @@ class ClassicalFrontend:
             res.moved_keyframes = {**self._pending_moved, **res.moved_keyframes}
             self._pending_moved = {}
         self.prev_gray, self.prev_pyr = gray, pyr
-        self.prev_ids, self.prev_uv = self.trk_id.copy(), self.trk_uv.copy()
+        self.prev2_ids, self.prev2_uv, self.prev2_ts = self.prev_ids, self.prev_uv, self.prev_ts
+        self.prev_ids, self.prev_uv, self.prev_ts = self.trk_id.copy(), self.trk_uv.copy(), float(frame.timestamp)
         self.n_frames += 1
         res.info["time_s"] = time.perf_counter() - t0
         res.info["tracks"] = len(self.trk_id)
@@ -253,11 +260,52 @@ class ClassicalFrontend:
         if frame.image.shape[:2] != (h, w):
             raise ValueError(f"frame {frame.index} is {frame.image.shape[1]}x{frame.image.shape[0]} but the frontend "
                              f"was built for {w}x{h}")
-        if not frame.intrinsics.has_distortion:
-            return frame.image
-        if self.undistorter is None or self.undistorter.source != frame.intrinsics:
-            self.undistorter = Undistorter(frame.intrinsics)
-        return self.undistorter(frame.image)
+        image = frame.image
+        if frame.intrinsics.has_distortion:
+            if self.undistorter is None or self.undistorter.source != frame.intrinsics:
+                self.undistorter = Undistorter(frame.intrinsics)
+            image = self.undistorter(image)
+        if self.cfg.rolling_shutter_readout_s > 0:
+            image = self._rolling_shutter_correct(image)
+        return image
+
+    def _angular_velocity(self) -> np.ndarray | None:
+        """Body-frame angular velocity [3] rad/s between the two previous frames from their shared tracks (trimmed
+        Kabsch on the rays: the rotation-only model), or None before there are two frames."""
+        if self.prev2_ids is None or self.prev_ids is None or self.prev_ts is None or self.prev2_ts is None:
+            return None
+        dt = self.prev_ts - self.prev2_ts
+        if dt <= 0:
+            return None
+        R = _track_rotation(self.prev2_ids, self.prev2_uv, self.prev_ids, self.prev_uv, self.K)
+        if R is None:
+            return None
+        # R maps rays of the older camera to the newer one (R_cw(new) R_wc(old)); the body rotation is its inverse
+        return -so3_log(R) / dt
+
+    def _rolling_shutter_correct(self, image: np.ndarray) -> np.ndarray:
+        """Resample a rolling-shutter image as if every row were exposed at the middle row's time: row v is read
+        ``(v - h/2) / h * rolling_shutter_readout_s`` after it, and the camera turns meanwhile at the angular velocity
+        of the previous frames (constant-velocity model; the rotation homography K R(v) K^-1 per row, translation
+        during the read-out neglected). The corrected image is what every later step (and the keyframe image) uses."""
+        import cv2
+
+        omega = self._angular_velocity()
+        if omega is None or not np.all(np.isfinite(omega)):
+            return image
+        h, w = image.shape[:2]
+        th = np.linalg.norm(omega)
+        if th < 1e-9:
+            return image
+        rows = np.arange(h, dtype=np.float64)
+        ang = -(rows - h / 2) / h * self.cfg.rolling_shutter_readout_s * th  # [h] rotation back to the middle row
+        Wn = hat(omega / th)
+        R = np.eye(3) + np.sin(ang)[:, None, None] * Wn + (1 - np.cos(ang))[:, None, None] * (Wn @ Wn)  # [h, 3, 3]
+        H = self.K @ R @ np.linalg.inv(self.K)  # [h, 3, 3]: corrected pixel of row v -> pixel in the captured image
+        u = np.arange(w, dtype=np.float64)[None, :]
+        p = [H[:, i, 0:1] * u + (H[:, i, 1] * rows + H[:, i, 2])[:, None] for i in range(3)]
+        mx, my = (p[0] / p[2]).astype(np.float32), (p[1] / p[2]).astype(np.float32)
+        return cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
     # ------------------------------------------------------------------------------------------------ tracks
     def _klt_step(self, pyr: list[np.ndarray], guess: np.ndarray | None = None) -> None:
@@ -368,7 +416,13 @@ class ClassicalFrontend:
         self._attach(ref["index"], ref["timestamp"], kf0.id, np.eye(4), "keyframe")
         self._attach(frame.index, float(frame.timestamp), kf1.id, np.eye(4), "keyframe")
         self._pose_buffered_frames()
-        for kf in (kf0, kf1):
+        made = [kf0, kf1]
+        if self.cfg.init_backward_keyframe:
+            kf_b = self._backward_keyframe(kf0, kf1)
+            if kf_b is not None:
+                made.insert(1, kf_b)
+                moved.update(self._local_ba())
+        for kf in made:
             self._finish_keyframe(kf)
         self.last_T_wc = self.kfs[kf1.id].T_wc.copy()
         prev = self.buffer[-2]["index"] if len(self.buffer) > 1 else None
@@ -378,12 +432,58 @@ class ClassicalFrontend:
         self._top_up(cur["gray"], force=True)
         self.buffer = []
         info = {"init_frames": self.init_frames, "init_parallax_deg": tv.median_parallax_deg,
-                "init_points": len(tv.points), "new_keyframes": [self._public_keyframe(kf0),
-                                                                      self._public_keyframe(kf1)]}
-        moved.pop(kf1.id, None)
-        moved.pop(kf0.id, None)
+                "init_points": len(tv.points), "new_keyframes": [self._public_keyframe(kf) for kf in made]}
+        for kf in made:
+            moved.pop(kf.id, None)
         return TrackResult(frame.index, float(frame.timestamp), self.last_T_wc.copy(), TrackStatus.TRACKING,
                            new_keyframe=self._public_keyframe(kf1), moved_keyframes=moved, info=info)
+
+    def _backward_keyframe(self, kf0: KeyframeState, kf1: KeyframeState) -> KeyframeState | None:
+        """Map what the camera saw before the initialisation pair: the earliest buffered frame posed by PnP that
+        triangulates at least ``min_tracked_points`` new points with the reference keyframe (the tracks the two share,
+        checked like any keyframe's) becomes a keyframe. Without it that part of the scene has no map points, and a
+        camera that turns back to where it started tracks a thin map there (the frames before the reference only get
+        fallback poses). -> the new keyframe, or None."""
+        ref = self.buffer[self.ref_buffer_pos]
+        track_point = {int(t): int(mp) for t, mp in zip(self.trk_id, self.trk_mp) if mp >= 0}
+        pos_cur = {int(t): i for i, t in enumerate(self.trk_id)}
+        for pos in range(self.ref_buffer_pos):
+            b = self.buffer[pos]
+            if self.frames[b["index"]]["source"] != "pnp":
+                continue
+            ib, ir = _common(b["ids"], ref["ids"])
+            new = np.array([track_point.get(int(t), -1) < 0 for t in b["ids"][ib]], bool)
+            ib, ir = ib[new], ir[new]
+            if len(ib) < self.cfg.min_tracked_points:
+                continue
+            T_b = self._frame_pose(b["index"])
+            Tb_cw = inv_pose(T_b)
+            uv_b, uv_r = b["uv"][ib].astype(np.float64), ref["uv"][ir].astype(np.float64)
+            X = triangulate(Tb_cw, kf0.T_cw, uv_b, uv_r, self.K)
+            ok = check_triangulated(Tb_cw, kf0.T_cw, X, uv_b, uv_r, self.K, self.cfg.triangulation_max_err_px,
+                                    self.cfg.triangulation_min_parallax_deg)
+            if ok.sum() < self.cfg.min_tracked_points:
+                continue
+            kf = self._new_keyframe_state(b["index"], b["timestamp"], b["image"], b["gray"], T_b)
+            for t, uv in zip(b["ids"], b["uv"]):  # the points of the pair this frame sees
+                mp = track_point.get(int(t), -1)
+                if mp >= 0 and mp in self.map.obs:
+                    self.map.obs[mp][kf.id] = uv.astype(np.float64)
+            for j in np.flatnonzero(ok):
+                t = int(b["ids"][ib[j]])
+                obs = {kf.id: uv_b[j], kf0.id: uv_r[j]}
+                i = pos_cur.get(t)
+                if i is not None:  # still tracked at the current keyframe: observed there too when it agrees
+                    uvp, z = project(kf1.T_cw, X[j:j + 1], self.K)
+                    if z[0] > 0 and np.linalg.norm(uvp[0] - self.trk_uv[i]) < self.cfg.triangulation_max_err_px:
+                        obs[kf1.id] = self.trk_uv[i].astype(np.float64)
+                pid = self.map.add(X[j], _colour(b["image"], uv_b[j]), obs)
+                if kf1.id in obs:
+                    self.trk_mp[i] = pid
+                    self.trk_first_kf.pop(t, None)
+            self._attach(b["index"], b["timestamp"], kf.id, np.eye(4), "keyframe")
+            return kf
+        return None
 
     def _pose_buffered_frames(self) -> None:
         """Poses for the frames buffered before initialisation: PnP on their tracked map points, walking outwards from
@@ -565,18 +665,9 @@ class ClassicalFrontend:
         the position held (for a hand-held camera that mostly rotates, the honest guess when no map point is seen)."""
         if self.prev_ids is None:
             return None
-        a, b = _common(self.prev_ids, self.trk_id)
-        if len(a) < 8:
+        R = _track_rotation(self.prev_ids, self.prev_uv, self.trk_id, self.trk_uv, self.K)  # previous -> current
+        if R is None:
             return None
-        b0 = bearings(self.prev_uv[a].astype(np.float64), self.K)
-        b1 = bearings(self.trk_uv[b].astype(np.float64), self.K)
-        keep = np.ones(len(a), bool)
-        for _ in range(3):
-            R = rotation_between(b0[keep], b1[keep])  # b1 ~ R b0: previous camera -> current camera
-            err = np.degrees(np.arccos(np.clip(np.sum((b0 @ R.T) * b1, 1), -1, 1)))
-            keep = err < max(3 * np.median(err), 0.2)
-            if keep.sum() < 8:
-                return None
         T = self.last_T_wc.copy()
         T[:3, :3] = self.last_T_wc[:3, :3] @ R.T
         return T
@@ -960,7 +1051,7 @@ class ClassicalFrontend:
                                 "ref_buffer_pos": self.ref_buffer_pos, "kf_order": self.kf_order,
                                 "last_kf_index": self.last_kf_index, "lost": self.lost,
                                 "ref_kf_tracked": self.ref_kf_tracked, "lost_since": self.lost_since,
-                                "refined": self.refined,
+                                "refined": self.refined, "prev_ts": self.prev_ts, "prev2_ts": self.prev2_ts,
                                 "intrinsics": self.source_intrinsics.to_dict()}),
             "trk_uv": self.trk_uv, "trk_id": self.trk_id, "trk_mp": self.trk_mp,
             "trk_first_kf": np.array([[t, k, u, v] for t, (k, u, v) in self.trk_first_kf.items()],
@@ -968,6 +1059,8 @@ class ClassicalFrontend:
             "prev_gray": self.prev_gray if self.prev_gray is not None else np.zeros((0, 0), np.uint8),
             "prev_ids": self.prev_ids if self.prev_ids is not None else np.zeros(0, np.int64),
             "prev_uv": self.prev_uv if self.prev_uv is not None else np.zeros((0, 2), np.float32),
+            "prev2_ids": self.prev2_ids if self.prev2_ids is not None else np.zeros(0, np.int64),
+            "prev2_uv": self.prev2_uv if self.prev2_uv is not None else np.zeros((0, 2), np.float32),
             "init_candidate": np.concatenate([[self.init_candidate[0]], self.init_candidate[1].ravel()])
             if self.init_candidate is not None else np.zeros(0),
             "last_T_wc": self.last_T_wc if self.last_T_wc is not None else np.zeros((0, 4)),
@@ -1030,6 +1123,10 @@ class ClassicalFrontend:
             self.prev_ids = np.asarray(state["prev_ids"], np.int64)
             self.prev_uv = np.asarray(state["prev_uv"], np.float32)
         self.prev_pyr = self.klt.pyramid(pg) if pg.size else None
+        self.prev_ts, self.prev2_ts = meta.get("prev_ts"), meta.get("prev2_ts")
+        if self.prev2_ts is not None and "prev2_ids" in state:
+            self.prev2_ids = np.asarray(state["prev2_ids"], np.int64)
+            self.prev2_uv = np.asarray(state["prev2_uv"], np.float32)
         lt, pt = np.asarray(state["last_T_wc"]), np.asarray(state["prev_T_wc"])
         self.last_T_wc = lt.copy() if lt.size else None
         self.prev_T_wc = pt.copy() if pt.size else None
@@ -1068,6 +1165,25 @@ def _blas_controller():
     except ImportError:
         return None
     return ThreadpoolController()
+
+
+def _track_rotation(ids0: np.ndarray, uv0: np.ndarray, ids1: np.ndarray, uv1: np.ndarray,
+                    K: np.ndarray) -> np.ndarray | None:
+    """Rotation R [3, 3] with rays of frame 1 ~ R rays of frame 0 from the tracks both hold (trimmed Kabsch), or None
+    when fewer than 8 agree."""
+    a, b = _common(ids0, ids1)
+    if len(a) < 8:
+        return None
+    b0 = bearings(uv0[a].astype(np.float64), K)
+    b1 = bearings(uv1[b].astype(np.float64), K)
+    keep = np.ones(len(a), bool)
+    for _ in range(3):
+        R = rotation_between(b0[keep], b1[keep])
+        err = np.degrees(np.arccos(np.clip(np.sum((b0 @ R.T) * b1, 1), -1, 1)))
+        keep = err < max(3 * np.median(err), 0.2)
+        if keep.sum() < 8:
+            return None
+    return R
 
 
 def _common(ids_a: np.ndarray, ids_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -138,6 +138,44 @@ def test_pure_rotation_does_not_initialise():
     assert fe.trajectory() == []
 
 
+def test_rolling_shutter_correction():
+    """A rolling-shutter image (row v rendered at the pose of its read-out time while the camera turns) is resampled
+    to the middle row's time with the angular velocity measured from the two previous frames' tracks."""
+    scene = make_scene(1)
+    K = synthetic_intrinsics(96, 72)
+    h = K.height
+    T_mid = render_sequence(1, 1, 96, 72)[0].gt_T_wc
+    omega = np.array([0.8, 4.0, 0.6])  # rad/s, camera frame (a fast turn)
+    readout, dt = 0.03, 1 / 30.0
+    rs = np.zeros((h, K.width, 3), np.uint8)
+    for v in range(h):
+        T = T_mid.copy()
+        T[:3, :3] = T_mid[:3, :3] @ so3_exp(omega * (v - h / 2) / h * readout)
+        rs[v] = render_view(scene, T, K).image[v]
+    gs = render_view(scene, T_mid, K).image
+    cfg = ClassicalTrackingConfig(rolling_shutter_readout_s=readout)
+    fe = ClassicalFrontend(cfg, K)
+    # the two previous frames: tracks turned by the body rotation exp(omega dt) between them
+    rng = np.random.default_rng(0)
+    uv0 = np.stack([rng.uniform(5, 90, 50), rng.uniform(5, 66, 50)], 1)
+    b0 = np.linalg.solve(K.K, np.concatenate([uv0, np.ones((50, 1))], 1).T).T
+    b1 = b0 @ so3_exp(omega * dt)  # rays in the newer camera: exp(omega dt)^T b
+    uv1 = (b1 @ K.K.T)[:, :2] / (b1 @ K.K.T)[:, 2:]
+    fe.prev2_ids, fe.prev2_uv, fe.prev2_ts = np.arange(50), uv0.astype(np.float32), 0.0
+    fe.prev_ids, fe.prev_uv, fe.prev_ts = np.arange(50), uv1.astype(np.float32), dt
+    np.testing.assert_allclose(fe._angular_velocity(), omega, atol=0.05)
+    fixed = fe._prepare(Frame(2, 2 * dt, rs, K))
+    inner = (slice(8, h - 8), slice(8, K.width - 8))
+
+    def err(a):
+        return np.abs(a[inner].astype(float) - gs[inner].astype(float)).mean()
+
+    assert err(fixed) < 0.6 * err(rs)  # what stays is resampling blur of the sharp synthetic texture
+    # global shutter (the default): the frame is left as it is
+    fe0 = ClassicalFrontend(ClassicalTrackingConfig(), K)
+    assert np.array_equal(fe0._prepare(Frame(0, 0.0, rs, K)), rs)
+
+
 def test_bad_frames_are_refused(sequence):
     fe = ClassicalFrontend(ClassicalTrackingConfig(), sequence[0].intrinsics)
     small = Intrinsics(100, 100, 40, 30, 80, 60)
@@ -249,3 +287,28 @@ def test_adjustment_applied_when_ready_keeps_every_frame_and_reports_moves(seque
     path = float(np.linalg.norm(np.diff(np.stack([f.gt_T_wc[:3, 3] for f in sequence]), axis=0), axis=1).sum())
     assert _ate(fe, sequence).ate_rmse_m < 0.01 * path
     fe.close()
+
+
+def test_backward_keyframe_maps_the_frames_before_the_pair(tum_rpy_path):
+    """On the real clip the initialisation pair forms late (frames 14 and 24); with ``init_backward_keyframe`` an
+    earlier buffered frame posed by PnP becomes a keyframe too, with points of its own triangulated against the
+    reference, and is handed out with the pair (the current keyframe last)."""
+    from omgs_engine.datasets import open_dataset
+
+    frames = list(open_dataset(f"tum:{tum_rpy_path}", size=(320, 240), max_frames=32))
+    fe = ClassicalFrontend(ClassicalTrackingConfig(init_backward_keyframe=True), frames[0].intrinsics)
+    results = [fe.track(f) for f in frames]
+    fe.flush()
+    init = results[fe.init_frames - 1]
+    made = init.info["new_keyframes"]
+    assert len(made) == 3 and made[-1].id == init.new_keyframe.id
+    ref, back = made[0], made[1]
+    assert back.frame_index < ref.frame_index
+    assert fe.frames[back.frame_index]["source"] == "keyframe"
+    own = [p for p, o in fe.map.obs.items() if back.id in o and ref.id in o]
+    assert len(own) >= fe.cfg.min_tracked_points
+    assert [i for i, _, _ in fe.trajectory()] == list(range(len(frames)))
+    # off (the default): the pair alone
+    fe0 = ClassicalFrontend(ClassicalTrackingConfig(), frames[0].intrinsics)
+    res0 = [fe0.track(f) for f in frames]
+    assert len(res0[fe0.init_frames - 1].info["new_keyframes"]) == 2
