@@ -20,6 +20,7 @@ With ``system.synchronous`` the same jobs run inline after each frame (determini
 from __future__ import annotations
 
 import collections
+import importlib
 import logging
 import threading
 import time
@@ -69,11 +70,9 @@ def preload(cfg: OmgsConfig) -> None:
             except ImportError:
                 pass
         elif item == "segmenter:graph":
-            import scipy.linalg  # noqa: F401
-            import skimage.color  # noqa: F401
-            import skimage.exposure  # noqa: F401
-            import skimage.measure  # noqa: F401
-            import skimage.segmentation  # noqa: F401
+            for name in ("scipy.linalg", "skimage.color", "skimage.exposure", "skimage.measure",
+                         "skimage.segmentation"):
+                importlib.import_module(name)
         _preloaded.add(item)
 
 RenderKind = Literal["rgb", "depth", "features", "relevancy"]
