@@ -249,8 +249,8 @@ class SemanticModule:
         if cfg.use_contrastive:
             idx = self.active_level_indices()
             membership = data["masks"][:, pick].T  # [P, N]
-            terms["corr"] = contrastive_loss_masks(feat[pick], membership, data["sizes"],
-                                                   [float(self.levels[k]) for k in idx], [self.gate(k) for k in idx])
+            terms["corr"] = contrastive_loss_masks(feat[pick], membership, data["sizes"], self.active_levels(),
+                                                   [self.gate(k) for k in idx])
         if cfg.use_regression and self.readout is not None and ks.embeddings is not None:
             emb = ks.embeddings.to(dev)
             has_target = (emb.norm(dim=-1) > 0.5) & (data["counts"] > 0)

@@ -25,7 +25,6 @@ class Projection:
     conics: Tensor  # [N, 3] inverse 2D covariance (a, b, c) of [[a, b], [b, c]]
     depths: Tensor  # [N] camera-space z
     radii: Tensor  # [N] int32 footprint radius in pixels (of the bounding circle)
-    extents: Tensor  # [N, 2] half-width and half-height of the footprint ellipse's bounding box, pixels
 
 
 def quat_to_rotmat(quats: Tensor) -> Tensor:
@@ -103,5 +102,4 @@ def project_gaussians(
         r0, r1 = cull_rows if cull_rows is not None else (0, height)
         visible &= (u + ext[:, 0] > 0) & (u - ext[:, 0] < width) & (v + ext[:, 1] > r0) & (v - ext[:, 1] < r1)
         radii = torch.where(visible, r, torch.zeros_like(r)).to(torch.int32)
-        ext = torch.where(visible[:, None], ext, torch.zeros_like(ext))
-    return Projection(means2d=torch.stack([u, v], dim=-1), conics=conics, depths=z, radii=radii, extents=ext)
+    return Projection(means2d=torch.stack([u, v], dim=-1), conics=conics, depths=z, radii=radii)
