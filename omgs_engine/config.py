@@ -88,7 +88,9 @@ class ClassicalTrackingConfig(_Cfg):
     final_ba_iterations: int = Field(20, ge=1)
     dense: bool = Field(True, description="dense pointmaps by plane-sweep stereo between keyframes")
     dense_depth_planes: int = Field(48, ge=8)
-    dense_downscale: int = Field(2, ge=1, description="dense stereo runs at 1/N resolution")
+    dense_downscale: int = Field(2, ge=1, description="dense stereo runs at 1/N resolution (at least)")
+    dense_max_side: int = Field(160, ge=16, description="dense stereo runs with its long side at most this many "
+                                "pixels (a larger factor than dense_downscale where the frames are bigger)")
     dense_max_angle_deg: float = Field(25.0, gt=0, description="stereo neighbours view within this angle")
     dense_min_baseline_deg: float = Field(1.0, gt=0, description="stereo neighbours' baseline subtends at least this")
 

@@ -128,6 +128,28 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     return make_pose(R, V @ rho)
 
 
+def se3_exp_batch(xi: np.ndarray) -> np.ndarray:
+    """[N, 6] (rho, phi) -> [N, 4, 4]; ``se3_exp`` row by row in one pass (series expansions below 1e-8 rad)."""
+    xi = np.asarray(xi, dtype=np.float64).reshape(-1, 6)
+    rho, phi = xi[:, :3], xi[:, 3:]
+    th = np.linalg.norm(phi, axis=1)
+    small = th < 1e-8
+    ts = np.where(small, 1.0, th)
+    W = np.zeros((len(xi), 3, 3))
+    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -phi[:, 2], phi[:, 1], -phi[:, 0]
+    W[:, 1, 0], W[:, 2, 0], W[:, 2, 1] = phi[:, 2], -phi[:, 1], phi[:, 0]
+    WW = W @ W
+    a = np.where(small, 1.0, np.sin(ts) / ts)[:, None, None]
+    b = np.where(small, 0.5, (1 - np.cos(ts)) / ts**2)[:, None, None]
+    c = np.where(small, 0.0, (ts - np.sin(ts)) / ts**3)[:, None, None]
+    eye = np.eye(3)
+    out = np.zeros((len(xi), 4, 4))
+    out[:, :3, :3] = eye + a * W + b * WW
+    out[:, :3, 3] = ((eye + b * W + c * WW) @ rho[:, :, None])[..., 0]
+    out[:, 3, 3] = 1.0
+    return out
+
+
 def is_valid_pose(T: np.ndarray, tol: float = 1e-3) -> bool:
     """Finite 4x4 whose upper-left block is a (scaled) rotation."""
     T = np.asarray(T, dtype=np.float64)

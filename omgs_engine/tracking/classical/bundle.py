@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ...lie import se3_exp
+from ...lie import se3_exp_batch
 from .geometry import orthonormalize, projection_jacobian_point, projection_jacobian_pose
 
 
@@ -33,11 +33,20 @@ def huber_cost(r: np.ndarray, delta: float) -> np.ndarray:
     return np.where(r <= delta, 0.5 * r * r, delta * (r - 0.5 * delta))
 
 
-def _scatter(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    """Sum rows of values [O, ...] into [n, ...] by index [O] (a faster np.add.at)."""
-    flat = values.reshape(len(values), -1)
-    out = np.stack([np.bincount(index, flat[:, k], minlength=n) for k in range(flat.shape[1])], 1)
-    return out.reshape((n,) + values.shape[1:])
+class _Scatter:
+    """Sums rows of values [O, ...] into [n, ...] by a fixed index [O] (the same index every iteration, so the
+    grouping is sorted out once: one ``np.add.reduceat`` per call instead of a bincount per column)."""
+
+    def __init__(self, index: np.ndarray, n: int):
+        self.order = np.argsort(index, kind="stable")
+        self.rows, self.starts = np.unique(index[self.order], return_index=True)
+        self.n = n
+
+    def __call__(self, values: np.ndarray) -> np.ndarray:
+        out = np.zeros((self.n,) + values.shape[1:])
+        if len(self.rows):
+            out[self.rows] = np.add.reduceat(values[self.order], self.starts, axis=0)
+        return out
 
 
 def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt_idx: np.ndarray, uv: np.ndarray,
@@ -57,10 +66,15 @@ def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt
     col[free] = np.arange(free.sum())
     nc = int(free.sum())
     fx, fy = K[0, 0], K[1, 1]
+    free_idx = np.flatnonzero(free)
+    scatter_pt = _Scatter(pt_idx, P)
+    obs_free = free[cam_idx]
+    ci, pj = col[cam_idx[obs_free]], pt_idx[obs_free]
+    scatter_cam = _Scatter(ci, nc)
 
     def residuals(ps: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         R, t = ps[cam_idx, :3, :3], ps[cam_idx, :3, 3]
-        p = np.einsum("nij,nj->ni", R, X[pt_idx]) + t
+        p = (R @ X[pt_idx][:, :, None])[..., 0] + t
         z = p[:, 2]
         valid = z > 1e-6
         zs = np.where(valid, z, 1.0)
@@ -83,43 +97,42 @@ def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt
         Jp = projection_jacobian_point(np.where(valid[:, None], p, [0, 0, 1.0]), fx, fy) @ poses[cam_idx, :3, :3]
         Jc = projection_jacobian_pose(np.where(valid[:, None], p, [0, 0, 1.0]), fx, fy)
         JpT_w = (Jp * w[:, None, None]).transpose(0, 2, 1)  # [O, 3, 2]
-        Hpp = _scatter(pt_idx, JpT_w @ Jp, P)  # [P, 3, 3]
-        bp = _scatter(pt_idx, (JpT_w @ r[:, :, None])[..., 0], P)  # [P, 3]
-        obs_free = free[cam_idx]
+        Hpp = scatter_pt(JpT_w @ Jp)  # [P, 3, 3]
+        bp = scatter_pt((JpT_w @ r[:, :, None])[..., 0])  # [P, 3]
         Hcc = np.zeros((6 * nc, 6 * nc))
         bc = np.zeros(6 * nc)
         Hcp = np.zeros((nc, 6, P, 3))
         if nc:
-            ci, pj = col[cam_idx[obs_free]], pt_idx[obs_free]
             JcT_w = (Jc[obs_free] * w[obs_free, None, None]).transpose(0, 2, 1)  # [F, 6, 2]
-            hcc = _scatter(ci, JcT_w @ Jc[obs_free], nc)  # [nc, 6, 6]
+            hcc = scatter_cam(JcT_w @ Jc[obs_free])  # [nc, 6, 6]
             for c in range(nc):
                 Hcc[6 * c: 6 * c + 6, 6 * c: 6 * c + 6] = hcc[c]
-            bc = _scatter(ci, (JcT_w @ r[obs_free, :, None])[..., 0], nc).reshape(-1)
+            bc = scatter_cam((JcT_w @ r[obs_free, :, None])[..., 0]).reshape(-1)
             # one observation per (camera, point) pair, so plain assignment accumulates nothing twice
             Hcp[ci, :, pj] = JcT_w @ Jp[obs_free]
-        Hcp = Hcp.reshape(6 * nc, P, 3)
+        Hcp_p = Hcp.reshape(6 * nc, P, 3).transpose(1, 0, 2)  # [P, 6C, 3], for the batched products
+        Hcp_flat = Hcp.reshape(6 * nc, 3 * P)
         improved = False
         for _ in range(6):
-            Hpp_d = Hpp + lam * (np.einsum("nii->ni", Hpp)[:, :, None] * np.eye(3) + 1e-9 * np.eye(3))
+            Hpp_d = Hpp + lam * (np.diagonal(Hpp, axis1=1, axis2=2)[:, :, None] * np.eye(3) + 1e-9 * np.eye(3))
             Hpp_inv = np.linalg.inv(Hpp_d)
             if nc:
                 A = Hcc + lam * np.diag(np.diag(Hcc)) + 1e-9 * np.eye(6 * nc)
-                W = np.einsum("apk,pkl->apl", Hcp, Hpp_inv)  # Hcp Hpp^-1, [6C, P, 3]
-                S = A - W.reshape(6 * nc, -1) @ Hcp.reshape(6 * nc, -1).T
-                g = bc - W.reshape(6 * nc, -1) @ bp.reshape(-1)
+                W = (Hcp_p @ Hpp_inv).transpose(1, 0, 2).reshape(6 * nc, -1)  # Hcp Hpp^-1, [6C, 3P]
+                S = A - W @ Hcp_flat.T
+                g = bc - W @ bp.reshape(-1)
                 try:
                     dc = -np.linalg.solve(S, g)
                 except np.linalg.LinAlgError:
                     lam *= 10
                     continue
-                dX = -np.einsum("pkl,pl->pk", Hpp_inv, bp + (dc @ Hcp.reshape(6 * nc, -1)).reshape(P, 3))
+                dX = -(Hpp_inv @ (bp + (dc @ Hcp_flat).reshape(P, 3))[:, :, None])[..., 0]
             else:
                 dc = np.zeros(0)
-                dX = -np.einsum("pkl,pl->pk", Hpp_inv, bp)
+                dX = -(Hpp_inv @ bp[:, :, None])[..., 0]
             new_poses = poses.copy()
-            for c in np.flatnonzero(free):
-                new_poses[c] = orthonormalize(se3_exp(dc[6 * col[c]: 6 * col[c] + 6]) @ poses[c])
+            if nc:
+                new_poses[free_idx] = orthonormalize(se3_exp_batch(dc.reshape(nc, 6)) @ poses[free_idx])
             new_points = points + dX
             nxt = cost(new_poses, new_points)
             if nxt < cur:

@@ -871,7 +871,8 @@ class ClassicalFrontend:
             if nbrs:
                 T_wk = poses[kid]
                 depth, conf = dense_depth(snap["gray"], [(snap["grays"][n], inv_pose(poses[n]) @ T_wk) for n in nbrs],
-                                          self.K, z, self.cfg.dense_downscale, self.cfg.dense_depth_planes)
+                                          self.K, z, self.cfg.dense_downscale, self.cfg.dense_depth_planes,
+                                          self.cfg.dense_max_side)
         return build_pointmap(depth, conf, uv, z, self.K)
 
     def _stereo_neighbours(self, kid: int, cands: list[int], poses: dict[int, np.ndarray],

@@ -15,11 +15,15 @@ from ...lie import hat, se3_exp
 
 
 def orthonormalize(T: np.ndarray) -> np.ndarray:
-    """The nearest SE(3) [4, 4] to T (rotation block projected onto SO(3) by SVD); stops round-off from compounding."""
-    U, _, Vt = np.linalg.svd(T[:3, :3])
-    out = np.eye(4)
-    out[:3, :3] = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-    out[:3, 3] = T[:3, 3]
+    """The nearest SE(3) [..., 4, 4] to T (rotation block projected onto SO(3) by SVD); stops round-off from
+    compounding."""
+    U, _, Vt = np.linalg.svd(T[..., :3, :3])
+    D = np.ones(U.shape[:-1])
+    D[..., 2] = np.sign(np.linalg.det(U @ Vt))
+    out = np.zeros(T.shape)
+    out[..., :3, :3] = (U * D[..., None, :]) @ Vt
+    out[..., :3, 3] = T[..., :3, 3]
+    out[..., 3, 3] = 1.0
     return out
 
 
@@ -198,10 +202,17 @@ def refine_pose(T_cw: np.ndarray, X: np.ndarray, uv: np.ndarray, K: np.ndarray, 
 
 
 def projection_jacobian_pose(p: np.ndarray, fx: float, fy: float) -> np.ndarray:
-    """d(pixel)/d(delta) [N, 2, 6] at camera-frame points p [N, 3] for the left perturbation exp(delta) T_cw."""
-    dpi = projection_jacobian_point(p, fx, fy)  # [N, 2, 3]
-    dp = np.concatenate([np.broadcast_to(np.eye(3), (len(p), 3, 3)), -hat_batch(p)], axis=2)  # [N, 3, 6]
-    return dpi @ dp
+    """d(pixel)/d(delta) [N, 2, 6] at camera-frame points p [N, 3] for the left perturbation exp(delta) T_cw.
+
+    The product d(pi)/d(p) [I | -hat(p)] written out entry by entry."""
+    x, y, iz = p[:, 0], p[:, 1], 1.0 / p[:, 2]
+    xz, yz = x * iz, y * iz
+    J = np.empty((len(p), 2, 6))
+    J[:, 0, 0], J[:, 0, 1], J[:, 0, 2] = fx * iz, 0.0, -fx * xz * iz
+    J[:, 0, 3], J[:, 0, 4], J[:, 0, 5] = -fx * xz * yz, fx * (1.0 + xz * xz), -fx * yz
+    J[:, 1, 0], J[:, 1, 1], J[:, 1, 2] = 0.0, fy * iz, -fy * yz * iz
+    J[:, 1, 3], J[:, 1, 4], J[:, 1, 5] = -fy * (1.0 + yz * yz), fy * xz * yz, fy * xz
+    return J
 
 
 def projection_jacobian_point(p: np.ndarray, fx: float, fy: float) -> np.ndarray:

@@ -21,14 +21,18 @@ def unproject_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 def dense_depth(gray: np.ndarray, neighbours: list[tuple[np.ndarray, np.ndarray]], K: np.ndarray,
-                sparse_depth: np.ndarray, downscale: int, planes: int) -> tuple[np.ndarray, np.ndarray]:
+                sparse_depth: np.ndarray, downscale: float, planes: int,
+                max_side: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Plane-sweep depth of a keyframe at full tracking resolution -> (depth [H, W], confidence [H, W]).
 
     gray: [H, W] uint8 keyframe image. neighbours: (gray [H, W] uint8, T_nk [4, 4] keyframe camera -> neighbour camera)
     in the map's metric. sparse_depth: [M] depths of the keyframe's map points (they bound the sweep range). The sweep
-    runs at 1/downscale and its depth is brought back with nearest-neighbour upsampling.
+    runs at 1/downscale, or smaller where that leaves the long side above ``max_side`` pixels, and its depth is
+    brought back with nearest-neighbour upsampling.
     """
     h, w = gray.shape
+    if max_side is not None:
+        downscale = max(downscale, max(h, w) / max_side)
     if len(sparse_depth) < 10 or not neighbours:
         return np.zeros((h, w), np.float32), np.zeros((h, w), np.float32)
     d_lo, d_hi = np.percentile(sparse_depth, [2, 98])
