@@ -10,6 +10,8 @@ Conventions:
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -24,11 +26,11 @@ def hat(w: np.ndarray) -> np.ndarray:
 def so3_exp(w: np.ndarray) -> np.ndarray:
     """Rodrigues: [3] axis-angle -> [3, 3] rotation."""
     w = np.asarray(w, dtype=np.float64)
-    th = np.linalg.norm(w)
+    th = math.sqrt(float(w @ w))
     W = hat(w)
     if th < 1e-8:
         return np.eye(3) + W + 0.5 * W @ W
-    return np.eye(3) + np.sin(th) / th * W + (1 - np.cos(th)) / th**2 * W @ W
+    return np.eye(3) + math.sin(th) / th * W + (1 - math.cos(th)) / th**2 * W @ W
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
@@ -116,16 +118,20 @@ def sim3_scale(T: np.ndarray) -> float:
 
 
 def se3_exp(xi: np.ndarray) -> np.ndarray:
-    """[6] (rho, phi) -> 4x4."""
-    rho, phi = np.asarray(xi[:3], float), np.asarray(xi[3:6], float)
-    R = so3_exp(phi)
-    th = np.linalg.norm(phi)
+    """[6] (rho, phi) -> 4x4 (scalar arithmetic on the angle: this runs in every Gauss-Newton step)."""
+    xi = np.asarray(xi, dtype=np.float64)
+    rho, phi = xi[:3], xi[3:6]
+    th = math.sqrt(float(phi @ phi))
     W = hat(phi)
+    WW = W @ W
     if th < 1e-8:
-        V = np.eye(3) + 0.5 * W
+        a, b, c = 1.0, 0.5, 0.0
     else:
-        V = np.eye(3) + (1 - np.cos(th)) / th**2 * W + (th - np.sin(th)) / th**3 * W @ W
-    return make_pose(R, V @ rho)
+        a, b, c = math.sin(th) / th, (1 - math.cos(th)) / th**2, (th - math.sin(th)) / th**3
+    T = np.eye(4)
+    T[:3, :3] += a * W + b * WW
+    T[:3, 3] = rho + (b * W + c * WW) @ rho
+    return T
 
 
 def se3_exp_batch(xi: np.ndarray) -> np.ndarray:

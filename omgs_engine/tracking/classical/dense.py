@@ -15,6 +15,7 @@ and a pixel keeps its depth only when it passes:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -47,10 +48,11 @@ def _box(x: np.ndarray, k: int) -> np.ndarray:
 
 
 def sweep_costs(ref: np.ndarray, sources: list[tuple[np.ndarray, np.ndarray]], K: np.ndarray, depths: np.ndarray,
-                window: int) -> tuple[np.ndarray, np.ndarray]:
+                window: int, between_planes: Callable[[], object] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Aggregated cost volume [D, H, W] (1 - ZNCC, averaged over the sources that see the pixel) and coverage [D, H, W].
 
     ref: [H, W] float32 gray. sources: (gray [H, W] float32, T_sr [4, 4]) pairs. depths: [D] plane depths.
+    ``between_planes`` is called before each plane (a background caller can wait there while more urgent work runs).
     """
     h, w = ref.shape
     mr = _box(ref, window)
@@ -61,6 +63,8 @@ def sweep_costs(ref: np.ndarray, sources: list[tuple[np.ndarray, np.ndarray]], K
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
     for src, T_sr in sources:
         for i, d in enumerate(depths):
+            if between_planes is not None:
+                between_planes()
             H = plane_homography(K, T_sr, float(d))
             ws = cv2.warpPerspective(src, H, (w, h), flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
             valid = cv2.warpPerspective(ones, H, (w, h), flags=flags, borderMode=cv2.BORDER_CONSTANT,
@@ -90,7 +94,8 @@ def _winner(cost: np.ndarray, inv_depths: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 def plane_sweep_depth(ref: np.ndarray, sources: list[tuple[np.ndarray, np.ndarray]], K: np.ndarray, d_min: float,
-                      d_max: float, params: SweepParams | None = None) -> tuple[np.ndarray, np.ndarray]:
+                      d_max: float, params: SweepParams | None = None,
+                      between_planes: Callable[[], object] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Dense depth of the reference view with its checks -> (depth [H, W] float32, confidence [H, W] in [0, 1]).
 
     ref / sources: [H, W] uint8 or float gray images at the same size as K describes; sources carry T_sr [4, 4]
@@ -106,7 +111,7 @@ def plane_sweep_depth(ref: np.ndarray, sources: list[tuple[np.ndarray, np.ndarra
     h, w = ref_f.shape
     inv_depths = np.linspace(1.0 / d_max, 1.0 / d_min, params.planes)
     depths = 1.0 / inv_depths
-    cost, count = sweep_costs(ref_f, srcs, K, depths, params.window)
+    cost, count = sweep_costs(ref_f, srcs, K, depths, params.window, between_planes)
     inv, c0, best = _winner(cost, inv_depths)
     depth = (1.0 / inv).astype(np.float32)
 
@@ -124,7 +129,7 @@ def plane_sweep_depth(ref: np.ndarray, sources: list[tuple[np.ndarray, np.ndarra
     src0, T_sr0 = srcs[0]
     T_rs0 = np.linalg.inv(T_sr0)
     inv_b_planes = np.linspace(1.0 / (1.25 * d_max), 1.0 / (0.8 * d_min), params.planes)  # a margin for the baseline
-    cost_b, _ = sweep_costs(src0, [(ref_f, T_rs0)], K, 1.0 / inv_b_planes, params.window)
+    cost_b, _ = sweep_costs(src0, [(ref_f, T_rs0)], K, 1.0 / inv_b_planes, params.window, between_planes)
     inv_b, _, _ = _winner(cost_b, inv_b_planes)
     ok &= lr_consistent(depth, 1.0 / inv_b, K, T_sr0, params.lr_tolerance)
 

@@ -79,6 +79,10 @@ class ClassicalFrontend:
         # track() runs in the caller's thread while readers (trajectory, keyframes, checkpoints) may come from others
         self._lock = threading.RLock()
         self._pending_ba: tuple[dict[str, Any] | None, Future, int] | None = None
+        # set while no bundle adjustment runs: the plane sweep waits on it between planes, so the adjustment that the
+        # next frame waits for has the cores (the sweep's results do not change, only when it computes them)
+        self._ba_idle = threading.Event()
+        self._ba_idle.set()
         self._reset()
 
     # ------------------------------------------------------------------------------------------------ state
@@ -248,9 +252,13 @@ class ClassicalFrontend:
         self._pending_moved.update(moved)
 
     def _background_ba(self, problem: dict[str, Any] | None, gray: np.ndarray):
-        with self._blas_limit():
-            res = self._solve_ba(problem) if problem is not None else None
-        uv_orb, desc = self._bg_orb.detect(gray)
+        self._ba_idle.clear()
+        try:
+            with self._blas_limit():
+                res = self._solve_ba(problem) if problem is not None else None
+            uv_orb, desc = self._bg_orb.detect(gray)
+        finally:
+            self._ba_idle.set()
         return res, uv_orb, desc
 
     # ------------------------------------------------------------------------------------------------ input
@@ -872,7 +880,7 @@ class ClassicalFrontend:
                 T_wk = poses[kid]
                 depth, conf = dense_depth(snap["gray"], [(snap["grays"][n], inv_pose(poses[n]) @ T_wk) for n in nbrs],
                                           self.K, z, self.cfg.dense_downscale, self.cfg.dense_depth_planes,
-                                          self.cfg.dense_max_side)
+                                          self.cfg.dense_max_side, self._ba_idle.wait)
         return build_pointmap(depth, conf, uv, z, self.K)
 
     def _stereo_neighbours(self, kid: int, cands: list[int], poses: dict[int, np.ndarray],

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import cv2
 import numpy as np
 
@@ -22,7 +24,8 @@ def unproject_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 def dense_depth(gray: np.ndarray, neighbours: list[tuple[np.ndarray, np.ndarray]], K: np.ndarray,
                 sparse_depth: np.ndarray, downscale: float, planes: int,
-                max_side: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+                max_side: int | None = None,
+                between_planes: Callable[[], object] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Plane-sweep depth of a keyframe at full tracking resolution -> (depth [H, W], confidence [H, W]).
 
     gray: [H, W] uint8 keyframe image. neighbours: (gray [H, W] uint8, T_nk [4, 4] keyframe camera -> neighbour camera)
@@ -46,7 +49,7 @@ def dense_depth(gray: np.ndarray, neighbours: list[tuple[np.ndarray, np.ndarray]
     Ks[1, 2] = (K[1, 2] + 0.5) * hs / h - 0.5
     small = lambda g: cv2.resize(g, (ws, hs), interpolation=cv2.INTER_AREA)
     depth, conf = plane_sweep_depth(small(gray), [(small(g), T) for g, T in neighbours], Ks, d_min, d_max,
-                                    SweepParams(planes=planes))
+                                    SweepParams(planes=planes), between_planes)
     depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
     conf = cv2.resize(conf, (w, h), interpolation=cv2.INTER_NEAREST)
     return depth, conf * DENSE_CONFIDENCE_SCALE
