@@ -62,3 +62,14 @@ def test_sim3_exp_is_a_retraction():
     xi2 = torch.tensor([0.1, 0.2, 0.3, 0.0, 0.0, 0.0, math.log(2.0)], dtype=torch.float64)
     T2 = lie.sim3_exp_t(xi2)
     assert abs(torch.linalg.det(T2[:3, :3]).item() - 8.0) < 1e-9
+
+
+def test_se3_exp_batch_equals_row_by_row(rng):
+    xi = rng.normal(size=(6, 6)) * 0.4
+    xi[0, 3:] = 0.0  # pure translation
+    xi[1, 3:] = 1e-10  # below the series threshold
+    batch = lie.se3_exp_batch(xi)
+    for x, T in zip(xi, batch):
+        np.testing.assert_allclose(T, lie.se3_exp(x), atol=1e-15)
+    np.testing.assert_allclose(batch[0, :3, 3], xi[0, :3], atol=0)  # no rotation: the translation is rho
+    np.testing.assert_allclose(lie.se3_exp_t(torch.tensor(xi[2])).numpy(), batch[2], atol=1e-12)

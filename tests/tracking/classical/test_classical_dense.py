@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from omgs_engine.lie import make_pose
-from omgs_engine.tracking.classical.dense import lr_consistent, plane_homography, plane_sweep_depth
+from omgs_engine.tracking.classical.dense import lr_consistent, plane_homography, plane_sweep_depth, sweep_costs
 from omgs_engine.tracking.classical.geometry import project
-from omgs_engine.tracking.classical.pointmap import build_pointmap, unproject_depth
+from omgs_engine.tracking.classical.pointmap import build_pointmap, dense_depth, unproject_depth
 
 K = np.array([[150.0, 0, 80], [0, 150.0, 60], [0, 0, 1]])
 
@@ -76,3 +76,41 @@ def test_pointmap_sparse_overrides_dense():
     assert c[1, 2] == 1.0 and pts[1, 2, 2] == 3.0
     assert c[0, 0] == 0 and c[3, 4] == pytest.approx(0.4)
     np.testing.assert_allclose(unproject_depth(np.full((1, 1), 2.0, np.float32), np.eye(3))[0, 0], [0, 0, 2])
+
+
+def test_between_planes_hook_runs_before_every_plane_and_changes_nothing(rng):
+    ref, src, T_sr = _pair(rng)
+    depths = 1.0 / np.linspace(1 / 6.0, 1 / 1.5, 12)
+    calls = []
+    plain = sweep_costs(ref.astype(np.float32), [(src.astype(np.float32), T_sr)], K, depths, 7)
+    hooked = sweep_costs(ref.astype(np.float32), [(src.astype(np.float32), T_sr)], K, depths, 7,
+                         lambda: calls.append(1))
+    assert len(calls) == len(depths)
+    for a, b in zip(plain, hooked):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_dense_depth_sweeps_at_most_max_side(rng, monkeypatch):
+    """A 640x480 keyframe with downscale 2 and max_side 160 sweeps at 160x120 and answers at 640x480."""
+    import omgs_engine.tracking.classical.pointmap as pm
+
+    seen = []
+    real = pm.plane_sweep_depth
+
+    def spy(ref, sources, Ks, *args, **kwargs):
+        seen.append((ref.shape, Ks[0, 0]))
+        return real(ref, sources, Ks, *args, **kwargs)
+
+    monkeypatch.setattr(pm, "plane_sweep_depth", spy)
+    ref, src, T_sr = _pair(rng)
+    big = lambda g: cv2.resize(g, (640, 480), interpolation=cv2.INTER_CUBIC)
+    K4 = K.copy()
+    K4[:2] *= 4.0
+    sparse = np.full(50, 3.0)
+    depth, conf = dense_depth(big(ref), [(big(src), T_sr)], K4, sparse, 2, 24, max_side=160)
+    assert seen[-1][0] == (120, 160) and seen[-1][1] == pytest.approx(K4[0, 0] / 4)
+    assert depth.shape == (480, 640) and conf.shape == (480, 640)
+    valid = conf > 0
+    assert valid.mean() > 0.3 and np.median(np.abs(depth[valid] - 3.0) / 3.0) < 0.02
+    dense_depth(big(ref), [(big(src), T_sr)], K4, sparse, 2, 24)  # no cap: 1/2 of the input
+    assert seen[-1][0] == (240, 320)

@@ -5,13 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from omgs_engine.lie import make_pose, so3_exp, so3_log
+from omgs_engine.lie import hat, make_pose, se3_exp, so3_exp, so3_log
 from omgs_engine.tracking.classical.geometry import (
     bearings,
     check_triangulated,
     orthonormalize,
     parallax_deg,
     project,
+    projection_jacobian_point,
+    projection_jacobian_pose,
     refine_pose,
     rotation_between,
     solve_pnp,
@@ -140,3 +142,28 @@ def test_refine_pose_with_rays_at_infinity(rng):
     assert inl.all()
     assert np.degrees(np.linalg.norm(so3_log(T[:3, :3].T @ T_true[:3, :3]))) < 0.01
     np.testing.assert_allclose(T[:3, 3], T_true[:3, 3], atol=1e-4)
+
+
+def test_orthonormalize_batches(rng):
+    T = np.stack([make_pose(so3_exp(rng.normal(size=3)), rng.normal(size=3)) for _ in range(4)])
+    T[:, :3, :3] += rng.normal(size=(4, 3, 3)) * 1e-3
+    batch = orthonormalize(T)
+    for Ti, Bi in zip(T, batch):
+        np.testing.assert_allclose(orthonormalize(Ti), Bi, atol=1e-15)
+        assert abs(np.linalg.det(Bi[:3, :3]) - 1) < 1e-12 and (Bi[3] == [0, 0, 0, 1]).all()
+
+
+def test_pose_jacobian_is_the_chain_rule_and_matches_finite_differences(rng):
+    p = np.c_[rng.normal(size=(20, 2)), rng.uniform(1.0, 4.0, 20)]
+    J = projection_jacobian_pose(p, 300.0, 280.0)
+    chain = projection_jacobian_point(p, 300.0, 280.0) @ np.concatenate(
+        [np.broadcast_to(np.eye(3), (20, 3, 3)), -np.stack([hat(q) for q in p])], axis=2)
+    np.testing.assert_allclose(J, chain, atol=1e-9)
+    Kp = np.array([[300.0, 0, 0], [0, 280.0, 0], [0, 0, 1]])
+    eps = 1e-6
+    for k in range(6):  # left perturbation exp(delta) acting on the camera-frame point
+        d = np.zeros(6)
+        d[k] = eps
+        plus, _ = project(se3_exp(d), p, Kp)
+        minus, _ = project(se3_exp(-d), p, Kp)
+        np.testing.assert_allclose((plus - minus) / (2 * eps), J[:, :, k], rtol=1e-5, atol=1e-4)
