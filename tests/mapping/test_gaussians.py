@@ -121,7 +121,7 @@ def test_snapshot_is_detached_copy():
     s = g.snapshot()
     with torch.no_grad():
         g.means.add_(1.0)
-    assert not s.means.requires_grad and float((g.means - s.means).abs().min()) == pytest.approx(1.0)
+    assert not s.means.requires_grad and float((g.means.detach() - s.means).abs().min()) == pytest.approx(1.0)
 
 
 def test_render_pose_gradient_through_T_wc():
