@@ -41,7 +41,7 @@ def test_rgb_loss_formula_and_gradient():
     b = torch.rand(16, 16, 3, generator=torch.Generator().manual_seed(2))
     l = rgb_loss(a, b, 0.2)
     ref = 0.8 * (a - b).abs().mean() + 0.2 * (1 - ssim(a, b))
-    assert float(l) == pytest.approx(float(ref))
+    assert l.item() == pytest.approx(ref.item())
     l.backward()
     assert torch.isfinite(a.grad).all()
     assert psnr(b, b) == float("inf") and psnr(torch.zeros(2, 2), torch.full((2, 2), 0.1)) == pytest.approx(20.0)
