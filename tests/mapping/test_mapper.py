@@ -62,7 +62,7 @@ def test_mapper_fits_a_plane():
     after = m.render_view(v0, features=False).color.detach()
     assert psnr(after, v0.image) > psnr(before, v0.image) + 1.0
     held = m.render_view(MapView(99, "keyframe", v0.image, T1, INTR), features=False)  # no exposure for unknown views
-    assert held.color.shape == (24, 32, 3) and float(held.alpha.mean()) > 0.5
+    assert held.color.shape == (24, 32, 3) and float(held.alpha.detach().mean()) > 0.5
 
 
 def test_first_keyframe_fixes_the_colour_gauge_and_later_views_learn_their_exposure():
