@@ -74,7 +74,7 @@ def test_first_keyframe_fixes_the_colour_gauge_and_later_views_learn_their_expos
     m.add_keyframe(dark)
     assert 0 not in m.exposure and 1 in m.exposure  # no free global scale shared by the map and every view
     m.optimize()
-    a = float(m.exposure[1][0])
+    a = m.exposure[1][0].item()
     assert -0.6 < a < -0.1  # log 0.7 = -0.36: the darkening went into view 1's exposure, not into the map colours
     base = m.render_view(m.views[0], features=False).color.detach()
     assert psnr(base, m.views[0].image) > 25  # the map keeps keyframe 0's colours
@@ -128,7 +128,7 @@ def test_extra_loss_is_optimised_without_the_mapper_knowing_it():
     assert isinstance(loss, ExtraLoss)
     m.add_loss(loss)
     m.optimize()
-    assert loss.calls == 5 and float(loss.w) > 1.2  # moved toward 3 at lr 0.1
+    assert loss.calls == 5 and loss.w.item() > 1.2  # moved toward 3 at lr 0.1
 
 
 def test_state_dict_round_trip():
