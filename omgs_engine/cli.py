@@ -101,6 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="subset of settings to run (default: full and the five ablations; no_scale_gate, the full "
                    "model with one feature at every scale level, and fixed_scale_gate, gates kept at their prior, "
                    "run only when named)")
+    p.add_argument("--segmenter", choices=["graph", "graph_depth"], default="graph",
+                   help="mask generator (graph_depth: superpixels joined by the keyframe's depth)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--frames", type=int, default=None,
                    help="synthetic frames (default 48; the other defaults are listed in omgs_engine/bench/semantics.py)")

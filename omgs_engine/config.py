@@ -224,7 +224,9 @@ class SemanticsConfig(_Cfg):
     weight_rgb: float = Field(1.0, ge=0)
     weight_corr: float = Field(0.05, ge=0)
     weight_lang: float = Field(0.05, ge=0)
-    segmenter: Literal["graph", "sam"] = Field("graph", description="graph: CPU multi-scale stand-in for SAM")
+    segmenter: Literal["graph", "graph_depth", "sam"] = Field("graph", description="graph: CPU multi-scale stand-in "
+                                                              "for SAM; graph_depth: the same with the keyframe's "
+                                                              "depth joining superpixels into surfaces and objects")
     sam_path: str | None = Field(None, description="local folder of a transformers SAM model")
     sam_points_per_side: int = Field(32, ge=1)
     sam_pred_iou_thresh: float = 0.88

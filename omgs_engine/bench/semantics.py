@@ -65,12 +65,14 @@ class CachedSegmenter:
     def __init__(self, segmenter):
         self.inner = segmenter
         self.name = segmenter.name
+        self.uses_depth = bool(getattr(segmenter, "uses_depth", False))
         self._cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
 
-    def __call__(self, image: np.ndarray):
-        key = image.tobytes()
+    def __call__(self, image: np.ndarray, **geometry):
+        key = image.tobytes() + b"".join(np.asarray(v).tobytes() for k, v in sorted(geometry.items())
+                                         if isinstance(v, np.ndarray))
         if key not in self._cache:
-            self._cache[key] = self.inner(image)
+            self._cache[key] = self.inner(image, **geometry)
         return self._cache[key]
 
 
@@ -220,7 +222,7 @@ def print_summary(summary: dict) -> None:
 
 
 def cmd_bench_semantics(args: argparse.Namespace) -> int:
-    from ..semantics.segmenters import GraphSegmenter
+    from ..semantics.segmenters import DepthGraphSegmenter, GraphSegmenter
 
     for k, v in DEFAULTS.items():
         if getattr(args, k, None) is None:
@@ -240,7 +242,8 @@ def cmd_bench_semantics(args: argparse.Namespace) -> int:
         seq = build_scene(seed, args.frames, args.width, args.height, args.n_objects)
         kf_indices = list(range(0, len(seq), args.kf_every))
         eval_indices = [i + args.kf_every // 2 for i in kf_indices if i + args.kf_every // 2 < len(seq)]
-        segmenter = CachedSegmenter(GraphSegmenter(min_area=args.min_mask_area))
+        seg_cls = DepthGraphSegmenter if getattr(args, "segmenter", "graph") == "graph_depth" else GraphSegmenter
+        segmenter = CachedSegmenter(seg_cls(min_area=args.min_mask_area))
         for name in names:
             row = {"seed": seed, **run_setting(name, seq, kf_indices, eval_indices, segmenter, args)}
             rows.append(row)
@@ -259,6 +262,7 @@ def cmd_bench_semantics(args: argparse.Namespace) -> int:
                                      "ref_area": args.oracle_ref_area, "part_bias": args.oracle_part_bias,
                                      "part_floor": args.oracle_part_floor},
                           "scene": {"width": args.width, "height": args.height, "min_mask_area": args.min_mask_area},
+                          "segmenter": getattr(args, "segmenter", "graph"),
                           "scale_level_spacing": getattr(args, "scale_level_spacing", None) or "config default"}),
               flush=True)
     else:

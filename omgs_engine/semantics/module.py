@@ -133,7 +133,10 @@ class SemanticModule:
             if instances is not None:
                 instances = resize_image(instances.astype(np.int32), k.width, k.height, "nearest")
             intrinsics = k
-        masks, _ = self.segmenter(image)
+        if getattr(self.segmenter, "uses_depth", False):
+            masks, _ = self.segmenter(image, depth=depth, intrinsics=intrinsics)
+        else:
+            masks, _ = self.segmenter(image)
         sizes = mask_sizes(masks, depth, intrinsics) * float(world_scale)
         ok = np.isfinite(sizes)
         masks, sizes = masks[ok], sizes[ok]

@@ -230,6 +230,142 @@ def hierarchical_merge(features: np.ndarray, labels: np.ndarray, thresholds: tup
     return out
 
 
+class DepthGraphSegmenter(GraphSegmenter):
+    """The graph stand-in for SAM with the keyframe's depth: whole surfaces and whole objects by geometry.
+
+    Colour fragments of textured surfaces are what SAM does not give and what the contrastive loss cannot use. With a
+    depth map, the finest Felzenszwalb partition's regions are joined on their adjacency graph by 3D geometry, in the
+    manner of locally convex connected patches (Stein et al., CVPR 2014): two adjacent regions are *continuous* when
+    the 3D gap between facing boundary pixels is, in the median, under ``max_step_ratio`` times the local sampling
+    step (the mean 3D distance between neighbouring pixels of the same region), *smooth* when their mean normals differ by less than ``smooth_deg``, and *convex* when
+    (n_i - n_j) . (c_i - c_j) > 0 for normals n (towards the camera) and centroids c. Two partitions result:
+    surfaces (continuous and smooth) and objects (continuous and smooth or convex: an object's faces meet at convex
+    edges, an object and the floor or wall it stands on at a concave one). Their regions are the masks, with the
+    parent class's filters (smallest area, near-duplicate suppression) and scores. Regions with too little depth are
+    not joined. Without depth, or with depth on less than ``min_depth_coverage`` of the image (the classical
+    frontend's sparse pointmaps), it answers exactly as :class:`GraphSegmenter`.
+    """
+
+    name = "graph + depth (CPU multi-scale stand-in for SAM: colour superpixels joined by 3D geometry)"
+    uses_depth = True
+
+    def __init__(self, *args, max_step_ratio: float = 3.0, smooth_deg: float = 20.0,
+                 min_depth_coverage: float = 0.5, **kwargs):
+        super().__init__(*args, **kwargs)
+        if not (max_step_ratio > 0 and 0 < smooth_deg < 90 and 0 <= min_depth_coverage <= 1):
+            raise ValueError(f"bad geometry thresholds: max_step_ratio={max_step_ratio}, smooth_deg={smooth_deg}, "
+                             f"min_depth_coverage={min_depth_coverage}")
+        self.max_step_ratio, self.smooth_deg = float(max_step_ratio), float(smooth_deg)
+        self.min_depth_coverage = float(min_depth_coverage)
+
+    def __call__(self, image: np.ndarray, depth: np.ndarray | None = None,
+                 intrinsics=None) -> tuple[np.ndarray, np.ndarray]:
+        check_image(image)
+        h, w = image.shape[:2]
+        if depth is None or intrinsics is None or (np.asarray(depth) > 0).mean() < self.min_depth_coverage:
+            return super().__call__(image)
+        depth = np.asarray(depth, dtype=np.float64)
+        if depth.shape != (h, w) or (intrinsics.width, intrinsics.height) != (w, h):
+            raise ValueError(f"depth {depth.shape} / intrinsics {intrinsics.width}x{intrinsics.height} do not match "
+                             f"the image {w}x{h}")
+        from skimage.color import rgb2lab
+        from skimage.segmentation import felzenszwalb
+
+        size_factor = max(h, w) / 160.0
+        min_px = max(4, round(self.min_area * h * w))
+        fine = felzenszwalb(image, scale=self.scales[0] * size_factor, sigma=self.sigma, min_size=max(4, min_px // 2))
+        partitions = geometric_partitions(fine, depth, intrinsics.K, self.max_step_ratio, self.smooth_deg)
+        masks = [m for labels in partitions for m in (labels == r for r in np.unique(labels))
+                 if min_px <= m.sum() < h * w]
+        if not masks:
+            return np.zeros((0, h, w), dtype=bool), np.zeros(0, dtype=np.float32)
+        lab = rgb2lab(image)
+        stack = np.stack(masks)
+        scores = np.array([np.exp(-lab[m][:, 1:].std(axis=0).mean() / 10.0) for m in stack], dtype=np.float32)
+        keep = mask_nms(torch.from_numpy(stack), torch.from_numpy(scores), self.dedup_iou)[: self.max_masks].numpy()
+        keep = np.sort(keep)
+        return stack[keep], scores[keep]
+
+
+def geometric_partitions(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, max_step_ratio: float,
+                         smooth_deg: float) -> list[np.ndarray]:
+    """Regions of ``labels`` [H, W] joined by geometry -> [surfaces, objects] label images (see
+    :class:`DepthGraphSegmenter`). depth [H, W] (0 = none), K [3, 3] the pinhole intrinsics."""
+    h, w = labels.shape
+    _, inv = np.unique(labels, return_inverse=True)
+    inv = inv.reshape(h, w)
+    n = int(inv.max()) + 1
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    valid = depth > 0
+    pts = rays * depth[..., None]
+    flat, vf = inv.ravel(), valid.ravel()
+    cnt = np.bincount(flat[vf], minlength=n).astype(np.float64)
+    has = cnt >= np.maximum(4, 0.5 * np.bincount(flat, minlength=n))  # at least half the region carries depth
+    # per region: centroid and the plane fitted to its points (normal = least-variance direction of their scatter),
+    # turned towards the camera; a fit over the region's own points does not mix in the surfaces around it
+    Pv, fv = pts.reshape(-1, 3)[vf], flat[vf]
+    cen = np.stack([np.bincount(fv, Pv[:, c], minlength=n) for c in range(3)], 1) / np.maximum(cnt, 1)[:, None]
+    d = Pv - cen[fv]
+    cov = np.stack([np.bincount(fv, d[:, i] * d[:, j], minlength=n) for i in range(3) for j in range(3)], 1)
+    cov = cov.reshape(n, 3, 3) / np.maximum(cnt, 1)[:, None, None] + 1e-12 * np.eye(3)
+    nor = np.linalg.eigh(cov)[1][:, :, 0]
+    nor[(nor * cen).sum(1) > 0] *= -1
+    # boundary pixel pairs (4-neighbours in different regions, both with depth)
+    a = np.concatenate([inv[:, :-1].ravel(), inv[:-1, :].ravel()])
+    b = np.concatenate([inv[:, 1:].ravel(), inv[1:, :].ravel()])
+    idx = np.arange(h * w).reshape(h, w)
+    ia_all = np.concatenate([idx[:, :-1].ravel(), idx[:-1, :].ravel()])
+    ib_all = np.concatenate([idx[:, 1:].ravel(), idx[1:, :].ravel()])
+    sel = (a != b) & vf[ia_all] & vf[ib_all] & has[a] & has[b]
+    a, b, ia, ib = a[sel], b[sel], ia_all[sel], ib_all[sel]
+    if len(a) == 0:
+        return [inv.copy(), inv.copy()]
+    # the local sampling step: mean 3D distance of each pixel to its 4-neighbours in the same region (both with depth)
+    P = pts.reshape(-1, 3)
+    same = (inv.ravel()[ia_all] == inv.ravel()[ib_all]) & vf[ia_all] & vf[ib_all]
+    d_same = np.linalg.norm(P[ia_all[same]] - P[ib_all[same]], axis=1)
+    step_sum = np.bincount(ia_all[same], d_same, h * w) + np.bincount(ib_all[same], d_same, h * w)
+    step_cnt = np.bincount(ia_all[same], minlength=h * w) + np.bincount(ib_all[same], minlength=h * w)
+    step = step_sum / np.maximum(step_cnt, 1)
+    fallback = np.median(d_same) if len(d_same) else 1.0
+    step = np.where(step_cnt > 0, step, fallback)
+    # a boundary is a depth jump where the gap across it is many local steps: at grazing views the step is large
+    # on both sides and a real edge between two faces stays continuous; behind an occluding edge it is not
+    dev = np.linalg.norm(P[ia] - P[ib], axis=1) / np.maximum(np.maximum(step[ia], step[ib]), 1e-9)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    key = lo.astype(np.int64) * n + hi
+    order = np.lexsort((dev, key))
+    key, dev = key[order], dev[order]
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    ends = np.r_[starts[1:], len(key)]
+    median = dev[(starts + ends - 1) // 2]  # lower median of each edge's deviations
+    ei, ej = key[starts] // n, key[starts] % n
+    continuous = median < max_step_ratio
+    cosang = np.clip((nor[ei] * nor[ej]).sum(1), -1.0, 1.0)
+    smooth = cosang > np.cos(np.radians(smooth_deg))
+    convex = ((nor[ei] - nor[ej]) * (cen[ei] - cen[ej])).sum(1) > 0
+    return [_components(n, ei[join], ej[join])[inv] for join in (continuous & smooth,
+                                                                  continuous & (smooth | convex))]
+
+
+def _components(n: int, ei: np.ndarray, ej: np.ndarray) -> np.ndarray:
+    """Connected components of n nodes under the edges (ei, ej) -> a root id [n] per node (union-find)."""
+    parent = np.arange(n)
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for x, y in zip(ei.tolist(), ej.tolist()):
+        rx, ry = find(x), find(y)
+        if rx != ry:
+            parent[ry] = rx
+    return np.array([find(x) for x in range(n)])
+
+
 # --------------------------------------------------------------------------------------------------------------------
 # SAM (transformers) with automatic mask generation
 # --------------------------------------------------------------------------------------------------------------------
@@ -319,6 +455,8 @@ def build_segmenter(cfg, weights_root: Path | None = None) -> Segmenter:
     """The segmenter a SemanticsConfig names (``graph`` needs nothing; ``sam`` needs ``sam_path``)."""
     if cfg.segmenter == "graph":
         return GraphSegmenter()
+    if cfg.segmenter == "graph_depth":
+        return DepthGraphSegmenter()
     if cfg.segmenter == "sam":
         if not cfg.sam_path:
             raise ValueError("semantics.segmenter='sam' needs semantics.sam_path (a local transformers SAM folder)")

@@ -105,3 +105,24 @@ def test_bench_passes_the_scale_level_spacing_to_the_module():
     sizes = np.concatenate([k.sizes for k in module.keyframes.values()])
     assert module.cfg.scale_level_spacing == "log"
     assert np.allclose(module.levels, sizes.min() * (sizes.max() / sizes.min()) ** ((np.arange(4) + 0.5) / 4))
+
+
+def test_bench_runs_the_depth_aware_segmenter_and_caches_by_image_and_depth(capsys):
+    from omgs_engine.bench.semantics import cmd_bench_semantics
+    from omgs_engine.semantics.segmenters import DepthGraphSegmenter
+
+    args = build_parser().parse_args(
+        ["bench", "semantics", "--json", "--settings", "full", "--frames", "5", "--width", "40", "--height", "30",
+         "--n-objects", "3", "--kf-every", "2", "--iterations-per-keyframe", "2", "--final-iterations", "2",
+         "--sample-pixels", "100", "--embed-dim", "20", "--segmenter", "graph_depth"])
+    assert cmd_bench_semantics(args) == 0
+    row, summary = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
+    assert summary["segmenter"] == "graph_depth" and 0.0 <= row["miou"] <= 1.0
+    seq = render_sequence(0, frames=3, width=40, height=30, n_objects=2)
+    seg = CachedSegmenter(DepthGraphSegmenter(min_area=0.01))
+    assert seg.uses_depth
+    fr = seq[0]
+    a = seg(fr.image, depth=fr.depth, intrinsics=fr.intrinsics)
+    b = seg(fr.image, depth=fr.depth.copy(), intrinsics=fr.intrinsics)
+    c = seg(fr.image, depth=np.zeros_like(fr.depth), intrinsics=fr.intrinsics)  # other depth: computed anew
+    assert a[0] is b[0] and c[0] is not a[0]

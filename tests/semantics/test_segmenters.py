@@ -117,3 +117,65 @@ def test_tiny_sam_through_the_real_loader(tmp_path, rng):
     assert isinstance(build_segmenter(cfg), SamSegmenter)
     with pytest.raises(FileNotFoundError):
         SamSegmenter(tmp_path / "missing")
+
+
+def _box_room(rng, h=96, w=128):
+    """Ray-cast room: floor y = 1 (camera y points down), back wall z = 4, a box x in [-0.5, 0.4], y in [0.45, 1],
+    z in [2.2, 2.9] standing on the floor; every surface covered in strong random texture (colour alone fragments
+    it). -> (image, depth, intrinsics, surface id [H, W]: 0 floor, 1 wall, 2 box)."""
+    from omgs_engine.camera import Intrinsics
+
+    f = 100.0
+    K = Intrinsics(fx=f, fy=f, cx=(w - 1) / 2, cy=(h - 1) / 2 - 20, width=w, height=h)
+    v, u = np.mgrid[:h, :w].astype(np.float64)
+    r = np.stack([(u - K.cx) / f, (v - K.cy) / f, np.ones_like(u)], -1)
+    t = np.full((h, w), np.inf)
+    sid = np.full((h, w), -1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_floor = np.where(r[..., 1] > 0, 1.0 / r[..., 1], np.inf)
+        lo, hi = np.array([-0.5, 0.45, 2.2]), np.array([0.4, 1.0, 2.9])
+        t1, t2 = (lo - 0 * r) / r, (hi - 0 * r) / r
+        t_near = np.minimum(t1, t2).max(-1)
+        t_far = np.maximum(t1, t2).min(-1)
+    t_box = np.where((t_near <= t_far) & (t_near > 0), t_near, np.inf)
+    for k, tk in enumerate([t_floor, np.full((h, w), 4.0), t_box]):
+        closer = tk < t
+        t[closer], sid[closer] = tk[closer], k
+    depth = t  # z of the hit: the rays have z = 1
+    base = np.array([(90, 120, 60), (150, 150, 170), (180, 70, 50)], np.float64)[sid]
+    texture = np.repeat(rng.uniform(-55, 55, (h // 4, w // 4, 3)), 4, 0).repeat(4, 1)  # 4-px colour blotches
+    image = np.clip(base + texture, 0, 255).astype(np.uint8)
+    return image, depth.astype(np.float32), K, sid
+
+
+def test_depth_segmenter_joins_texture_into_surfaces_and_objects(rng):
+    from omgs_engine.semantics.segmenters import DepthGraphSegmenter
+
+    image, depth, K, sid = _box_room(rng)
+    seg = DepthGraphSegmenter(min_area=0.002)
+    masks, scores = seg(image, depth=depth, intrinsics=K)
+    colour_only, _ = GraphSegmenter(min_area=0.002)(image)
+    assert len(masks) < len(colour_only) / 2  # the texture fragments are gone
+    assert masks.dtype == bool and scores.shape == (len(masks),)
+
+    def best(region):
+        iou = [(m & region).sum() / (m | region).sum() for m in masks]
+        k = int(np.argmax(iou))
+        return iou[k], (masks[k] & region).sum() / masks[k].sum()
+
+    for k, name in enumerate(["floor", "wall", "box"]):
+        iou, purity = best(sid == k)
+        assert iou > 0.7 and purity > 0.9, (name, iou, purity)  # one mask per surface / the whole box
+
+
+def test_depth_segmenter_falls_back_to_colour_without_depth(rng):
+    from omgs_engine.semantics.segmenters import DepthGraphSegmenter
+
+    image, depth, K, _ = _box_room(rng)
+    ref, ref_scores = GraphSegmenter(min_area=0.002)(image)
+    seg = DepthGraphSegmenter(min_area=0.002)
+    for kwargs in ({}, {"depth": np.zeros_like(depth), "intrinsics": K}):  # no depth / a pointmap with none
+        masks, scores = seg(image, **kwargs)
+        assert np.array_equal(masks, ref) and np.array_equal(scores, ref_scores)
+    with pytest.raises(ValueError):
+        seg(image, depth=depth[:-1], intrinsics=K)

@@ -248,3 +248,23 @@ def test_point_query_compares_through_the_level_gate(rng):
     ungated.add_keyframe(0, img, depth, k, labels=labels)
     _, plain = ungated.point_selection(fmap, 0, 0, 3, fmap.reshape(-1, 16), means)  # cosine 0 < 0.6
     assert plain[0].tolist() == [True, False, False, False, False]
+
+
+def test_a_depth_aware_segmenter_gets_the_keyframe_depth_and_intrinsics(rng):
+    from omgs_engine.semantics.segmenters import DepthGraphSegmenter, build_segmenter
+
+    img, depth, labels, k = _scene(rng)
+    seen = {}
+
+    class Spy(DepthGraphSegmenter):
+        def __call__(self, image, depth=None, intrinsics=None):
+            seen.update(shape=image.shape, depth=None if depth is None else depth.copy(), intrinsics=intrinsics)
+            return super().__call__(image, depth=depth, intrinsics=intrinsics)
+
+    cfg = SemanticsConfig(sample_pixels=400)
+    mod = SemanticModule(cfg, segmenter=Spy(min_area=0.01), encoder=OracleEncoder(CLASSES, dim=8),
+                         encoder_reason="oracle", seed=0)
+    ks = mod.add_keyframe(0, img, depth, k, labels=labels)
+    assert seen["shape"] == img.shape and np.array_equal(seen["depth"], depth) and seen["intrinsics"] == k
+    assert len(ks.masks) > 0 and np.isfinite(ks.sizes).all()
+    assert isinstance(build_segmenter(SemanticsConfig(segmenter="graph_depth")), DepthGraphSegmenter)
