@@ -235,10 +235,12 @@ class DepthGraphSegmenter(GraphSegmenter):
 
     Colour fragments of textured surfaces are what SAM does not give and what the contrastive loss cannot use. With a
     depth map, the finest Felzenszwalb partition's regions are joined on their adjacency graph by 3D geometry, in the
-    manner of locally convex connected patches (Stein et al., CVPR 2014): two adjacent regions are *continuous* when
-    the 3D gap between facing boundary pixels is, in the median, under ``max_step_ratio`` times the local sampling
-    step (the mean 3D distance between neighbouring pixels of the same region), *smooth* when their mean normals differ by less than ``smooth_deg``, and *convex* when
-    (n_i - n_j) . (c_i - c_j) > 0 for normals n (towards the camera) and centroids c. Two partitions result:
+    manner of locally convex connected patches (Stein et al., CVPR 2014). Each region gets its centroid c and the
+    normal n of the plane fitted to its points (towards the camera). Two adjacent regions are *continuous* when the
+    3D gap between facing boundary pixels is, in the median, under ``max_step_ratio`` times the local sampling step
+    (the mean 3D distance between neighbouring pixels of the same region: large on a face seen at a grazing angle),
+    *smooth* when their normals differ by less than ``smooth_deg``, and *convex* when (n_i - n_j) . (c_i - c_j) > 0.
+    Two partitions result:
     surfaces (continuous and smooth) and objects (continuous and smooth or convex: an object's faces meet at convex
     edges, an object and the floor or wall it stands on at a concave one). Their regions are the masks, with the
     parent class's filters (smallest area, near-duplicate suppression) and scores. Regions with too little depth are
