@@ -85,7 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = bsub.add_parser("track", help="tracking only: fps and ATE")
     p.add_argument("--data", required=True)
     p.add_argument("--frontend", choices=["classical", "mast3r"], default="classical")
-    p.add_argument("--size", default=None, help="tracking resolution WxH (default: the data's own, 640x480 for TUM)")
+    p.add_argument("--size", default=None, help="tracking resolution WxH (default: the data's own, at most 640 px on the long "
+                   "side; 640x480 for TUM)")
     p.add_argument("--max-frames", type=int, default=None)
     p.add_argument("--out", default=None)
     p.add_argument("--json", action="store_true")

@@ -81,6 +81,9 @@ def run_tracking(frames, frontend) -> dict:
             "init_frames": init_frames, "flush_seconds": time.perf_counter() - t0}
 
 
+DEFAULT_MAX_SIDE = 640  # without --size: the data's own resolution, larger frames (a phone's video) brought to this
+
+
 def cmd_bench_track(args: argparse.Namespace) -> int:
     from ..config import load_config
     from ..datasets import open_dataset, parse_size
@@ -91,6 +94,10 @@ def cmd_bench_track(args: argparse.Namespace) -> int:
     cfg.tracking.frontend = args.frontend
     size = parse_size(args.size) if args.size else None
     ds = open_dataset(args.data, size=size, max_frames=args.max_frames)
+    k = ds.intrinsics
+    if size is None and max(k.width, k.height) > DEFAULT_MAX_SIDE:  # the data's own size, within a CPU budget
+        fit = k.fit_long_side(DEFAULT_MAX_SIDE)
+        ds = open_dataset(args.data, size=(fit.width, fit.height), max_frames=args.max_frames)
     frames = list(ds)
     if not frames:
         print("no frames", file=sys.stderr)

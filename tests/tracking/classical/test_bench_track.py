@@ -28,3 +28,8 @@ def test_bench_track_prints_the_issue_fields_and_writes_every_posed_frame(tmp_pa
 def test_bench_track_defaults_to_the_data_resolution(tmp_path, capsys):
     assert main(["bench", "track", "--data", "synthetic:2?frames=12&size=96x72", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["size"] == "96x72"
+
+
+def test_bench_track_brings_large_frames_to_640_px(tmp_path, capsys):
+    assert main(["bench", "track", "--data", "synthetic:0?frames=3&size=800x600", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["size"] == "640x480"
