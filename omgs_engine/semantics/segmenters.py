@@ -147,12 +147,14 @@ class GraphSegmenter:
         partitions = [felzenszwalb(image, scale=k * size_factor, sigma=self.sigma, min_size=max(4, min_px // 2))
                       for k in self.scales]
         partitions += hierarchical_merge(feat, partitions[0], self.merge_thresholds)
-        masks = []
-        for labels in partitions:
-            for region in np.unique(labels):
-                m = labels == region
-                if min_px <= m.sum() < h * w:
-                    masks.append(m)
+        return self._masks_of(partitions, lab, min_px)
+
+    def _masks_of(self, partitions: list[np.ndarray], lab: np.ndarray, min_px: int) -> tuple[np.ndarray, np.ndarray]:
+        """Every region of the label images as a mask (at least ``min_px``, not the whole image), scored by chroma
+        homogeneity in ``lab``, near duplicates suppressed -> (masks [N, H, W], scores [N])."""
+        h, w = lab.shape[:2]
+        masks = [m for labels in partitions for m in (labels == r for r in np.unique(labels))
+                 if min_px <= m.sum() < h * w]
         if not masks:
             return np.zeros((0, h, w), dtype=bool), np.zeros(0, dtype=np.float32)
         stack = np.stack(masks)
@@ -277,16 +279,7 @@ class DepthGraphSegmenter(GraphSegmenter):
         min_px = max(4, round(self.min_area * h * w))
         fine = felzenszwalb(image, scale=self.scales[0] * size_factor, sigma=self.sigma, min_size=max(4, min_px // 2))
         partitions = geometric_partitions(fine, depth, intrinsics.K, self.max_step_ratio, self.smooth_deg)
-        masks = [m for labels in partitions for m in (labels == r for r in np.unique(labels))
-                 if min_px <= m.sum() < h * w]
-        if not masks:
-            return np.zeros((0, h, w), dtype=bool), np.zeros(0, dtype=np.float32)
-        lab = rgb2lab(image)
-        stack = np.stack(masks)
-        scores = np.array([np.exp(-lab[m][:, 1:].std(axis=0).mean() / 10.0) for m in stack], dtype=np.float32)
-        keep = mask_nms(torch.from_numpy(stack), torch.from_numpy(scores), self.dedup_iou)[: self.max_masks].numpy()
-        keep = np.sort(keep)
-        return stack[keep], scores[keep]
+        return self._masks_of(partitions, rgb2lab(image), min_px)
 
 
 def geometric_partitions(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, max_step_ratio: float,
