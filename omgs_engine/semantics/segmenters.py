@@ -282,6 +282,11 @@ class DepthGraphSegmenter(GraphSegmenter):
         return self._masks_of(partitions, rgb2lab(image), min_px)
 
 
+MIN_PLANE_POINTS = 16  # points a superpixel needs for its plane fit to count
+MIN_PLANE_SPREAD = 0.05  # second / largest eigenvalue of the points' scatter: below it the region is a strip
+MAX_PLANE_THICKNESS = 0.3  # smallest / second eigenvalue: above it the points do not lie on one plane
+
+
 def geometric_partitions(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, max_step_ratio: float,
                          smooth_deg: float) -> list[np.ndarray]:
     """Regions of ``labels`` [H, W] joined by geometry -> [surfaces, objects] label images (see
@@ -304,8 +309,13 @@ def geometric_partitions(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, m
     d = Pv - cen[fv]
     cov = np.stack([np.bincount(fv, d[:, i] * d[:, j], minlength=n) for i in range(3) for j in range(3)], 1)
     cov = cov.reshape(n, 3, 3) / np.maximum(cnt, 1)[:, None, None] + 1e-12 * np.eye(3)
-    nor = np.linalg.eigh(cov)[1][:, :, 0]
+    lam, vec = np.linalg.eigh(cov)  # ascending eigenvalues
+    nor = vec[:, :, 0]
     nor[(nor * cen).sum(1) > 0] *= -1
+    # a normal is only as good as the fit: a thin strip of pixels (points near a line: any direction across it fits)
+    # or a region folded over an edge (no plane fits) gets none, and such a region joins nothing by geometry
+    has &= (cnt >= MIN_PLANE_POINTS) & (lam[:, 1] > MIN_PLANE_SPREAD * lam[:, 2]) & (lam[:, 0] < MAX_PLANE_THICKNESS
+                                                                                      * lam[:, 1])
     # boundary pixel pairs (4-neighbours in different regions, both with depth)
     a = np.concatenate([inv[:, :-1].ravel(), inv[:-1, :].ravel()])
     b = np.concatenate([inv[:, 1:].ravel(), inv[1:, :].ravel()])

@@ -179,3 +179,22 @@ def test_depth_segmenter_falls_back_to_colour_without_depth(rng):
         assert np.array_equal(masks, ref) and np.array_equal(scores, ref_scores)
     with pytest.raises(ValueError):
         seg(image, depth=depth[:-1], intrinsics=K)
+
+
+def test_regions_without_a_reliable_plane_join_nothing():
+    """A one-pixel strip (its points lie on a line: any normal across it fits) between two halves of one plane keeps
+    them apart; without the strip the halves are one surface."""
+    from omgs_engine.camera import Intrinsics
+    from omgs_engine.semantics.segmenters import geometric_partitions
+
+    h, w = 30, 41
+    K = Intrinsics(fx=40.0, fy=40.0, cx=20.0, cy=15.0, width=w, height=h).K
+    depth = np.full((h, w), 2.0)
+    labels = np.zeros((h, w), int)
+    labels[:, 21:] = 1
+    surfaces, objects = geometric_partitions(labels, depth, K, 3.0, 20.0)
+    assert surfaces[0, 0] == surfaces[0, -1] and objects[0, 0] == objects[0, -1]
+    labels[:, 20] = 2  # the strip
+    surfaces, objects = geometric_partitions(labels, depth, K, 3.0, 20.0)
+    for part in (surfaces, objects):
+        assert part[0, 0] != part[0, -1] and part[0, 20] not in (part[0, 0], part[0, -1])
