@@ -69,7 +69,7 @@ def preload(cfg: OmgsConfig) -> None:
                 import threadpoolctl  # noqa: F401
             except ImportError:
                 pass
-        elif item == "segmenter:graph":
+        elif item in ("segmenter:graph", "segmenter:graph_depth"):
             for name in ("scipy.linalg", "skimage.color", "skimage.exposure", "skimage.measure",
                          "skimage.segmentation"):
                 importlib.import_module(name)

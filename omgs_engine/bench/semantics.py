@@ -69,8 +69,7 @@ class CachedSegmenter:
         self._cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
 
     def __call__(self, image: np.ndarray, **geometry):
-        key = image.tobytes() + b"".join(np.asarray(v).tobytes() for k, v in sorted(geometry.items())
-                                         if isinstance(v, np.ndarray))
+        key = image.tobytes() + b"".join(v.tobytes() for _, v in sorted(geometry.items()) if isinstance(v, np.ndarray))
         if key not in self._cache:
             self._cache[key] = self.inner(image, **geometry)
         return self._cache[key]
@@ -222,7 +221,7 @@ def print_summary(summary: dict) -> None:
 
 
 def cmd_bench_semantics(args: argparse.Namespace) -> int:
-    from ..semantics.segmenters import DepthGraphSegmenter, GraphSegmenter
+    from ..semantics.segmenters import GRAPH_SEGMENTERS
 
     for k, v in DEFAULTS.items():
         if getattr(args, k, None) is None:
@@ -242,8 +241,7 @@ def cmd_bench_semantics(args: argparse.Namespace) -> int:
         seq = build_scene(seed, args.frames, args.width, args.height, args.n_objects)
         kf_indices = list(range(0, len(seq), args.kf_every))
         eval_indices = [i + args.kf_every // 2 for i in kf_indices if i + args.kf_every // 2 < len(seq)]
-        seg_cls = DepthGraphSegmenter if getattr(args, "segmenter", "graph") == "graph_depth" else GraphSegmenter
-        segmenter = CachedSegmenter(seg_cls(min_area=args.min_mask_area))
+        segmenter = CachedSegmenter(GRAPH_SEGMENTERS[getattr(args, "segmenter", "graph")](min_area=args.min_mask_area))
         for name in names:
             row = {"seed": seed, **run_setting(name, seq, kf_indices, eval_indices, segmenter, args)}
             rows.append(row)

@@ -136,18 +136,24 @@ class GraphSegmenter:
 
     def __call__(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         from skimage.color import rgb2lab
-        from skimage.segmentation import felzenszwalb
 
         check_image(image)
-        h, w = image.shape[:2]
         lab = rgb2lab(image)
         feat = lab * np.array([self.lightness_weight, 1.0, 1.0])
-        size_factor = max(h, w) / 160.0
-        min_px = max(4, round(self.min_area * h * w))
-        partitions = [felzenszwalb(image, scale=k * size_factor, sigma=self.sigma, min_size=max(4, min_px // 2))
-                      for k in self.scales]
+        partitions = [self._felzenszwalb(image, k) for k in self.scales]
         partitions += hierarchical_merge(feat, partitions[0], self.merge_thresholds)
-        return self._masks_of(partitions, lab, min_px)
+        return self._masks_of(partitions, lab, self._min_px(image))
+
+    def _min_px(self, image: np.ndarray) -> int:
+        """The smallest mask kept, in pixels of this image."""
+        return max(4, round(self.min_area * image.shape[0] * image.shape[1]))
+
+    def _felzenszwalb(self, image: np.ndarray, scale: float) -> np.ndarray:
+        """Felzenszwalb regions [H, W] at ``scale`` (given for a 160-pixel long side, scaled to the image)."""
+        from skimage.segmentation import felzenszwalb
+
+        size_factor = max(image.shape[:2]) / 160.0
+        return felzenszwalb(image, scale=scale * size_factor, sigma=self.sigma, min_size=max(4, self._min_px(image) // 2))
 
     def _masks_of(self, partitions: list[np.ndarray], lab: np.ndarray, min_px: int) -> tuple[np.ndarray, np.ndarray]:
         """Every region of the label images as a mask (at least ``min_px``, not the whole image), scored by chroma
@@ -273,13 +279,10 @@ class DepthGraphSegmenter(GraphSegmenter):
             raise ValueError(f"depth {depth.shape} / intrinsics {intrinsics.width}x{intrinsics.height} do not match "
                              f"the image {w}x{h}")
         from skimage.color import rgb2lab
-        from skimage.segmentation import felzenszwalb
 
-        size_factor = max(h, w) / 160.0
-        min_px = max(4, round(self.min_area * h * w))
-        fine = felzenszwalb(image, scale=self.scales[0] * size_factor, sigma=self.sigma, min_size=max(4, min_px // 2))
+        fine = self._felzenszwalb(image, self.scales[0])
         partitions = geometric_partitions(fine, depth, intrinsics.K, self.max_step_ratio, self.smooth_deg)
-        return self._masks_of(partitions, rgb2lab(image), min_px)
+        return self._masks_of(partitions, rgb2lab(image), self._min_px(image))
 
 
 MIN_PLANE_POINTS = 16  # points a superpixel needs for its plane fit to count
@@ -316,19 +319,20 @@ def geometric_partitions(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, m
     # or a region folded over an edge (no plane fits) gets none, and such a region joins nothing by geometry
     has &= (cnt >= MIN_PLANE_POINTS) & (lam[:, 1] > MIN_PLANE_SPREAD * lam[:, 2]) & (lam[:, 0] < MAX_PLANE_THICKNESS
                                                                                       * lam[:, 1])
-    # boundary pixel pairs (4-neighbours in different regions, both with depth)
-    a = np.concatenate([inv[:, :-1].ravel(), inv[:-1, :].ravel()])
-    b = np.concatenate([inv[:, 1:].ravel(), inv[1:, :].ravel()])
+    # 4-neighbour pixel pairs (horizontal, then vertical) and their regions
     idx = np.arange(h * w).reshape(h, w)
     ia_all = np.concatenate([idx[:, :-1].ravel(), idx[:-1, :].ravel()])
     ib_all = np.concatenate([idx[:, 1:].ravel(), idx[1:, :].ravel()])
-    sel = (a != b) & vf[ia_all] & vf[ib_all] & has[a] & has[b]
-    a, b, ia, ib = a[sel], b[sel], ia_all[sel], ib_all[sel]
+    a_all, b_all = flat[ia_all], flat[ib_all]
+    both = vf[ia_all] & vf[ib_all]
+    # boundary pairs: in different regions that both carry a plane, both pixels with depth
+    sel = (a_all != b_all) & both & has[a_all] & has[b_all]
+    a, b, ia, ib = a_all[sel], b_all[sel], ia_all[sel], ib_all[sel]
     if len(a) == 0:
         return [inv.copy(), inv.copy()]
     # the local sampling step: mean 3D distance of each pixel to its 4-neighbours in the same region (both with depth)
     P = pts.reshape(-1, 3)
-    same = (inv.ravel()[ia_all] == inv.ravel()[ib_all]) & vf[ia_all] & vf[ib_all]
+    same = (a_all == b_all) & both
     d_same = np.linalg.norm(P[ia_all[same]] - P[ib_all[same]], axis=1)
     step_sum = np.bincount(ia_all[same], d_same, h * w) + np.bincount(ib_all[same], d_same, h * w)
     step_cnt = np.bincount(ia_all[same], minlength=h * w) + np.bincount(ib_all[same], minlength=h * w)
@@ -456,12 +460,13 @@ class SamSegmenter:
         return masks[keep].numpy(), scores[keep].numpy().astype(np.float32)
 
 
+GRAPH_SEGMENTERS: dict[str, type[GraphSegmenter]] = {"graph": GraphSegmenter, "graph_depth": DepthGraphSegmenter}
+
+
 def build_segmenter(cfg, weights_root: Path | None = None) -> Segmenter:
     """The segmenter a SemanticsConfig names (``graph`` needs nothing; ``sam`` needs ``sam_path``)."""
-    if cfg.segmenter == "graph":
-        return GraphSegmenter()
-    if cfg.segmenter == "graph_depth":
-        return DepthGraphSegmenter()
+    if cfg.segmenter in GRAPH_SEGMENTERS:
+        return GRAPH_SEGMENTERS[cfg.segmenter]()
     if cfg.segmenter == "sam":
         if not cfg.sam_path:
             raise ValueError("semantics.segmenter='sam' needs semantics.sam_path (a local transformers SAM folder)")
