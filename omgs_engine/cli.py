@@ -104,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "run only when named)")
     p.add_argument("--segmenter", choices=["graph", "graph_depth"], default="graph",
                    help="mask generator (graph_depth: superpixels joined by the keyframe's depth)")
+    p.add_argument("--graph-colour", dest="graph_colour", choices=["lab", "chromaticity"], default="lab",
+                   help="colour the graph segmenters work on (chromaticity: invariant to shading and to a "
+                   "texture's lightness)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--frames", type=int, default=None,
                    help="synthetic frames (default 48; the other defaults are listed in omgs_engine/bench/semantics.py)")

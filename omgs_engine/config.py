@@ -227,6 +227,9 @@ class SemanticsConfig(_Cfg):
     segmenter: Literal["graph", "graph_depth", "sam"] = Field("graph", description="graph: CPU multi-scale stand-in "
                                                               "for SAM; graph_depth: the same with the keyframe's "
                                                               "depth joining superpixels into surfaces and objects")
+    graph_colour: Literal["lab", "chromaticity"] = Field("lab", description="colour the graph segmenters work on: "
+                                                  "Lab, or rg chromaticity (invariant to shading and to a "
+                                                  "texture's lightness; opt-in, see semantics/README.md)")
     sam_path: str | None = Field(None, description="local folder of a transformers SAM model")
     sam_points_per_side: int = Field(32, ge=1)
     sam_pred_iou_thresh: float = 0.88

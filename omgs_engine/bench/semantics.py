@@ -241,7 +241,8 @@ def cmd_bench_semantics(args: argparse.Namespace) -> int:
         seq = build_scene(seed, args.frames, args.width, args.height, args.n_objects)
         kf_indices = list(range(0, len(seq), args.kf_every))
         eval_indices = [i + args.kf_every // 2 for i in kf_indices if i + args.kf_every // 2 < len(seq)]
-        segmenter = CachedSegmenter(GRAPH_SEGMENTERS[getattr(args, "segmenter", "graph")](min_area=args.min_mask_area))
+        segmenter = CachedSegmenter(GRAPH_SEGMENTERS[getattr(args, "segmenter", "graph")](
+            min_area=args.min_mask_area, colour=getattr(args, "graph_colour", "lab")))
         for name in names:
             row = {"seed": seed, **run_setting(name, seq, kf_indices, eval_indices, segmenter, args)}
             rows.append(row)
@@ -261,6 +262,7 @@ def cmd_bench_semantics(args: argparse.Namespace) -> int:
                                      "part_floor": args.oracle_part_floor},
                           "scene": {"width": args.width, "height": args.height, "min_mask_area": args.min_mask_area},
                           "segmenter": getattr(args, "segmenter", "graph"),
+                          "graph_colour": getattr(args, "graph_colour", "lab"),
                           "scale_level_spacing": getattr(args, "scale_level_spacing", None) or "config default"}),
               flush=True)
     else:

@@ -110,46 +110,82 @@ def mask_nms(masks: Tensor, scores: Tensor, iou_threshold: float) -> Tensor:
 # --------------------------------------------------------------------------------------------------------------------
 
 
+# chromaticity differences stretched to 8-bit colour differences (see GraphSegmenter); chosen on synthetic scenes
+# 10-12 (not the benchmark's 0-2) by mask purity and best IoU per object: 2 gave more, purer masks, 5 fewer, less
+# pure ones, 3 lies between them (best IoU per object 0.88-0.94 / 0.90-0.95 / 0.90-0.93 for 2 / 3 / 5)
+CHROMA_GAIN = 3.0
+CHROMA_OFFSET = 8.0  # added to each 8-bit channel before the ratio: the chromaticity of near-black pixels is noise
+
+
+def rg_chromaticity(image: np.ndarray) -> np.ndarray:
+    """(r, g, b) / (r + g + b) [H, W, 3] of a uint8 RGB image, each channel offset by ``CHROMA_OFFSET``."""
+    x = image.astype(np.float64) + CHROMA_OFFSET
+    return x / x.sum(axis=-1, keepdims=True)
+
+
 class GraphSegmenter:
     """Multi-scale graph segmentation, the CPU stand-in for SAM (named so in docs and API answers).
 
     Parts: Felzenszwalb segmentation at each of ``scales`` (the k parameter, larger = coarser; scaled with the image
     size against a 160-pixel long side). Surfaces: the finest partition's regions merged hierarchically on their region
     adjacency graph (average linkage: the closest adjacent pair by mean colour merges first, means are updated), cut
-    at each of ``merge_thresholds``. Colour distance is in Lab with lightness weighted by ``lightness_weight``, so
-    shading and texture contrast matter less than hue. Masks smaller than ``min_area`` (fraction of the image) or
-    covering the whole image are dropped, near duplicates (mask IoU > ``dedup_iou``) suppressed. The score of a mask
-    is its chroma homogeneity, exp(-mean std of a*, b* / 10).
+    at each of ``merge_thresholds``. Both work on ``colour``:
+
+    - ``"lab"`` (default): RGB for Felzenszwalb, Lab with lightness weighted by ``lightness_weight`` for the merges,
+      so that shading and texture contrast matter less than hue.
+    - ``"chromaticity"`` (opt-in): rg chromaticity (r, g, b) / (r + g + b), invariant to shading and to a texture's
+      light / dark pattern of one hue, so a textured surface is not cut into its blobs. Differences of chromaticity
+      (a few hundredths between the hues of a room) are stretched by ``CHROMA_GAIN`` to the range of 8-bit colour
+      differences that ``scales`` and ``merge_thresholds`` are given in; ``CHROMA_OFFSET`` is added to every channel
+      first, so that the chromaticity of near-black pixels (noise) counts for little. Grey surfaces of different
+      lightness (a white wall, a grey floor) look alike in it.
+
+    Masks smaller than ``min_area`` (fraction of the image) or covering the whole image are dropped, near duplicates
+    (mask IoU > ``dedup_iou``) suppressed. The score of a mask is its chroma homogeneity, exp(-mean std of a*, b* / 10).
     """
 
     name = "graph (CPU multi-scale stand-in for SAM)"
+    COLOURS = ("lab", "chromaticity")
 
     def __init__(self, scales: tuple[float, ...] = (40.0, 150.0), sigma: float = 0.6,
                  merge_thresholds: tuple[float, ...] = (6.0, 10.0, 15.0, 22.0, 30.0), lightness_weight: float = 0.35,
-                 min_area: float = 0.004, dedup_iou: float = 0.9, max_masks: int = 400):
+                 min_area: float = 0.004, dedup_iou: float = 0.9, max_masks: int = 400, colour: str = "lab"):
         if not scales:
             raise ValueError("GraphSegmenter needs at least one scale")
+        if colour not in self.COLOURS:
+            raise ValueError(f"colour must be one of {self.COLOURS}, got {colour!r}")
         self.scales, self.sigma = tuple(float(s) for s in scales), float(sigma)
         self.merge_thresholds = tuple(sorted(float(t) for t in merge_thresholds))
         self.lightness_weight = float(lightness_weight)
         self.min_area, self.dedup_iou, self.max_masks = float(min_area), float(dedup_iou), int(max_masks)
+        self.colour = colour
+        self.name = f"{type(self).name}, {colour}"
 
     def __call__(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         from skimage.color import rgb2lab
 
         check_image(image)
         lab = rgb2lab(image)
-        feat = lab * np.array([self.lightness_weight, 1.0, 1.0])
-        partitions = [self._felzenszwalb(image, k) for k in self.scales]
+        seg_image, feat = self._colour_images(image, lab)
+        partitions = [self._felzenszwalb(seg_image, k) for k in self.scales]
         partitions += hierarchical_merge(feat, partitions[0], self.merge_thresholds)
         return self._masks_of(partitions, lab, self._min_px(image))
+
+    def _colour_images(self, image: np.ndarray, lab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(uint8 [H, W, 3] image Felzenszwalb runs on, float [H, W, C] features the merges compare) in ``colour``."""
+        if self.colour == "lab":
+            return image, lab * np.array([self.lightness_weight, 1.0, 1.0])
+        chroma = rg_chromaticity(image)
+        seg_image = np.clip((chroma - 1.0 / 3.0) * (255.0 * CHROMA_GAIN) + 128.0, 0, 255).astype(np.uint8)
+        return seg_image, chroma * (100.0 * CHROMA_GAIN)
 
     def _min_px(self, image: np.ndarray) -> int:
         """The smallest mask kept, in pixels of this image."""
         return max(4, round(self.min_area * image.shape[0] * image.shape[1]))
 
     def _felzenszwalb(self, image: np.ndarray, scale: float) -> np.ndarray:
-        """Felzenszwalb regions [H, W] at ``scale`` (given for a 160-pixel long side, scaled to the image)."""
+        """Felzenszwalb regions [H, W] of a uint8 image (already in ``colour``: see ``_colour_images``) at ``scale``
+        (given for a 160-pixel long side, scaled to the image)."""
         from skimage.segmentation import felzenszwalb
 
         size_factor = max(image.shape[:2]) / 160.0
@@ -280,9 +316,10 @@ class DepthGraphSegmenter(GraphSegmenter):
                              f"the image {w}x{h}")
         from skimage.color import rgb2lab
 
-        fine = self._felzenszwalb(image, self.scales[0])
+        lab = rgb2lab(image)
+        fine = self._felzenszwalb(self._colour_images(image, lab)[0], self.scales[0])
         partitions = geometric_partitions(fine, depth, intrinsics.K, self.max_step_ratio, self.smooth_deg)
-        return self._masks_of(partitions, rgb2lab(image), self._min_px(image))
+        return self._masks_of(partitions, lab, self._min_px(image))
 
 
 MIN_PLANE_POINTS = 16  # points a superpixel needs for its plane fit to count
@@ -466,7 +503,7 @@ GRAPH_SEGMENTERS: dict[str, type[GraphSegmenter]] = {"graph": GraphSegmenter, "g
 def build_segmenter(cfg, weights_root: Path | None = None) -> Segmenter:
     """The segmenter a SemanticsConfig names (``graph`` needs nothing; ``sam`` needs ``sam_path``)."""
     if cfg.segmenter in GRAPH_SEGMENTERS:
-        return GRAPH_SEGMENTERS[cfg.segmenter]()
+        return GRAPH_SEGMENTERS[cfg.segmenter](colour=cfg.graph_colour)
     if cfg.segmenter == "sam":
         if not cfg.sam_path:
             raise ValueError("semantics.segmenter='sam' needs semantics.sam_path (a local transformers SAM folder)")

@@ -198,3 +198,56 @@ def test_regions_without_a_reliable_plane_join_nothing():
     surfaces, objects = geometric_partitions(labels, depth, K, 3.0, 20.0)
     for part in (surfaces, objects):
         assert part[0, 0] != part[0, -1] and part[0, 20] not in (part[0, 0], part[0, -1])
+
+
+def _two_textured_halves(rng):
+    """Left half green, right half blue, each painted with light / dark blobs of its own hue (lightness 0.3-1, as
+    the synthetic scenes' textures), plus sensor noise."""
+    import cv2
+
+    h, w = 60, 80
+    blobs = cv2.GaussianBlur(rng.normal(size=(h, w)), (0, 0), 2.0)
+    lightness = np.where(blobs > 0, 1.0, 0.3)
+    hue = np.zeros((h, w, 3))
+    hue[:, : w // 2] = (60, 200, 50)
+    hue[:, w // 2:] = (50, 90, 210)
+    img = hue * lightness[..., None] + rng.normal(0, 2, (h, w, 3))
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def test_rg_chromaticity_ignores_lightness():
+    from omgs_engine.semantics.segmenters import CHROMA_OFFSET, rg_chromaticity
+
+    colour = np.array([[[120, 60, 30]]], dtype=np.uint8)
+    dark = (colour * 0.3).astype(np.uint8)  # the same hue at 30 % lightness
+    c, d = rg_chromaticity(colour)[0, 0], rg_chromaticity(dark)[0, 0]
+    assert np.allclose(c.sum(), 1.0) and np.allclose(d.sum(), 1.0)
+    assert np.allclose(c, (colour[0, 0] + CHROMA_OFFSET) / (colour.sum() + 3 * CHROMA_OFFSET))
+    assert np.abs(c - d).max() < 0.06  # vs 0.39 between red and green
+    assert np.abs(c - rg_chromaticity(np.array([[[30, 120, 60]]], np.uint8))[0, 0]).max() > 0.3
+
+
+def test_chromaticity_keeps_a_textured_surface_whole(rng):
+    image = _two_textured_halves(rng)
+    halves = np.zeros((2, 60, 80), bool)
+    halves[0, :, :40] = True
+    halves[1, :, 40:] = True
+
+    def best(masks, region):
+        return max((m & region).sum() / (m | region).sum() for m in masks)
+
+    chroma, _ = GraphSegmenter(min_area=0.01, colour="chromaticity")(image)
+    lab, _ = GraphSegmenter(min_area=0.01, colour="lab")(image)
+    for region in halves:
+        assert best(chroma, region) > 0.95  # each textured half as one mask
+        assert best(lab, region) < 0.9  # Lab cuts it along its blobs
+    with pytest.raises(ValueError):
+        GraphSegmenter(colour="hsv")
+
+
+def test_build_segmenter_passes_the_colour():
+    from omgs_engine.semantics.segmenters import DepthGraphSegmenter
+
+    assert build_segmenter(SemanticsConfig()).colour == "lab"
+    seg = build_segmenter(SemanticsConfig(segmenter="graph_depth", graph_colour="chromaticity"))
+    assert isinstance(seg, DepthGraphSegmenter) and seg.colour == "chromaticity" and "chromaticity" in seg.name
