@@ -104,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "run only when named)")
     p.add_argument("--segmenter", choices=["graph", "graph_depth"], default="graph",
                    help="mask generator (graph_depth: superpixels joined by the keyframe's depth)")
+    p.add_argument("--segmenter-depth", dest="segmenter_depth", choices=["gt", "sweep"], default="gt",
+                   help="depth the segmenter and the mask sizes see (sweep: plane-sweep pointmaps as the classical "
+                   "frontend makes them, from the neighbouring keyframes with GT poses; the map keeps GT depth)")
     p.add_argument("--graph-colour", dest="graph_colour", choices=["lab", "chromaticity"], default="lab",
                    help="colour the graph segmenters work on (chromaticity: invariant to shading and to a "
                    "texture's lightness)")
@@ -137,6 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the graph segmenter's smallest mask, as a fraction of the image (default 0.002, two cells "
                    "of SAM's 32 x 32 prompt grid; at one cell the 400-mask cap drops whole-object masks)")
     p.add_argument("--head-lr", dest="head_lr", type=float, default=None, help="Adam lr of W_proj (config default)")
+    p.add_argument("--readout-temperature", dest="readout_temperature", type=float, default=None,
+                   help="T of the memory read-out softmax((W_proj F) M^T / T) (config default)")
     p.add_argument("--scale-level-spacing", dest="scale_level_spacing", choices=["quantile", "log"], default=None,
                    help="where the S scale levels sit (semantics.scale_level_spacing; default: the config's)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (0 = torch's default)")

@@ -91,6 +91,33 @@ def keyframe_of(frame, kf_id: int):
     return Keyframe(kf_id, frame.index, frame.timestamp, frame.image, frame.intrinsics, frame.gt_T_wc, pts, conf)
 
 
+def sweep_keyframe(seq, kf_indices: list[int], k: int, kf_id: int, n_sparse: int = 300):
+    """The keyframe ``kf_indices[k]`` with a pointmap as the classical frontend makes one, for the segmenter and the
+    mask sizes: plane-sweep depth (``tracking.classical.pointmap.dense_depth``, the frontend's checks) against the
+    neighbouring keyframes with GT relative poses, merged with ``n_sparse`` GT-depth pixels standing in for the map's
+    points (which also bound the sweep); pixels that fail the checks carry no depth."""
+    from ..tracking.base import Keyframe
+    from ..tracking.classical.pointmap import build_pointmap, dense_depth
+
+    frame = seq[kf_indices[k]]
+    K = frame.intrinsics.K
+
+    def gray(im: np.ndarray) -> np.ndarray:  # BT.601 luma, truncated to uint8
+        return (im.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)).astype(np.uint8)
+
+    T_wk = np.asarray(frame.gt_T_wc, np.float64)
+    nbrs = [(gray(seq[kf_indices[j]].image), np.linalg.inv(np.asarray(seq[kf_indices[j]].gt_T_wc)) @ T_wk)
+            for j in (k - 1, k + 1) if 0 <= j < len(kf_indices)]
+    gt = frame.depth
+    ys, xs = np.nonzero(gt > 0)
+    pick = np.random.default_rng(kf_indices[k]).choice(len(ys), size=min(n_sparse, len(ys)), replace=False)
+    uv = np.stack([xs[pick], ys[pick]], 1).astype(np.float64)
+    z = gt[ys[pick], xs[pick]].astype(np.float64)
+    depth, conf = dense_depth(gray(frame.image), nbrs, K, z, downscale=1, planes=48, max_side=160)
+    pts, conf = build_pointmap(depth, conf, uv, z, K)
+    return Keyframe(kf_id, frame.index, frame.timestamp, frame.image, frame.intrinsics, frame.gt_T_wc, pts, conf)
+
+
 def train_setting(name: str, seq, kf_indices: list[int], segmenter, args):
     """Map the keyframes under one setting. Returns (mapper, module, prompts, class ids of the prompts)."""
     from ..config import OmgsConfig
@@ -107,6 +134,8 @@ def train_setting(name: str, seq, kf_indices: list[int], segmenter, args):
                     "pixel_stride": args.pixel_stride},
         "semantics": {"sample_pixels": args.sample_pixels, **{**SETTINGS, **EXTRA_SETTINGS}[name],
                       **({} if getattr(args, "head_lr", None) is None else {"head_lr": args.head_lr}),
+                      **({} if getattr(args, "readout_temperature", None) is None
+                         else {"readout_temperature": args.readout_temperature}),
                       **({} if getattr(args, "scale_level_spacing", None) is None
                          else {"scale_level_spacing": args.scale_level_spacing})},
     })
@@ -120,11 +149,21 @@ def train_setting(name: str, seq, kf_indices: list[int], segmenter, args):
     # new Gaussians get small random features from the map itself (zero would be a fixed point of L_corr)
     mapper = Mapper(cfg.mapping, device="cpu", feature_dim=cfg.semantics.feature_dim, seed=args.seed)
     mapper.add_loss(module)
+    sweep = getattr(args, "segmenter_depth", "gt") == "sweep"
+    cache = getattr(args, "_sweep_cache", None)
+    if sweep and cache is None:
+        cache = args._sweep_cache = {}
     for kf_id, i in enumerate(kf_indices):
         frame = seq[i]
         kf = keyframe_of(frame, kf_id)
         mapper.add_keyframe(kf)
-        module.add_keyframe_from(kf, labels=frame.labels, instances=frame.instances)
+        if sweep:  # the segmenter and the mask sizes see a frontend-like pointmap; the map keeps the GT depth
+            key = (args.seed, i)
+            if key not in cache:
+                cache[key] = sweep_keyframe(seq, kf_indices, kf_id, kf_id)
+            module.add_keyframe_from(cache[key], labels=frame.labels, instances=frame.instances)
+        else:
+            module.add_keyframe_from(kf, labels=frame.labels, instances=frame.instances)
         mapper.optimize()
     mapper.final_refine()
     return mapper, module, prompts, present
@@ -263,6 +302,7 @@ def cmd_bench_semantics(args: argparse.Namespace) -> int:
                           "scene": {"width": args.width, "height": args.height, "min_mask_area": args.min_mask_area},
                           "segmenter": getattr(args, "segmenter", "graph"),
                           "graph_colour": getattr(args, "graph_colour", "lab"),
+                          "segmenter_depth": getattr(args, "segmenter_depth", "gt"),
                           "scale_level_spacing": getattr(args, "scale_level_spacing", None) or "config default"}),
               flush=True)
     else:

@@ -128,3 +128,35 @@ def test_bench_runs_the_depth_aware_segmenter_and_caches_by_image_and_depth(caps
     b = seg(fr.image, depth=fr.depth.copy(), intrinsics=fr.intrinsics)
     c = seg(fr.image, depth=np.zeros_like(fr.depth), intrinsics=fr.intrinsics)  # other depth: computed anew
     assert a[0] is b[0] and c[0] is not a[0]
+
+
+def test_sweep_keyframe_is_a_frontend_like_pointmap():
+    """Plane-sweep depth against the neighbouring keyframes with GT poses: where it has depth it agrees with the GT
+    depth, the rest carries none; the keyframe is otherwise the frame's."""
+    from omgs_engine.bench.semantics import sweep_keyframe
+
+    seq = render_sequence(0, frames=13, width=128, height=96, n_objects=3)
+    kfs = [0, 6, 12]
+    kf = sweep_keyframe(seq, kfs, 1, 7, n_sparse=300)
+    frame = seq[6]
+    assert kf.id == 7 and kf.frame_index == frame.index and np.array_equal(kf.image, frame.image)
+    assert np.allclose(kf.T_wc, frame.gt_T_wc)
+    has = kf.confidence > 0
+    assert 300 / (128 * 96) + 0.1 < has.mean() < 0.9  # the sweep adds depth, not everywhere (not the GT depth)
+    z, gt = kf.points[..., 2][has], frame.depth[has]
+    assert np.median(np.abs(z - gt) / gt) < 0.05
+    assert np.all(kf.points[~has] == 0)
+
+
+def test_bench_segmenter_depth_sweep(capsys):
+    from omgs_engine.bench.semantics import cmd_bench_semantics
+
+    args = build_parser().parse_args(
+        ["bench", "semantics", "--json", "--settings", "full", "no_memory", "--frames", "5", "--width", "40",
+         "--height", "30", "--n-objects", "3", "--kf-every", "2", "--iterations-per-keyframe", "1",
+         "--final-iterations", "1", "--sample-pixels", "100", "--embed-dim", "20", "--segmenter", "graph_depth",
+         "--segmenter-depth", "sweep"])
+    assert cmd_bench_semantics(args) == 0
+    *rows, summary = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
+    assert summary["segmenter_depth"] == "sweep" and len(rows) == 2
+    assert len(args._sweep_cache) == 3  # one pointmap per keyframe, shared by the settings
