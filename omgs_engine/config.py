@@ -238,7 +238,8 @@ class SemanticsConfig(_Cfg):
     encoder_path: str | None = Field(None, description="local folder of a transformers CLIP / SigLIP model")
     memory_tau: float = Field(0.9, gt=-1, le=1, description="tau_m: append when cos to every entry is below")
     memory_max: int = Field(4096, ge=1, description="bank size bound; see MemoryBank for the eviction policy")
-    readout_temperature: float = Field(1.0, gt=0)
+    readout_temperature: float = Field(1.0, gt=0, description="T of softmax((W_proj F) M^T / T) M; 0.3 with "
+                                       "graph_depth on chromaticity (semantics/README.md), 1 = the paper's form")
     relevancy_negatives: list[str] = ["object", "things", "stuff", "texture"]
     relevancy_threshold: float = Field(0.5, ge=0, le=1, description="text mask / 3D selection: margin of relevancy "
                                        "over 0.5, as a fraction of the best element's margin (semantics/query.py)")
