@@ -225,8 +225,12 @@ def test_finalized_session_refuses_frames(make_client):
         a = unpack(ws.receive_bytes())
     assert a["type"] == "error" and a["code"] == "session_finalized" and a["seq"] == 1
     c.__exit__(None, None, None)
-    c2 = make_client()  # still ready after a restart
-    assert c2.get(f"/v1/sessions/{sid}", headers=AUTH).json()["state"] == "ready"
+    c2 = make_client()  # still ready after a restart (once its restore, on the session's worker, has run)
+    deadline = time.monotonic() + 30
+    while (state := c2.get(f"/v1/sessions/{sid}", headers=AUTH).json()["state"]) == "restoring":
+        assert time.monotonic() < deadline, "restore did not finish"
+        time.sleep(0.05)
+    assert state == "ready"
 
 
 def test_live_frame_dropped_at_disconnect_can_be_sent_again(make_client, fake_engine):
