@@ -24,6 +24,11 @@ cosine of rendered features between pixels of the same GT instance and of differ
 of the ungated F (what the language read-out decodes) and through each level's scale gate (``feat_sim_levels``,
 finest first: what L_corr and point queries compare). ``--settings no_scale_gate`` (not in the default list) runs the
 full model with one feature at every level, the form before the gates.
+
+Segmenter options: ``--segmenter graph_depth`` (superpixels joined by the keyframe's depth), ``--graph-colour
+chromaticity`` (both graph segmenters on rg chromaticity), ``--segmenter-depth sweep`` (the segmenter and the mask
+sizes see a pointmap as the classical frontend makes it, :func:`sweep_keyframe`, instead of the GT depth; the map
+keeps the GT depth), ``--readout-temperature``. The measured tables are in ``semantics/README.md``.
 """
 
 from __future__ import annotations
