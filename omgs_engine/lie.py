@@ -23,6 +23,15 @@ def hat(w: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
 
 
+def hat_batch(w: np.ndarray) -> np.ndarray:
+    """[N, 3] -> [N, 3, 3] skew-symmetric matrices."""
+    out = np.zeros((len(w), 3, 3))
+    out[:, 0, 1], out[:, 0, 2] = -w[:, 2], w[:, 1]
+    out[:, 1, 0], out[:, 1, 2] = w[:, 2], -w[:, 0]
+    out[:, 2, 0], out[:, 2, 1] = -w[:, 1], w[:, 0]
+    return out
+
+
 def so3_exp(w: np.ndarray) -> np.ndarray:
     """Rodrigues: [3] axis-angle -> [3, 3] rotation."""
     w = np.asarray(w, dtype=np.float64)
@@ -141,9 +150,7 @@ def se3_exp_batch(xi: np.ndarray) -> np.ndarray:
     th = np.linalg.norm(phi, axis=1)
     small = th < 1e-8
     ts = np.where(small, 1.0, th)
-    W = np.zeros((len(xi), 3, 3))
-    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -phi[:, 2], phi[:, 1], -phi[:, 0]
-    W[:, 1, 0], W[:, 2, 0], W[:, 2, 1] = phi[:, 2], -phi[:, 1], phi[:, 0]
+    W = hat_batch(phi)
     WW = W @ W
     a = np.where(small, 1.0, np.sin(ts) / ts)[:, None, None]
     b = np.where(small, 0.5, (1 - np.cos(ts)) / ts**2)[:, None, None]

@@ -226,15 +226,6 @@ def projection_jacobian_point(p: np.ndarray, fx: float, fy: float) -> np.ndarray
     return J
 
 
-def hat_batch(w: np.ndarray) -> np.ndarray:
-    """[N, 3] -> [N, 3, 3] skew-symmetric matrices."""
-    out = np.zeros((len(w), 3, 3))
-    out[:, 0, 1], out[:, 0, 2] = -w[:, 2], w[:, 1]
-    out[:, 1, 0], out[:, 1, 2] = w[:, 2], -w[:, 0]
-    out[:, 2, 0], out[:, 2, 1] = -w[:, 1], w[:, 0]
-    return out
-
-
 def solve_pnp(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T_guess: np.ndarray | None, reprojection_px: float,
               huber_px: float = 2.0) -> tuple[np.ndarray, np.ndarray] | None:
     """PnP with RANSAC (EPnP minimal sets in OpenCV) then robust refinement -> (T_cw, inliers [N]) or None.
