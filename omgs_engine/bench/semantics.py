@@ -101,24 +101,22 @@ def sweep_keyframe(seq, kf_indices: list[int], k: int, kf_id: int, n_sparse: int
     mask sizes: plane-sweep depth (``tracking.classical.pointmap.dense_depth``, the frontend's checks) against the
     neighbouring keyframes with GT relative poses, merged with ``n_sparse`` GT-depth pixels standing in for the map's
     points (which also bound the sweep); pixels that fail the checks carry no depth."""
+    from ..lie import inv_pose
     from ..tracking.base import Keyframe
+    from ..tracking.classical.features import to_gray
     from ..tracking.classical.pointmap import build_pointmap, dense_depth
 
     frame = seq[kf_indices[k]]
     K = frame.intrinsics.K
-
-    def gray(im: np.ndarray) -> np.ndarray:  # BT.601 luma, truncated to uint8
-        return (im.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)).astype(np.uint8)
-
     T_wk = np.asarray(frame.gt_T_wc, np.float64)
-    nbrs = [(gray(seq[kf_indices[j]].image), np.linalg.inv(np.asarray(seq[kf_indices[j]].gt_T_wc)) @ T_wk)
+    nbrs = [(to_gray(seq[kf_indices[j]].image), inv_pose(np.asarray(seq[kf_indices[j]].gt_T_wc, np.float64)) @ T_wk)
             for j in (k - 1, k + 1) if 0 <= j < len(kf_indices)]
     gt = frame.depth
     ys, xs = np.nonzero(gt > 0)
     pick = np.random.default_rng(kf_indices[k]).choice(len(ys), size=min(n_sparse, len(ys)), replace=False)
     uv = np.stack([xs[pick], ys[pick]], 1).astype(np.float64)
     z = gt[ys[pick], xs[pick]].astype(np.float64)
-    depth, conf = dense_depth(gray(frame.image), nbrs, K, z, downscale=1, planes=48, max_side=160)
+    depth, conf = dense_depth(to_gray(frame.image), nbrs, K, z, downscale=1, planes=48, max_side=160)
     pts, conf = build_pointmap(depth, conf, uv, z, K)
     return Keyframe(kf_id, frame.index, frame.timestamp, frame.image, frame.intrinsics, frame.gt_T_wc, pts, conf)
 
