@@ -48,6 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=60)
     p.add_argument("--size", default="320x240", help="WxH")
     p.add_argument("--objects", type=int, default=6)
+    p.add_argument("--stacked", type=int, default=0,
+                   help="small objects standing on the tables, cabinets, sofas and stools (at most one each)")
     p.add_argument("--supersample", type=int, default=1, help="odd rays per pixel side for antialiased RGB")
     p.add_argument("--out", required=True)
     p.set_defaults(_handler="omgs_engine.datasets.synthetic:cmd_synth")
@@ -116,6 +118,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=None)
     p.add_argument("--height", type=int, default=None)
     p.add_argument("--n-objects", dest="n_objects", type=int, default=None)
+    p.add_argument("--n-stacked", dest="n_stacked", type=int, default=None,
+                   help="small objects standing on others (tables, cabinets, sofas, stools)")
     p.add_argument("--kf-every", dest="kf_every", type=int, default=None, help="a keyframe every N frames")
     p.add_argument("--iterations-per-keyframe", dest="iterations_per_keyframe", type=int, default=None)
     p.add_argument("--final-iterations", dest="final_iterations", type=int, default=None)

@@ -55,7 +55,7 @@ EXTRA_SETTINGS: dict[str, dict] = {"no_scale_gate": {"scale_gates": False},
                                    "fixed_scale_gate": {"scale_gate_learned": False}}
 METRICS = ("miou", "fwiou", "acc", "psnr")
 # the CPU configuration (the other knobs are the config defaults); the oracle defaults are its CLIP-like region model
-DEFAULTS = {"frames": 48, "width": 128, "height": 96, "n_objects": 6, "kf_every": 6, "iterations_per_keyframe": 10,
+DEFAULTS = {"frames": 48, "width": 128, "height": 96, "n_objects": 6, "n_stacked": 0, "kf_every": 6, "iterations_per_keyframe": 10,
             "final_iterations": 40, "lr_features": 0.01, "sample_pixels": 1000, "embed_dim": 32, "pixel_stride": 1,
             "min_mask_area": 0.002, "oracle_cone": 0.8, "oracle_noise": 0.1, "oracle_ref_area": 0.1,
             "oracle_part_bias": 0.0, "oracle_part_floor": 0.05}
@@ -80,10 +80,10 @@ class CachedSegmenter:
         return self._cache[key]
 
 
-def build_scene(seed: int, frames: int, width: int, height: int, n_objects: int):
+def build_scene(seed: int, frames: int, width: int, height: int, n_objects: int, n_stacked: int = 0):
     from ..datasets.synthetic import render_sequence
 
-    return render_sequence(seed, frames=frames, width=width, height=height, n_objects=n_objects)
+    return render_sequence(seed, frames=frames, width=width, height=height, n_objects=n_objects, n_stacked=n_stacked)
 
 
 def keyframe_of(frame, kf_id: int):
@@ -280,7 +280,7 @@ def cmd_bench_semantics(args: argparse.Namespace) -> int:
     rows = []
     for seed in seeds:
         args.seed = seed
-        seq = build_scene(seed, args.frames, args.width, args.height, args.n_objects)
+        seq = build_scene(seed, args.frames, args.width, args.height, args.n_objects, args.n_stacked)
         kf_indices = list(range(0, len(seq), args.kf_every))
         eval_indices = [i + args.kf_every // 2 for i in kf_indices if i + args.kf_every // 2 < len(seq)]
         segmenter = CachedSegmenter(GRAPH_SEGMENTERS[getattr(args, "segmenter", "graph")](
@@ -302,7 +302,8 @@ def cmd_bench_semantics(args: argparse.Namespace) -> int:
                           "oracle": {"cone": args.oracle_cone, "noise": args.oracle_noise,
                                      "ref_area": args.oracle_ref_area, "part_bias": args.oracle_part_bias,
                                      "part_floor": args.oracle_part_floor},
-                          "scene": {"width": args.width, "height": args.height, "min_mask_area": args.min_mask_area},
+                          "scene": {"width": args.width, "height": args.height, "min_mask_area": args.min_mask_area,
+                                    "n_objects": args.n_objects, "n_stacked": args.n_stacked},
                           "segmenter": getattr(args, "segmenter", "graph"),
                           "graph_colour": getattr(args, "graph_colour", "lab"),
                           "segmenter_depth": getattr(args, "segmenter_depth", "gt"),

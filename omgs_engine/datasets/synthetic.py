@@ -2,7 +2,8 @@
 
 The scene (world z up, metres): a closed room (floor z = 0, four walls, ceiling) and ``n_objects`` labelled objects
 standing on the floor near the middle (boxes, spheres, vertical cylinders; each with a class name such as "chair",
-"table", "lamp"). Every surface has its own solid procedural texture (a sum of random 3D sinusoids, 2-30 cycles/m,
+"table", "lamp"), and optionally (``n_stacked``) small objects standing on the tables, cabinets, sofas
+and stools among them. Every surface has its own solid procedural texture (a sum of random 3D sinusoids, 2-30 cycles/m,
 sharpened; never periodic, so KLT / ORB and photometric losses have signal) in its own colour. Shading is Lambertian
 with a fixed directional light plus ambient: view independent, so a surface point has the same colour in every frame.
 
@@ -10,7 +11,7 @@ The camera walks an arc around the objects at hand-held speed (~0.3 m/s at 30 fp
 wobble, always looking at the objects. Rays through pixel centres are intersected analytically with every primitive;
 the nearest hit gives RGB, z-depth (metres), class label and instance id. Everything is deterministic by seed.
 
-Instance ids: 0 floor, 1 ceiling, 2-5 walls, 6.. objects. Class ids index :data:`CLASS_NAMES`.
+Instance ids: 0 floor, 1 ceiling, 2-5 walls, 6.. objects (the stacked ones last). Class ids index :data:`CLASS_NAMES`.
 
 ``write_tum`` writes the TUM layout (plus labels/, instances/, classes.json) that :mod:`.tum` reads back;
 ``write_video`` writes an mp4 (OpenCV's ``mp4v`` codec, the one opencv-headless can encode here).
@@ -65,6 +66,7 @@ class SceneObject:
     center: np.ndarray  # [3] world
     half: np.ndarray  # [3]
     yaw: float  # rotation about world z (boxes)
+    on: int = -1  # instance id of the object it stands on (-1: the floor)
 
 
 @dataclass(frozen=True)
@@ -123,10 +125,25 @@ def _albedo(tex: _Texture, p: np.ndarray) -> np.ndarray:
     return base * (1 - mix[:, None]) + tex.tint * mix[:, None]
 
 
-def make_scene(seed: int, n_objects: int = 6) -> Scene:
-    """The scene for ``seed``: room size, object layout, classes, colours and textures."""
-    if n_objects < 0:
-        raise ValueError(f"n_objects must be >= 0, got {n_objects}")
+# small objects that can stand on others, and what they can stand on (flat tops wide enough for them)
+_STACKABLE = ("vase", "box", "ball", "plant", "lamp", "bin")
+_SUPPORTS = ("table", "cabinet", "sofa", "stool")
+_STACK_HALF = {"vase": ((0.07, 0.1),), "box": ((0.07, 0.11), (0.07, 0.11), (0.06, 0.1)), "ball": ((0.07, 0.1),),
+               "plant": ((0.08, 0.11),), "lamp": ((0.05, 0.07), (0, 0), (0.14, 0.2)),
+               "bin": ((0.07, 0.1), (0, 0), (0.08, 0.11))}
+
+
+def make_scene(seed: int, n_objects: int = 6, n_stacked: int = 0) -> Scene:
+    """The scene for ``seed``: room size, object layout, classes, colours and textures.
+
+    ``n_stacked`` small objects (a vase, a box, a lamp, ...) then stand on top of as many of the floor objects with a
+    flat top (tables, cabinets, sofas, stools), at most one each, so that the scene has objects on objects: the
+    nesting a coarse "the table with what stands on it" mask groups and a fine mask separates. They are drawn from
+    their own random stream, so the floor objects, textures and camera path of a seed do not depend on ``n_stacked``;
+    with fewer supports than ``n_stacked`` the scene has fewer stacked objects.
+    """
+    if n_objects < 0 or n_stacked < 0:
+        raise ValueError(f"n_objects and n_stacked must be >= 0, got {n_objects}, {n_stacked}")
     rng = np.random.default_rng(seed)
     room_half = rng.uniform(2.9, 3.4, 2)
     room_height = float(rng.uniform(2.5, 2.8))
@@ -164,8 +181,47 @@ def make_scene(seed: int, n_objects: int = 6) -> Scene:
         hue = (hue0 + k / max(n_objects, 1)) % 1.0
         colour = _hsv_to_rgb(hue, float(rng.uniform(0.6, 0.9)), float(rng.uniform(0.75, 0.95)))
         textures[obj.instance_id] = _make_texture(rng, colour)
+    if n_stacked:
+        _stack_objects(np.random.default_rng([seed, 1]), objects, textures, n_stacked, hue0)
     light = np.array([0.35, 0.55, 1.0])
     return Scene(room_half, room_height, objects, textures, light / np.linalg.norm(light))
+
+
+def _stack_objects(rng: np.random.Generator, objects: list[SceneObject], textures: dict[int, _Texture],
+                   n_stacked: int, hue0: float) -> None:
+    """Put up to ``n_stacked`` small objects on the tops of the supports among ``objects`` (appended in place)."""
+    supports = [o for o in objects if CLASS_NAMES[o.class_id] in _SUPPORTS]
+    picks = rng.permutation(len(supports))[:n_stacked]
+    n_floor = len(objects)
+    for j, si in enumerate(picks.tolist()):
+        sup = supports[si]
+        cls = _STACKABLE[int(rng.integers(len(_STACKABLE)))]
+        ranges = _STACK_HALF[cls]
+        if len(ranges) == 3:  # a box
+            half = np.array([rng.uniform(*r) for r in ranges])
+            shape: Shape = "box"
+        elif cls in ("lamp", "bin"):
+            r = rng.uniform(*ranges[0])
+            half = np.array([r, r, rng.uniform(*ranges[2])])
+            shape = "cylinder"
+        else:
+            r = rng.uniform(*ranges[0])
+            half = np.array([r, r, r])
+            shape = "sphere"
+        # somewhere on the support's top, the whole footprint inside it (a stool's top is a disc)
+        reach = float(np.hypot(half[0], half[1])) if shape == "box" else float(half[0])
+        if sup.shape == "box":
+            room = np.maximum(sup.half[:2] - reach, 0.0)
+        else:  # a disc of radius r: the square inside it of half side r / sqrt(2)
+            room = np.full(2, max(sup.half[0] / math.sqrt(2) - reach, 0.0))
+        offset = _rot_z(sup.yaw) @ np.array([rng.uniform(-room[0], room[0]), rng.uniform(-room[1], room[1]), 0.0])
+        top = sup.center[2] + sup.half[2]
+        center = np.array([sup.center[0] + offset[0], sup.center[1] + offset[1], top + half[2]])
+        iid = 6 + n_floor + j
+        objects.append(SceneObject(iid, _CLS[cls], shape, center, half, float(rng.uniform(0, np.pi)), on=sup.instance_id))
+        hue = (hue0 + (j + 0.5) / max(n_floor, 1)) % 1.0  # between the floor objects' hues
+        colour = _hsv_to_rgb(hue, float(rng.uniform(0.6, 0.9)), float(rng.uniform(0.75, 0.95)))
+        textures[iid] = _make_texture(rng, colour)
 
 
 # ------------------------------------------------------------------------------------------------ ray intersection
@@ -388,7 +444,8 @@ def camera_path(seed: int, frames: int, scene: Scene, fps: float = 30.0) -> np.n
     radius = float(rng.uniform(2.1, 2.4))
     theta0 = float(rng.uniform(0, 2 * np.pi))
     omega = float(rng.choice([-1, 1]) * rng.uniform(0.12, 0.15))  # rad/s: ~0.3 m/s along the arc
-    centre = np.mean([o.center for o in scene.objects], axis=0) if scene.objects else np.array([0.0, 0.0, 0.5])
+    floor = [o.center for o in scene.objects if o.on < 0]  # stacked objects do not move the arc
+    centre = np.mean(floor, axis=0) if floor else np.array([0.0, 0.0, 0.5])
     centre = np.array([centre[0], centre[1], 0.35])
 
     def wobble(amp: float, n: int = 3) -> np.ndarray:
@@ -480,7 +537,7 @@ def render_view_antialiased(scene: Scene, T_wc: np.ndarray, intrinsics: Intrinsi
 
 
 def render_sequence(seed: int, frames: int = 60, width: int = 320, height: int = 240,
-                    n_objects: int = 6, *, supersample: int = 1) -> SyntheticSequence:
+                    n_objects: int = 6, *, supersample: int = 1, n_stacked: int = 0) -> SyntheticSequence:
     """Render ``frames`` views of the scene of ``seed`` at ``width x height``.
 
     ``supersample`` (odd) antialiases the RGB with that many rays per pixel side (cost grows with its square).
@@ -489,7 +546,7 @@ def render_sequence(seed: int, frames: int = 60, width: int = 320, height: int =
         raise ValueError(f"frames must be >= 1, got {frames}")
     if width < 8 or height < 8:
         raise ValueError(f"image size must be at least 8x8, got {width}x{height}")
-    scene = make_scene(seed, n_objects)
+    scene = make_scene(seed, n_objects, n_stacked)
     K = synthetic_intrinsics(width, height)
     poses = camera_path(seed, frames, scene)
     if supersample < 1 or supersample % 2 == 0:
@@ -537,7 +594,8 @@ def write_tum(seq: Dataset, out_dir: str | Path) -> Path:
         meta["instances"] = [{"id": 0, "class": "floor"}, {"id": 1, "class": "ceiling"}] + [
             {"id": i, "class": "wall"} for i in range(2, 6)] + [
             {"id": o.instance_id, "class": CLASS_NAMES[o.class_id], "shape": o.shape,
-             "center": [round(float(c), 6) for c in o.center], "half_extents": [round(float(c), 6) for c in o.half]}
+             "center": [round(float(c), 6) for c in o.center], "half_extents": [round(float(c), 6) for c in o.half],
+             **({"on": o.on} if o.on >= 0 else {})}
             for o in scene.objects]
     (out / "classes.json").write_text(json.dumps(meta, indent=1) + "\n")
     return out
@@ -564,7 +622,11 @@ def write_video(seq: Dataset, path: str | Path, fps: float = 30.0) -> Path:
 def cmd_synth(args: argparse.Namespace) -> int:
     """``omgs synth``: render a sequence and write it in the TUM layout."""
     w, h = parse_size(args.size)
-    seq = render_sequence(args.seed, args.frames, w, h, args.objects, supersample=getattr(args, "supersample", 1))
+    stacked = getattr(args, "stacked", 0)
+    seq = render_sequence(args.seed, args.frames, w, h, args.objects, supersample=getattr(args, "supersample", 1),
+                          n_stacked=stacked)
     out = write_tum(seq, args.out)
-    print(f"wrote {len(seq)} frames {w}x{h} of synthetic scene {args.seed} ({args.objects} objects) to {out}")
+    n_stacked = sum(o.on >= 0 for o in seq.scene.objects)
+    print(f"wrote {len(seq)} frames {w}x{h} of synthetic scene {args.seed} ({args.objects} objects"
+          f"{f', {n_stacked} standing on others' if stacked else ''}) to {out}")
     return 0

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -130,6 +132,12 @@ def test_cmd_synth(tmp_path):
                  "--out", str(tmp_path / "s")]) == 0
     assert len(list((tmp_path / "s" / "rgb").glob("*.png"))) == 3
     assert len(list((tmp_path / "s" / "labels").glob("*.png"))) == 3
+    # seed 2 has a sofa and a table: two small objects stand on them, and classes.json says on what
+    assert main(["synth", "--seed", "2", "--frames", "1", "--size", "40x30", "--stacked", "2",
+                 "--out", str(tmp_path / "t")]) == 0
+    meta = json.loads((tmp_path / "t" / "classes.json").read_text())
+    on = {i["id"]: i["on"] for i in meta["instances"] if "on" in i}
+    assert len(on) == 2 and all(6 <= s < 12 for s in on.values())
 
 
 def test_supersampling_keeps_exact_geometry():
@@ -213,3 +221,35 @@ def test_klt_flow_agrees_with_ground_truth_motion(seq):
     err = np.linalg.norm(nxt[ok] - gt[ok], axis=1)
     assert np.median(err) < 0.5, np.median(err)  # measured ~0.1 px at 160x120
     assert np.median(np.linalg.norm(gt - pts, axis=1)) > 0.3  # the camera really moves between frames
+
+
+def test_stacked_objects_stand_on_their_supports():
+    from omgs_engine.datasets.synthetic import make_scene
+
+    for seed in range(6):
+        flat, stacked = make_scene(seed), make_scene(seed, n_stacked=2)
+        n = len(flat.objects)
+        for a, b in zip(flat.objects, stacked.objects[:n]):  # the floor objects do not depend on n_stacked
+            assert a.class_id == b.class_id and np.array_equal(a.center, b.center) and b.on == -1
+        extra = stacked.objects[n:]
+        assert 1 <= len(extra) <= 2 and len({o.on for o in extra}) == len(extra)  # at most one per support
+        by_id = {o.instance_id: o for o in stacked.objects}
+        for o in extra:
+            sup = by_id[o.on]
+            assert CLASS_NAMES[sup.class_id] in ("table", "cabinet", "sofa", "stool")
+            assert np.isclose(o.center[2] - o.half[2], sup.center[2] + sup.half[2])  # resting on its top
+            c = np.cos(sup.yaw), np.sin(sup.yaw)
+            d = o.center[:2] - sup.center[:2]
+            local = np.array([c[0] * d[0] + c[1] * d[1], -c[1] * d[0] + c[0] * d[1]])
+            if sup.shape == "box":
+                assert np.all(np.abs(local) <= sup.half[:2] + 1e-9)
+            else:
+                assert np.hypot(*local) <= sup.half[0]
+        np.testing.assert_array_equal(  # nor does the camera path
+            render_sequence(seed, frames=2, width=32, height=24).poses,
+            render_sequence(seed, frames=2, width=32, height=24, n_stacked=2).poses)
+    seq = render_sequence(11, frames=12, width=128, height=96, n_stacked=2)
+    ids = np.unique(np.concatenate([seq.view(i).instances.ravel() for i in range(12)]))
+    assert {o.instance_id for o in seq.scene.objects if o.on >= 0} <= set(ids.tolist())  # they are seen
+    with pytest.raises(ValueError):
+        make_scene(0, n_stacked=-1)

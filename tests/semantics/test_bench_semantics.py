@@ -115,10 +115,11 @@ def test_bench_runs_the_depth_aware_segmenter_and_caches_by_image_and_depth(caps
         ["bench", "semantics", "--json", "--settings", "full", "--frames", "5", "--width", "40", "--height", "30",
          "--n-objects", "3", "--kf-every", "2", "--iterations-per-keyframe", "2", "--final-iterations", "2",
          "--sample-pixels", "100", "--embed-dim", "20", "--segmenter", "graph_depth", "--graph-colour",
-         "chromaticity"])
+         "chromaticity", "--n-stacked", "1"])
     assert cmd_bench_semantics(args) == 0
     row, summary = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
     assert summary["segmenter"] == "graph_depth" and summary["graph_colour"] == "chromaticity"
+    assert summary["scene"]["n_stacked"] == 1
     assert 0.0 <= row["miou"] <= 1.0
     seq = render_sequence(0, frames=3, width=40, height=30, n_objects=2)
     seg = CachedSegmenter(DepthGraphSegmenter(min_area=0.01))
