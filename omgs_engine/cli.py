@@ -104,14 +104,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="subset of settings to run (default: full and the five ablations; no_scale_gate, the full "
                    "model with one feature at every scale level, and fixed_scale_gate, gates kept at their prior, "
                    "run only when named)")
-    p.add_argument("--segmenter", choices=["graph", "graph_depth"], default="graph",
-                   help="mask generator (graph_depth: superpixels joined by the keyframe's depth)")
-    p.add_argument("--segmenter-depth", dest="segmenter_depth", choices=["gt", "sweep"], default="gt",
+    p.add_argument("--segmenter", choices=["graph", "graph_depth"], default=None,
+                   help="mask generator (default graph_depth: superpixels joined by the keyframe's depth; graph: the "
+                   "server's default, colour only)")
+    p.add_argument("--segmenter-depth", dest="segmenter_depth", choices=["gt", "sweep"], default=None,
                    help="depth the segmenter and the mask sizes see (sweep: plane-sweep pointmaps as the classical "
                    "frontend makes them, from the neighbouring keyframes with GT poses; the map keeps GT depth)")
-    p.add_argument("--graph-colour", dest="graph_colour", choices=["lab", "chromaticity"], default="lab",
-                   help="colour the graph segmenters work on (chromaticity: invariant to shading and to a "
-                   "texture's lightness)")
+    p.add_argument("--graph-colour", dest="graph_colour", choices=["lab", "chromaticity"], default=None,
+                   help="colour the graph segmenters work on (default chromaticity: invariant to shading and to a "
+                   "texture's lightness; lab: the server's default)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--frames", type=int, default=None,
                    help="synthetic frames (default 48; the other defaults are listed in omgs_engine/bench/semantics.py)")
@@ -145,7 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "of SAM's 32 x 32 prompt grid; at one cell the 400-mask cap drops whole-object masks)")
     p.add_argument("--head-lr", dest="head_lr", type=float, default=None, help="Adam lr of W_proj (config default)")
     p.add_argument("--readout-temperature", dest="readout_temperature", type=float, default=None,
-                   help="T of the memory read-out softmax((W_proj F) M^T / T) (config default)")
+                   help="T of the memory read-out softmax((W_proj F) M^T / T) (default 0.3; the server's config "
+                   "default is 1, the paper's form)")
     p.add_argument("--scale-level-spacing", dest="scale_level_spacing", choices=["quantile", "log"], default=None,
                    help="where the S scale levels sit (semantics.scale_level_spacing; default: the config's)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (0 = torch's default)")

@@ -1,7 +1,7 @@
 """``omgs bench semantics``: oracle-encoder text queries on a synthetic scene, for the full model and each ablation.
 
 A synthetic scene (``datasets.synthetic``) is mapped with GT poses and GT depth as the pointmap: every ``kf_every``-th
-frame is a keyframe (Gaussians from its depth, masks from the CPU graph segmenter, region embeddings from the
+frame is a keyframe (Gaussians from its depth, masks from a CPU graph segmenter, region embeddings from the
 evaluation-only :class:`~omgs_engine.eval.oracle.OracleEncoder`). The mapper optimises L_rgb + 0.05 L_corr +
 0.05 L_lang. Then every class present in the scene's GT is a text prompt; on held-out frames (halfway between
 keyframes, never trained on) the rendered features are read out through the memory bank, each pixel takes the prompt
@@ -25,10 +25,12 @@ of the ungated F (what the language read-out decodes) and through each level's s
 finest first: what L_corr and point queries compare). ``--settings no_scale_gate`` (not in the default list) runs the
 full model with one feature at every level, the form before the gates.
 
-Segmenter options: ``--segmenter graph_depth`` (superpixels joined by the keyframe's depth), ``--graph-colour
-chromaticity`` (both graph segmenters on rg chromaticity), ``--segmenter-depth sweep`` (the segmenter and the mask
-sizes see a pointmap as the classical frontend makes it, :func:`sweep_keyframe`, instead of the GT depth; the map
-keeps the GT depth), ``--readout-temperature``. The measured tables are in ``semantics/README.md``.
+The bench's own configuration (``DEFAULTS``, since 2026-12-15): masks from ``graph_depth`` (superpixels joined into
+surfaces and objects by the keyframe's depth) on rg chromaticity, read-out temperature 0.3; the server's defaults
+are ``--segmenter graph --graph-colour lab --readout-temperature 1`` (the tables made before that date used them).
+``--segmenter-depth sweep``: the segmenter and the mask sizes see a pointmap as the classical frontend makes it
+(:func:`sweep_keyframe`) instead of the GT depth; the map keeps the GT depth. ``--n-stacked N``: small objects
+standing on others. The measured tables are in ``semantics/README.md``.
 """
 
 from __future__ import annotations
@@ -54,11 +56,14 @@ SETTINGS: dict[str, dict] = {
 EXTRA_SETTINGS: dict[str, dict] = {"no_scale_gate": {"scale_gates": False},
                                    "fixed_scale_gate": {"scale_gate_learned": False}}
 METRICS = ("miou", "fwiou", "acc", "psnr")
-# the CPU configuration (the other knobs are the config defaults); the oracle defaults are its CLIP-like region model
-DEFAULTS = {"frames": 48, "width": 128, "height": 96, "n_objects": 6, "n_stacked": 0, "kf_every": 6, "iterations_per_keyframe": 10,
-            "final_iterations": 40, "lr_features": 0.01, "sample_pixels": 1000, "embed_dim": 32, "pixel_stride": 1,
-            "min_mask_area": 0.002, "oracle_cone": 0.8, "oracle_noise": 0.1, "oracle_ref_area": 0.1,
-            "oracle_part_bias": 0.0, "oracle_part_floor": 0.05}
+# the CPU configuration (the other knobs are the config defaults); the oracle defaults are its CLIP-like region model.
+# Segmenter and read-out: the bench's own (see the module docstring), not the server's defaults (graph, lab, T = 1)
+DEFAULTS = {"frames": 48, "width": 128, "height": 96, "n_objects": 6, "n_stacked": 0, "kf_every": 6,
+            "iterations_per_keyframe": 10, "final_iterations": 40, "lr_features": 0.01, "sample_pixels": 1000,
+            "embed_dim": 32, "pixel_stride": 1, "min_mask_area": 0.002, "oracle_cone": 0.8, "oracle_noise": 0.1,
+            "oracle_ref_area": 0.1, "oracle_part_bias": 0.0, "oracle_part_floor": 0.05,
+            "segmenter": "graph_depth", "graph_colour": "chromaticity", "segmenter_depth": "gt",
+            "readout_temperature": 0.3}
 LABELS = {"full": "Ours (full)", "no_contrastive": "w/o contrastive loss", "no_regression": "w/o regression loss",
           "coarse_only": "only coarse scale", "fine_only": "only fine scale", "no_memory": "w/o memory",
           "no_scale_gate": "w/o scale gate", "fixed_scale_gate": "fixed scale gate"}
@@ -137,8 +142,7 @@ def train_setting(name: str, seq, kf_indices: list[int], segmenter, args):
                     "pixel_stride": args.pixel_stride},
         "semantics": {"sample_pixels": args.sample_pixels, **{**SETTINGS, **EXTRA_SETTINGS}[name],
                       **({} if getattr(args, "head_lr", None) is None else {"head_lr": args.head_lr}),
-                      **({} if getattr(args, "readout_temperature", None) is None
-                         else {"readout_temperature": args.readout_temperature}),
+                      "readout_temperature": args.readout_temperature,
                       **({} if getattr(args, "scale_level_spacing", None) is None
                          else {"scale_level_spacing": args.scale_level_spacing})},
     })
@@ -152,7 +156,7 @@ def train_setting(name: str, seq, kf_indices: list[int], segmenter, args):
     # new Gaussians get small random features from the map itself (zero would be a fixed point of L_corr)
     mapper = Mapper(cfg.mapping, device="cpu", feature_dim=cfg.semantics.feature_dim, seed=args.seed)
     mapper.add_loss(module)
-    sweep = getattr(args, "segmenter_depth", "gt") == "sweep"
+    sweep = args.segmenter_depth == "sweep"
     cache = getattr(args, "_sweep_cache", None)
     if sweep and cache is None:
         cache = args._sweep_cache = {}
@@ -283,8 +287,8 @@ def cmd_bench_semantics(args: argparse.Namespace) -> int:
         seq = build_scene(seed, args.frames, args.width, args.height, args.n_objects, args.n_stacked)
         kf_indices = list(range(0, len(seq), args.kf_every))
         eval_indices = [i + args.kf_every // 2 for i in kf_indices if i + args.kf_every // 2 < len(seq)]
-        segmenter = CachedSegmenter(GRAPH_SEGMENTERS[getattr(args, "segmenter", "graph")](
-            min_area=args.min_mask_area, colour=getattr(args, "graph_colour", "lab")))
+        segmenter = CachedSegmenter(GRAPH_SEGMENTERS[args.segmenter](min_area=args.min_mask_area,
+                                                                     colour=args.graph_colour))
         for name in names:
             row = {"seed": seed, **run_setting(name, seq, kf_indices, eval_indices, segmenter, args)}
             rows.append(row)
@@ -304,9 +308,8 @@ def cmd_bench_semantics(args: argparse.Namespace) -> int:
                                      "part_floor": args.oracle_part_floor},
                           "scene": {"width": args.width, "height": args.height, "min_mask_area": args.min_mask_area,
                                     "n_objects": args.n_objects, "n_stacked": args.n_stacked},
-                          "segmenter": getattr(args, "segmenter", "graph"),
-                          "graph_colour": getattr(args, "graph_colour", "lab"),
-                          "segmenter_depth": getattr(args, "segmenter_depth", "gt"),
+                          "segmenter": args.segmenter, "graph_colour": args.graph_colour,
+                          "segmenter_depth": args.segmenter_depth, "readout_temperature": args.readout_temperature,
                           "scale_level_spacing": getattr(args, "scale_level_spacing", None) or "config default"}),
               flush=True)
     else:
