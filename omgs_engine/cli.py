@@ -151,6 +151,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale-level-spacing", dest="scale_level_spacing", choices=["quantile", "log"], default=None,
                    help="where the S scale levels sit (semantics.scale_level_spacing; default: the config's)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (0 = torch's default)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override for every setting, e.g. --set semantics.scale_gates=false (repeatable; "
+                   "each setting's own switches apply on top)")
     p.set_defaults(_handler="omgs_engine.bench.semantics:cmd_bench_semantics")
 
     return parser

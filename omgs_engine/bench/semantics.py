@@ -128,7 +128,7 @@ def sweep_keyframe(seq, kf_indices: list[int], k: int, kf_id: int, n_sparse: int
 
 def train_setting(name: str, seq, kf_indices: list[int], segmenter, args):
     """Map the keyframes under one setting. Returns (mapper, module, prompts, class ids of the prompts)."""
-    from ..config import OmgsConfig
+    from ..config import OmgsConfig, apply_overrides
     from ..eval.oracle import OracleEncoder
     from ..mapping.mapper import Mapper
     from ..semantics.module import SemanticModule
@@ -140,12 +140,15 @@ def train_setting(name: str, seq, kf_indices: list[int], segmenter, args):
                     "final_iterations": args.final_iterations, "lr_features": args.lr_features,
                     "exposure_compensation": False, "renderer": "torch", "device": "cpu",
                     "pixel_stride": args.pixel_stride},
-        "semantics": {"sample_pixels": args.sample_pixels, **{**SETTINGS, **EXTRA_SETTINGS}[name],
+        "semantics": {"sample_pixels": args.sample_pixels,
                       **({} if getattr(args, "head_lr", None) is None else {"head_lr": args.head_lr}),
                       "readout_temperature": args.readout_temperature,
                       **({} if getattr(args, "scale_level_spacing", None) is None
                          else {"scale_level_spacing": args.scale_level_spacing})},
     })
+    # --set overrides for every setting, then the setting's own switches on top
+    cfg = apply_overrides(cfg, getattr(args, "overrides", None) or []).merged(
+        {"semantics": {**SETTINGS, **EXTRA_SETTINGS}[name]})
     present = sorted({int(c) for i in kf_indices for c in np.unique(seq[i].labels) if c >= 0})
     prompts = [seq.class_names[c] for c in present]
     encoder = OracleEncoder(seq.class_names, dim=args.embed_dim, seed=args.seed, cone=args.oracle_cone,
@@ -310,7 +313,8 @@ def cmd_bench_semantics(args: argparse.Namespace) -> int:
                                     "n_objects": args.n_objects, "n_stacked": args.n_stacked},
                           "segmenter": args.segmenter, "graph_colour": args.graph_colour,
                           "segmenter_depth": args.segmenter_depth, "readout_temperature": args.readout_temperature,
-                          "scale_level_spacing": getattr(args, "scale_level_spacing", None) or "config default"}),
+                          "scale_level_spacing": getattr(args, "scale_level_spacing", None) or "config default",
+                          "overrides": list(getattr(args, "overrides", None) or [])}),
               flush=True)
     else:
         print_summary(summary)

@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from omgs_engine.bench.semantics import CachedSegmenter, keyframe_of, summarize
@@ -161,3 +162,28 @@ def test_bench_segmenter_depth_sweep(capsys):
     *rows, summary = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
     assert summary["segmenter_depth"] == "sweep" and len(rows) == 2
     assert len(args._sweep_cache) == 3  # one pointmap per keyframe, shared by the settings
+
+
+def test_bench_set_overrides_every_setting_and_the_setting_wins():
+    from omgs_engine.bench.semantics import DEFAULTS, CachedSegmenter, build_scene, train_setting
+    from omgs_engine.semantics.segmenters import GraphSegmenter
+
+    args = build_parser().parse_args(["bench", "semantics", "--set", "semantics.scale_gates=false",
+                                      "--set", "semantics.scale_mode=fine"])
+    for key, value in DEFAULTS.items():
+        if getattr(args, key, None) is None:
+            setattr(args, key, value)
+    args.iterations_per_keyframe, args.final_iterations, args.sample_pixels = 1, 1, 50
+    seq = build_scene(0, 3, 40, 30, 2)
+    seg = CachedSegmenter(GraphSegmenter(min_area=0.01))
+    _, full, _, _ = train_setting("full", seq, [0, 2], seg, args)
+    _, coarse, _, _ = train_setting("coarse_only", seq, [0, 2], seg, args)
+    assert full.gates is None and coarse.gates is None  # the override reaches every setting
+    assert full.cfg.scale_mode == "fine" and coarse.cfg.scale_mode == "coarse"  # the setting's own switch wins
+    assert full.readout.temperature == DEFAULTS["readout_temperature"]
+    bad = build_parser().parse_args(["bench", "semantics", "--set", "semantics.no_such_key=1"])
+    for key, value in DEFAULTS.items():
+        if getattr(bad, key, None) is None:
+            setattr(bad, key, value)
+    with pytest.raises(ValueError):
+        train_setting("full", seq, [0, 2], seg, bad)
