@@ -21,13 +21,15 @@ Resolution: 128 x 96 with the graph segmenter's smallest mask at 0.2% of the ima
 prompt grid). At the earlier 96 x 72 / 0.4%, objects half hidden behind others (seed 1: chair, vase, plant at
 10-50 pixels per keyframe) got no mask in any keyframe, hence no language target. Each row also reports the mean
 cosine of rendered features between pixels of the same GT instance and of different instances (held-out views),
-of the ungated F (what the language read-out decodes) and through each level's scale gate (``feat_sim_levels``,
-finest first: what L_corr and point queries compare). ``--settings no_scale_gate`` (not in the default list) runs the
-full model with one feature at every level, the form before the gates.
+of F (what the language read-out decodes) and, with scale gates, through each level's gate (``feat_sim_levels``,
+finest first: what L_corr and point queries then compare; empty without gates). L_corr is the paper's, on one F at
+every level; ``--settings scale_gate`` (not in the default list) runs the full model with SAGA's learned per-level
+channel gates, ``fixed_scale_gate`` with the gates kept at their prior.
 
 The bench's own configuration (``DEFAULTS``, since 2026-12-15): masks from ``graph_depth`` (superpixels joined into
 surfaces and objects by the keyframe's depth) on rg chromaticity, read-out temperature 0.3; the server's defaults
-are ``--segmenter graph --graph-colour lab --readout-temperature 1`` (the tables made before that date used them).
+are ``--segmenter graph --graph-colour lab --readout-temperature 1`` (the tables made before that date used them,
+with ``--set semantics.scale_gates=true``: SAGA's gates were the default form of L_corr until then).
 ``--segmenter-depth sweep``: the segmenter and the mask sizes see a pointmap as the classical frontend makes it
 (:func:`sweep_keyframe`) instead of the GT depth; the map keeps the GT depth. ``--n-stacked N``: small objects
 standing on others. The measured tables are in ``semantics/README.md``.
@@ -51,10 +53,10 @@ SETTINGS: dict[str, dict] = {
     "fine_only": {"scale_mode": "fine"},
     "no_memory": {"use_memory": False},
 }
-# run only when named with --settings: the full model without the scale gates (one feature at every level)
-# and the gates fixed at their block prior (diagnostic)
-EXTRA_SETTINGS: dict[str, dict] = {"no_scale_gate": {"scale_gates": False},
-                                   "fixed_scale_gate": {"scale_gate_learned": False}}
+# run only when named with --settings: the full model with SAGA's learned per-level scale gates, and with the gates
+# fixed at their block prior (diagnostic)
+EXTRA_SETTINGS: dict[str, dict] = {"scale_gate": {"scale_gates": True},
+                                   "fixed_scale_gate": {"scale_gates": True, "scale_gate_learned": False}}
 METRICS = ("miou", "fwiou", "acc", "psnr")
 # the CPU configuration (the other knobs are the config defaults); the oracle defaults are its CLIP-like region model.
 # Segmenter and read-out: the bench's own (see the module docstring), not the server's defaults (graph, lab, T = 1)
@@ -66,7 +68,7 @@ DEFAULTS = {"frames": 48, "width": 128, "height": 96, "n_objects": 6, "n_stacked
             "readout_temperature": 0.3}
 LABELS = {"full": "Ours (full)", "no_contrastive": "w/o contrastive loss", "no_regression": "w/o regression loss",
           "coarse_only": "only coarse scale", "fine_only": "only fine scale", "no_memory": "w/o memory",
-          "no_scale_gate": "w/o scale gate", "fixed_scale_gate": "fixed scale gate"}
+          "scale_gate": "with scale gates", "fixed_scale_gate": "fixed scale gate"}
 
 
 class CachedSegmenter:

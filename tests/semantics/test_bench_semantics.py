@@ -20,7 +20,7 @@ def test_module_trains_through_the_mapper():
     seq = render_sequence(1, frames=3, width=40, height=30, n_objects=3)
     cfg = OmgsConfig().merged({"mapping": {"map_resolution": 40, "renderer": "torch", "exposure_compensation": False,
                                            "prune_opacity": 0.0, "prune_screen_fraction": 100.0},
-                               "semantics": {"sample_pixels": 200}})
+                               "semantics": {"sample_pixels": 200, "scale_gates": True}})
     module = SemanticModule(cfg.semantics, encoder=OracleEncoder(seq.class_names, dim=20), seed=0)
     assert isinstance(module, ExtraLoss)
     mapper = Mapper(cfg.mapping, feature_dim=cfg.semantics.feature_dim)
@@ -73,22 +73,25 @@ def test_cached_segmenter_runs_once():
 
 def test_bench_command_prints_one_json_object_per_setting(capsys):
     args = build_parser().parse_args(
-        ["bench", "semantics", "--json", "--settings", "full", "no_memory", "--frames", "5", "--width", "40",
-         "--height", "30", "--n-objects", "3", "--kf-every", "2", "--iterations-per-keyframe", "2",
+        ["bench", "semantics", "--json", "--settings", "full", "no_memory", "scale_gate", "--frames", "5",
+         "--width", "40", "--height", "30", "--n-objects", "3", "--kf-every", "2", "--iterations-per-keyframe", "2",
          "--final-iterations", "2", "--sample-pixels", "100", "--embed-dim", "20", "--seeds", "0", "1"])
     from omgs_engine.bench.semantics import cmd_bench_semantics
 
     assert cmd_bench_semantics(args) == 0
     *rows, summary = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
-    assert [(r["seed"], r["setting"]) for r in rows] == [(0, "full"), (0, "no_memory"), (1, "full"), (1, "no_memory")]
-    assert set(summary["summary"]) == {"full", "no_memory"} and summary["seeds"] == [0, 1]
+    assert [(r["seed"], r["setting"]) for r in rows] == [(s, n) for s in (0, 1) for n in ("full", "no_memory",
+                                                                                          "scale_gate")]
+    assert set(summary["summary"]) == {"full", "no_memory", "scale_gate"} and summary["seeds"] == [0, 1]
     for r in rows:
         assert {"setting", "miou", "fwiou", "acc", "psnr"} <= set(r)
         assert 0.0 <= r["miou"] <= 1.0 and 0.0 <= r["acc"] <= 1.0 and np.isfinite(r["psnr"])
     assert rows[1]["memory_entries"] == 0 and rows[0]["memory_entries"] > 0
-    for r in rows:  # feature cosines within / across GT instances, ungated and through each level's gate
-        assert len(r["feat_sim_levels"]) == 4 and all(-1.0 <= v <= 1.0 for pair in r["feat_sim_levels"] for v in pair)
-    assert set(summary["summary"]["full"]["feat_sim"]) == {"within", "across", "levels"}
+    for r in rows:  # feature cosines within / across GT instances, of F and (with gates) through each level's gate
+        assert len(r["feat_sim_levels"]) == (4 if r["setting"] == "scale_gate" else 0)
+        assert all(-1.0 <= v <= 1.0 for pair in r["feat_sim_levels"] for v in pair)
+    assert set(summary["summary"]["full"]["feat_sim"]) == {"within", "across"}
+    assert set(summary["summary"]["scale_gate"]["feat_sim"]) == {"within", "across", "levels"}
 
 
 def test_bench_passes_the_scale_level_spacing_to_the_module():

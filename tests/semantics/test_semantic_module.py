@@ -188,7 +188,7 @@ def test_scale_gates_are_trained_saved_and_snapshotted(rng):
     from omgs_engine.semantics.reader import SemanticReader
 
     img, depth, labels, k = _scene(rng)
-    mod = _module()
+    mod = _module(scale_gates=True)
     mod.add_keyframe(0, img, depth, k, labels=labels)
     assert mod.gates is not None and any(p is mod.gates.logits for p in mod.parameters())
     # the module's L_corr is the gated loss over its sampled pixels (replay the same pixel draw)
@@ -206,22 +206,22 @@ def test_scale_gates_are_trained_saved_and_snapshotted(rng):
     _fit(mod, k, 20)
     assert not torch.equal(mod.gates.logits.detach(), before)  # learned with the read-out
     reader = SemanticReader(mod)
-    other = _module()
+    other = _module(scale_gates=True)
     other.load_state_dict(mod.state_dict())
     assert torch.equal(other.gates.logits, mod.gates.logits)
     with torch.no_grad():
         mod.gates.logits += 1.0
     assert not torch.equal(reader.module.gates.logits, mod.gates.logits)  # the snapshot does not move with training
     with pytest.raises(ValueError, match="scale gates"):
-        _module(scale_levels=3).load_state_dict(other.state_dict())
+        _module(scale_levels=3, scale_gates=True).load_state_dict(other.state_dict())
     # gates fixed at the prior: not trained, still applied
-    fixed = _module(scale_gate_learned=False)
+    fixed = _module(scale_gates=True, scale_gate_learned=False)
     fixed.add_keyframe(0, img, depth, k, labels=labels)
     prior = fixed.gates.logits.detach().clone()
     _fit(fixed, k, 5)
     assert not any(p is fixed.gates.logits for p in fixed.parameters()) and torch.equal(fixed.gates.logits, prior)
-    # without gates: no gate parameters, the same feature at every level, still a loss
-    plain = _module(scale_gates=False)
+    # without gates (the default, the paper's form): no gate parameters, the same feature at every level, a loss
+    plain = _module()
     plain.add_keyframe(0, img, depth, k, labels=labels)
     assert plain.gates is None and plain.gated(feat, 2) is feat
     assert "corr" in plain.loss_terms(_out(feat), SimpleNamespace(id=0, kind="keyframe", intrinsics=k))
@@ -229,7 +229,7 @@ def test_scale_gates_are_trained_saved_and_snapshotted(rng):
 
 def test_point_query_compares_through_the_level_gate(rng):
     img, depth, labels, k = _scene(rng)
-    mod = _module()
+    mod = _module(scale_gates=True)
     mod.add_keyframe(0, img, depth, k, labels=labels)
     with torch.no_grad():  # level 3 sees only channel 15, level 0 only channel 0 (gates ~1 / ~0)
         mod.gates.logits.fill_(-10.0)
