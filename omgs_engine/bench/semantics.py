@@ -58,6 +58,7 @@ SETTINGS: dict[str, dict] = {
 EXTRA_SETTINGS: dict[str, dict] = {"scale_gate": {"scale_gates": True},
                                    "fixed_scale_gate": {"scale_gates": True, "scale_gate_learned": False}}
 METRICS = ("miou", "fwiou", "acc", "psnr")
+POINT_METRICS = ("point_fine_iou", "point_coarse_iou")  # when the dataset has part ids (the synthetic scenes)
 # the CPU configuration (the other knobs are the config defaults); the oracle defaults are its CLIP-like region model.
 # Segmenter and read-out: the bench's own (see the module docstring), not the server's defaults (graph, lab, T = 1)
 DEFAULTS = {"frames": 48, "width": 128, "height": 96, "n_objects": 6, "n_stacked": 0, "kf_every": 6,
@@ -188,6 +189,8 @@ def evaluate(mapper, module, seq, eval_indices: list[int], prompts: list[str], p
 
     c = len(seq.class_names)
     cm = np.zeros((c, c + 1), dtype=np.int64)
+    point_fine: list[float] = []
+    point_coarse: list[float] = []
     psnrs, within, across = [], [], []
     levels = 0 if module.gates is None else module.gates.num_levels
     lvl_within, lvl_across = [[] for _ in range(levels)], [[] for _ in range(levels)]
@@ -214,13 +217,56 @@ def evaluate(mapper, module, seq, eval_indices: list[int], prompts: list[str], p
                 a_list.append(float(sim[~same].mean()))
             target = torch.as_tensor(frame.image).float() / 255.0
             psnrs.append(psnr(out.color.clamp(0, 1), target))
+            view = seq.view(i) if hasattr(seq, "view") else None
+            if view is not None and view.parts is not None:
+                point_scores(mapper, module, out, view, point_fine, point_coarse)
     rep = segmentation_report(cm, seq.class_names)
     return {"miou": rep["miou"], "fwiou": rep["fwiou"], "acc": rep["pixel_accuracy"], "psnr": float(np.mean(psnrs)),
             "feat_sim_within": float(np.mean(within)), "feat_sim_across": float(np.mean(across)),
             # the same through each level's gate g_s (0 = finest), as L_corr and point queries compare features
             "feat_sim_levels": [[round(float(np.mean(a)), 4), round(float(np.mean(b)), 4)]
                                 for a, b in zip(lvl_within, lvl_across)],
-            "per_class_iou": {seq.class_names[k]: rep["per_class_iou"][seq.class_names[k]] for k in present}}
+            "per_class_iou": {seq.class_names[k]: rep["per_class_iou"][seq.class_names[k]] for k in present},
+            # point queries (no language) clicked on object parts: the finest level against the part, the
+            # coarsest against the whole object (mean IoU over the clicks)
+            "point_fine_iou": float(np.mean(point_fine)) if point_fine else None,
+            "point_coarse_iou": float(np.mean(point_coarse)) if point_coarse else None,
+            "point_clicks": len(point_fine)}
+
+
+MIN_PART_PIXELS = 30  # a part is clicked when it shows at least this many pixels
+
+
+def point_clicks(parts: np.ndarray, min_pixels: int = MIN_PART_PIXELS) -> list[tuple[int, int, int]]:
+    """One click per object part (instances >= 6; ``parts`` as ``RenderedView.parts``) with at least ``min_pixels``
+    pixels: (x, y, part id) at the part's pixel farthest from its boundary."""
+    from scipy.ndimage import distance_transform_edt
+
+    out = []
+    for pid in np.unique(parts):
+        if pid // 8 < 6:
+            continue
+        m = parts == pid
+        if m.sum() < min_pixels:
+            continue
+        y, x = np.unravel_index(int(np.argmax(distance_transform_edt(np.pad(m, 1))[1:-1, 1:-1])), m.shape)
+        out.append((int(x), int(y), int(pid)))
+    return out
+
+
+def point_scores(mapper, module, out, view, fine: list[float], coarse: list[float]) -> None:
+    """Point queries at the finest and the coarsest level from each click of :func:`point_clicks` on a rendered
+    view: IoU of the 2D mask with the clicked part (finest) and with its whole object (coarsest), appended."""
+    alpha = out.alpha.cpu().numpy()
+    top = module.cfg.scale_levels - 1
+    feats, means = mapper.gmap.features.detach(), mapper.gmap.means.detach()
+    for x, y, pid in point_clicks(view.parts):
+        if alpha[y, x] < 0.5:
+            continue
+        for level, target, sink in ((0, view.parts == pid, fine), (top, view.instances == pid // 8, coarse)):
+            _, mask = module.point_selection(out.feature, x, y, level, feats, means)
+            m = mask.cpu().numpy()
+            sink.append(float((m & target).sum() / max((m | target).sum(), 1)))
 
 
 def run_setting(name: str, seq, kf_indices: list[int], eval_indices: list[int], segmenter, args) -> dict:
@@ -244,7 +290,9 @@ def summarize(rows: list[dict], names: list[str]) -> dict:
     for name in names:
         rs = [by[(name, s)] for s in seeds if (name, s) in by]
         entry: dict = {"seeds": [r["seed"] for r in rs]}
-        for m in METRICS:
+        for m in METRICS + POINT_METRICS:
+            if not rs or any(r.get(m) is None for r in rs):
+                continue
             v = np.array([r[m] for r in rs], dtype=np.float64)
             entry[m] = {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0}
             if name != "full" and all(("full", r["seed"]) in by for r in rs):
@@ -268,7 +316,8 @@ def print_summary(summary: dict) -> None:
         cells.append(f"{e['psnr']['mean']:.2f} +- {e['psnr']['std']:.2f}")
         d = e["miou"].get("delta_vs_full")
         dd = "" if d is None else f"{d['mean']:+.3f} +- {d['std']:.3f} [{d['min']:+.3f}, {d['max']:+.3f}]"
-        print(f"{LABELS[name]:<22} {cells[0]:>15} {cells[1]:>15} {cells[2]:>15} {cells[3]:>14}  {dd}")
+        pt = "".join(f"  {m.split('_')[1]} point IoU {e[m]['mean']:.3f}" for m in POINT_METRICS if m in e)
+        print(f"{LABELS[name]:<22} {cells[0]:>15} {cells[1]:>15} {cells[2]:>15} {cells[3]:>14}  {dd}{pt}")
 
 
 def cmd_bench_semantics(args: argparse.Namespace) -> int:
@@ -302,7 +351,8 @@ def cmd_bench_semantics(args: argparse.Namespace) -> int:
             else:
                 print(f"seed {seed}  {LABELS[name]:<22} mIoU {row['miou']:.3f}  FWIoU {row['fwiou']:.3f}  "
                       f"Acc {row['acc']:.3f}  PSNR {row['psnr']:.2f}  feature cos within / across objects "
-                      f"{row['feat_sim_within']:.2f} / {row['feat_sim_across']:.2f}  ({row['seconds']:.0f} s, "
+                      f"{row['feat_sim_within']:.2f} / {row['feat_sim_across']:.2f}  point IoU fine / coarse "
+                      f"{row['point_fine_iou'] or 0:.3f} / {row['point_coarse_iou'] or 0:.3f}  ({row['seconds']:.0f} s, "
                       f"{row['gaussians']} Gaussians, {row['memory_entries']} memory entries)", flush=True)
     summary = summarize(rows, names)
     wall = round(time.perf_counter() - t_all, 1)

@@ -12,6 +12,9 @@ wobble, always looking at the objects. Rays through pixel centres are intersecte
 the nearest hit gives RGB, z-depth (metres), class label and instance id. Everything is deterministic by seed.
 
 Instance ids: 0 floor, 1 ceiling, 2-5 walls, 6.. objects (the stacked ones last). Class ids index :data:`CLASS_NAMES`.
+Part ids (``RenderedView.parts``, for part-level evaluation): 8 * instance + face, the face of a box its side (0-5:
+2 * axis of the box frame + 1 for the positive side), of a cylinder 0 side / 1 bottom cap / 2 top cap, a sphere and
+each room surface one part (0).
 
 ``write_tum`` writes the TUM layout (plus labels/, instances/, classes.json) that :mod:`.tum` reads back;
 ``write_video`` writes an mp4 (OpenCV's ``mp4v`` codec, the one opencv-headless can encode here).
@@ -346,6 +349,7 @@ class RenderedView:
     depth: np.ndarray  # [H, W] float32 z-depth, metres
     labels: np.ndarray  # [H, W] int32 class ids
     instances: np.ndarray  # [H, W] int32 instance ids
+    parts: np.ndarray | None = None  # [H, W] int32 part ids: 8 * instance + face (see :func:`render_view`)
 
 
 @lru_cache(maxsize=4)
@@ -393,12 +397,16 @@ def render_view(scene: Scene, T_wc: np.ndarray, intrinsics: Intrinsics) -> Rende
     d_s, t_s, n_s = d[order], best_t[order], normal[order]
     p_s = o + t_s[:, None] * d_s
     rgb_s = np.empty_like(p_s)
+    face_s = np.zeros(len(order), dtype=np.int32)
     for iid, a, b in zip(ids.tolist(), starts.tolist(), ends.tolist()):
         if iid >= 6:
             obj = by_id[iid]
             aux = extra[iid][order[a:b]] if iid in extra else None
             if obj.shape == "box":
                 n_s[a:b] = _box_normal(d_s[a:b], aux, obj)
+                local = n_s[a:b] @ _rot_z(obj.yaw)  # the normal in the box frame: one of +-x, +-y, +-z
+                axis = np.abs(local).argmax(1)
+                face_s[a:b] = 2 * axis + (local[np.arange(b - a), axis] > 0)
             elif obj.shape == "sphere":
                 n_s[a:b] = (p_s[a:b] - obj.center) / obj.half[0]
             else:
@@ -407,16 +415,20 @@ def render_view(scene: Scene, T_wc: np.ndarray, intrinsics: Intrinsics) -> Rende
                 nm[:, :2] = rel[:, :2] / obj.half[0]
                 nm[aux] = np.array([0.0, 0.0, 1.0]) * np.sign(rel[aux, 2:3])
                 n_s[a:b] = nm
+                face_s[a:b] = np.where(aux, 1 + (rel[:, 2] > 0), 0)  # side 0, bottom cap 1, top cap 2
         shade = scene.ambient + (1 - scene.ambient) * np.clip(n_s[a:b] @ scene.light_dir, 0, None)
         rgb_s[a:b] = _albedo(scene.textures[iid], p_s[a:b]) * shade[:, None]
     rgb = np.empty_like(rgb_s)
     rgb[order] = rgb_s
+    face = np.empty_like(face_s)
+    face[order] = face_s
     shape = (k.height, k.width)
     return RenderedView(
         image=np.clip(np.round(rgb * 255), 0, 255).astype(np.uint8).reshape(*shape, 3),
         depth=best_t.astype(np.float32).reshape(shape),
         labels=class_of[inst].reshape(shape),
         instances=inst.astype(np.int32).reshape(shape),
+        parts=(8 * inst + face).astype(np.int32).reshape(shape),
     )
 
 
@@ -533,7 +545,7 @@ def render_view_antialiased(scene: Scene, T_wc: np.ndarray, intrinsics: Intrinsi
     rgb = hi.image.astype(np.float64).reshape(k.height, s, k.width, s, 3).mean(axis=(1, 3))
     c = s // 2
     return RenderedView(np.round(rgb).astype(np.uint8), hi.depth[c::s, c::s].copy(), hi.labels[c::s, c::s].copy(),
-                        hi.instances[c::s, c::s].copy())
+                        hi.instances[c::s, c::s].copy(), hi.parts[c::s, c::s].copy())
 
 
 def render_sequence(seed: int, frames: int = 60, width: int = 320, height: int = 240,

@@ -253,3 +253,30 @@ def test_stacked_objects_stand_on_their_supports():
     assert {o.instance_id for o in seq.scene.objects if o.on >= 0} <= set(ids.tolist())  # they are seen
     with pytest.raises(ValueError):
         make_scene(0, n_stacked=-1)
+
+
+def test_part_ids_split_objects_into_their_faces(seq):
+    """parts // 8 is the instance; every box face is one plane of its box; a cylinder's caps are level."""
+    k = seq.intrinsics
+    boxes = {o.instance_id: o for o in seq.scene.objects if o.shape == "box"}
+    faces_seen = 0
+    for r in (0, 15, 29):
+        v = seq.view(r)
+        np.testing.assert_array_equal(v.parts // 8, v.instances)
+        u, w = np.meshgrid(np.arange(k.width, dtype=np.float64), np.arange(k.height, dtype=np.float64))
+        cam = np.stack([(u - k.cx) / k.fx * v.depth, (w - k.cy) / k.fy * v.depth, v.depth], -1)
+        T = seq.poses[r]
+        world = cam @ T[:3, :3].T + T[:3, 3]
+        for pid in np.unique(v.parts):
+            iid, face = divmod(int(pid), 8)
+            m = v.parts == pid
+            if iid not in boxes or m.sum() < 20:
+                continue
+            obj = boxes[iid]
+            local = (world[m] - obj.center) @ np.array([[np.cos(obj.yaw), -np.sin(obj.yaw), 0],
+                                                         [np.sin(obj.yaw), np.cos(obj.yaw), 0], [0, 0, 1]])
+            axis, positive = divmod(face, 2)
+            target = obj.half[axis] if positive else -obj.half[axis]
+            assert np.allclose(local[:, axis], target, atol=1e-3)  # the face of its id
+            faces_seen += 1
+    assert faces_seen >= 6

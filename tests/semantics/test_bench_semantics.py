@@ -92,6 +92,9 @@ def test_bench_command_prints_one_json_object_per_setting(capsys):
         assert all(-1.0 <= v <= 1.0 for pair in r["feat_sim_levels"] for v in pair)
     assert set(summary["summary"]["full"]["feat_sim"]) == {"within", "across"}
     assert set(summary["summary"]["scale_gate"]["feat_sim"]) == {"within", "across", "levels"}
+    for r in rows:  # point queries clicked on the objects' parts, scored against the part and the whole object
+        assert r["point_clicks"] > 0 and 0.0 <= r["point_fine_iou"] <= 1.0 and 0.0 <= r["point_coarse_iou"] <= 1.0
+    assert "point_fine_iou" in summary["summary"]["full"]
 
 
 def test_bench_passes_the_scale_level_spacing_to_the_module():
@@ -190,3 +193,18 @@ def test_bench_set_overrides_every_setting_and_the_setting_wins():
             setattr(bad, key, value)
     with pytest.raises(ValueError):
         train_setting("full", seq, [0, 2], seg, bad)
+
+
+def test_point_clicks_hit_the_middle_of_each_object_part():
+    from omgs_engine.bench.semantics import point_clicks
+
+    parts = np.full((20, 30), 8 * 0)  # floor (instance 0): never clicked
+    parts[2:12, 2:12] = 8 * 6 + 1  # a box face, 100 px
+    parts[2:12, 12:20] = 8 * 6 + 4  # its top, 80 px
+    parts[15:18, 25:28] = 8 * 7  # 9 px: too small
+    clicks = point_clicks(parts, min_pixels=30)
+    assert sorted(p for _, _, p in clicks) == [49, 52]
+    for x, y, pid in clicks:
+        assert parts[y, x] == pid
+    x, y, _ = next(c for c in clicks if c[2] == 49)
+    assert 5 <= x <= 8 and 5 <= y <= 8  # the pixel farthest from the part's boundary
