@@ -101,8 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="several seeds (scene, map and oracle draws): mean +- std and paired differences to the full "
                    "model")
     p.add_argument("--settings", nargs="+", default=None,
-                   help="subset of settings to run (default: full and the five ablations; scale_gate, the full "
-                   "model with learned per-level channel gates, and fixed_scale_gate, gates kept at their prior, "
+                   help="subset of settings to run (default: full and the five ablations; no_scale_gate, the full "
+                   "model with one feature at every scale level, and fixed_scale_gate, gates kept at their prior, "
                    "run only when named)")
     p.add_argument("--segmenter", choices=["graph", "graph_depth"], default=None,
                    help="mask generator (default graph_depth: superpixels joined by the keyframe's depth; graph: the "
@@ -152,7 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where the S scale levels sit (semantics.scale_level_spacing; default: the config's)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (0 = torch's default)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override for every setting, e.g. --set semantics.scale_gates=true (repeatable; "
+                   help="config override for every setting, e.g. --set semantics.feature_dim=8 (repeatable; "
                    "each setting's own switches apply on top)")
     p.set_defaults(_handler="omgs_engine.bench.semantics:cmd_bench_semantics")
 

@@ -248,9 +248,10 @@ class SemanticsConfig(_Cfg):
     use_regression: bool = True
     use_memory: bool = True
     scale_mode: Literal["multi", "coarse", "fine"] = "multi"
-    scale_gates: bool = Field(False, description="off (the paper's Corr_f = <F_p1, F_p2>): the same feature at every "
-                              "level; on: Corr_f(s) on g_s * F with a learned soft channel gate per scale level "
-                              "(SAGA's form; semantics/contrastive.py)")
+    scale_gates: bool = Field(True, description="Corr_f(s) on g_s * F with a learned soft channel gate per scale level "
+                              "(SAGA's form, so that a point query at a level compares what that level trained); "
+                              "off: the paper's Corr_f = <F_p1, F_p2>, the same feature at every level "
+                              "(semantics/contrastive.py)")
     scale_gate_prior: float = Field(2.0, ge=0, description="initial gate logits: +a on each level's own block of "
                                     "~d/S channels, -a elsewhere (sigmoid 0.88 / 0.12 at a = 2)")
     scale_gate_learned: bool = Field(True, description="False: the gates stay at their prior, a fixed soft channel "

@@ -21,15 +21,14 @@ Resolution: 128 x 96 with the graph segmenter's smallest mask at 0.2% of the ima
 prompt grid). At the earlier 96 x 72 / 0.4%, objects half hidden behind others (seed 1: chair, vase, plant at
 10-50 pixels per keyframe) got no mask in any keyframe, hence no language target. Each row also reports the mean
 cosine of rendered features between pixels of the same GT instance and of different instances (held-out views),
-of F (what the language read-out decodes) and, with scale gates, through each level's gate (``feat_sim_levels``,
-finest first: what L_corr and point queries then compare; empty without gates). L_corr is the paper's, on one F at
-every level; ``--settings scale_gate`` (not in the default list) runs the full model with SAGA's learned per-level
-channel gates, ``fixed_scale_gate`` with the gates kept at their prior.
+of F (what the language read-out decodes) and through each level's gate (``feat_sim_levels``, finest first: what
+L_corr and point queries compare; empty without gates). ``--settings no_scale_gate`` (not in the default list) runs
+the full model with the paper's plain Corr_f = <F_p1, F_p2> on one feature at every level, ``fixed_scale_gate`` with
+the gates kept at their prior.
 
 The bench's own configuration (``DEFAULTS``, since 2026-12-15): masks from ``graph_depth`` (superpixels joined into
 surfaces and objects by the keyframe's depth) on rg chromaticity, read-out temperature 0.3; the server's defaults
-are ``--segmenter graph --graph-colour lab --readout-temperature 1`` (the tables made before that date used them,
-with ``--set semantics.scale_gates=true``: SAGA's gates were the default form of L_corr until then).
+are ``--segmenter graph --graph-colour lab --readout-temperature 1`` (the tables made before that date used them).
 ``--segmenter-depth sweep``: the segmenter and the mask sizes see a pointmap as the classical frontend makes it
 (:func:`sweep_keyframe`) instead of the GT depth; the map keeps the GT depth. ``--n-stacked N``: small objects
 standing on others. The measured tables are in ``semantics/README.md``.
@@ -53,9 +52,9 @@ SETTINGS: dict[str, dict] = {
     "fine_only": {"scale_mode": "fine"},
     "no_memory": {"use_memory": False},
 }
-# run only when named with --settings: the full model with SAGA's learned per-level scale gates, and with the gates
-# fixed at their block prior (diagnostic)
-EXTRA_SETTINGS: dict[str, dict] = {"scale_gate": {"scale_gates": True},
+# run only when named with --settings: the full model with the paper's plain Corr_f (no scale gates: one feature at
+# every level), and with the gates fixed at their block prior (diagnostic)
+EXTRA_SETTINGS: dict[str, dict] = {"no_scale_gate": {"scale_gates": False},
                                    "fixed_scale_gate": {"scale_gates": True, "scale_gate_learned": False}}
 METRICS = ("miou", "fwiou", "acc", "psnr")
 POINT_METRICS = ("point_fine_iou", "point_coarse_iou")  # when the dataset has part ids (the synthetic scenes)
@@ -69,7 +68,7 @@ DEFAULTS = {"frames": 48, "width": 128, "height": 96, "n_objects": 6, "n_stacked
             "readout_temperature": 0.3}
 LABELS = {"full": "Ours (full)", "no_contrastive": "w/o contrastive loss", "no_regression": "w/o regression loss",
           "coarse_only": "only coarse scale", "fine_only": "only fine scale", "no_memory": "w/o memory",
-          "scale_gate": "with scale gates", "fixed_scale_gate": "fixed scale gate"}
+          "no_scale_gate": "w/o scale gate", "fixed_scale_gate": "fixed scale gate"}
 
 
 class CachedSegmenter:

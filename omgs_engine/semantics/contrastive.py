@@ -1,16 +1,17 @@
-"""Multi-view contrastive loss on rendered semantic features (OpenMonoGS-SLAM Sec. 3.4 b), optionally scale-gated (SAGA).
+"""Multi-view contrastive loss on rendered semantic features with a scale gate (OpenMonoGS-SLAM Sec. 3.4 b, after SAGA).
 
 L_corr = 1 / (S |P|^2) * sum_s sum_p1 sum_p2 (1 - 2 Corr_m(s, p1, p2)) * max(Corr_f(s, p1, p2), 0)
 
-The paper defines Corr_f(s, p1, p2) = < F_p1, F_p2 > on the rendered feature F, normalised per pixel: one vector at
-every level (``gates=None``, the config default ``scale_gates: false``). Pairs that share a mask at level s
-(Corr_m = 1) are pulled together (weight -1), the others pushed apart (weight +1) until orthogonal or further, so a
-pair that corresponds at the coarse levels only ends near orthogonal and one that corresponds at every level close.
-Opt-in (``scale_gates: true``), SAGA's scale-conditioned form: a soft gate g_s in (0, 1)^d over the channels,
+The paper defines Corr_f(s, p1, p2) = < F_p1, F_p2 > on the rendered feature F, normalised per pixel, one vector at
+every level (``gates=None``, config ``scale_gates: false``). By default the feature is scale-conditioned, as in SAGA
+(which the paper cites), by a soft gate g_s in (0, 1)^d over the channels,
 
     Corr_f(s, p1, p2) = < normalize(g_s * F_p1), normalize(g_s * F_p2) >,
 
-so that "same object" at a coarse level and "different parts" at a fine level act in different channels.
+so that "same object" at a coarse level and "different parts" at a fine level act in different channels, and a point
+query at level s can compare what that level trained (with one vector, the fine levels' pushes between fragments of
+one surface also split it for a coarse query). Pairs that share a mask at level s (Corr_m = 1) are pulled together
+(weight -1), the others pushed apart (weight +1) until orthogonal or further.
 
 Gates: ``ScaleGates`` holds logits [S, d], g = sigmoid(logits), learned with the other semantic parameters. Level 0 is
 the finest (the levels are sorted ascending), S-1 the coarsest. Initialisation (``block_prior_logits``): level s opens

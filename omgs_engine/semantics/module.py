@@ -7,12 +7,12 @@ embeddings from the image-text encoder (the language targets), and memory-bank u
     L = w_corr L_corr + w_lang L_lang (+ w_ce L_ce with the optional closed-set head)
 
 - L_corr over |P| pixels sampled among those covered by a mask, Corr_m at the S scale levels (``scale_mode``: all
-  levels, only the coarsest, or only the finest), Corr_f = <F_p1, F_p2> on the same F at every level (the paper's;
-  ``scale_gates`` on: on the scale-gated feature g_s * F, ``ScaleGates`` learned with the read-out);
+  levels, only the coarsest, or only the finest), Corr_f(s) on the scale-gated feature g_s * F (``ScaleGates``,
+  learned with the read-out; ``scale_gates`` off: the paper's <F_p1, F_p2> on the same F at every level);
 - L_lang over pixels sampled in each mask that has an embedding, F_hat = read-out of the ungated F through the
   memory bank (or the plain linear decoder when ``use_memory`` is off). The paper reads CLIP out of F itself, and
   the language target is one per mask whatever its scale, so it belongs to no level; text queries decode the same
-  ungated F. Point queries at level s compare F (with gates g_s * F, SAGA's scale-conditioned segmentation);
+  ungated F. Point queries at level s compare gated features g_s * F (SAGA's scale-conditioned segmentation);
 - L_ce: cross-entropy of a linear head on F against GT labels (closed-set protocol, only when labels were given).
 
 Mapping frames (no masks) and keyframes without masks contribute zero. Masks are kept at the segmentation resolution

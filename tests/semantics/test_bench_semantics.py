@@ -73,7 +73,7 @@ def test_cached_segmenter_runs_once():
 
 def test_bench_command_prints_one_json_object_per_setting(capsys):
     args = build_parser().parse_args(
-        ["bench", "semantics", "--json", "--settings", "full", "no_memory", "scale_gate", "--frames", "5",
+        ["bench", "semantics", "--json", "--settings", "full", "no_memory", "no_scale_gate", "--frames", "5",
          "--width", "40", "--height", "30", "--n-objects", "3", "--kf-every", "2", "--iterations-per-keyframe", "2",
          "--final-iterations", "2", "--sample-pixels", "100", "--embed-dim", "20", "--seeds", "0", "1"])
     from omgs_engine.bench.semantics import cmd_bench_semantics
@@ -81,17 +81,17 @@ def test_bench_command_prints_one_json_object_per_setting(capsys):
     assert cmd_bench_semantics(args) == 0
     *rows, summary = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
     assert [(r["seed"], r["setting"]) for r in rows] == [(s, n) for s in (0, 1) for n in ("full", "no_memory",
-                                                                                          "scale_gate")]
-    assert set(summary["summary"]) == {"full", "no_memory", "scale_gate"} and summary["seeds"] == [0, 1]
+                                                                                          "no_scale_gate")]
+    assert set(summary["summary"]) == {"full", "no_memory", "no_scale_gate"} and summary["seeds"] == [0, 1]
     for r in rows:
         assert {"setting", "miou", "fwiou", "acc", "psnr"} <= set(r)
         assert 0.0 <= r["miou"] <= 1.0 and 0.0 <= r["acc"] <= 1.0 and np.isfinite(r["psnr"])
     assert rows[1]["memory_entries"] == 0 and rows[0]["memory_entries"] > 0
     for r in rows:  # feature cosines within / across GT instances, of F and (with gates) through each level's gate
-        assert len(r["feat_sim_levels"]) == (4 if r["setting"] == "scale_gate" else 0)
+        assert len(r["feat_sim_levels"]) == (0 if r["setting"] == "no_scale_gate" else 4)
         assert all(-1.0 <= v <= 1.0 for pair in r["feat_sim_levels"] for v in pair)
-    assert set(summary["summary"]["full"]["feat_sim"]) == {"within", "across"}
-    assert set(summary["summary"]["scale_gate"]["feat_sim"]) == {"within", "across", "levels"}
+    assert set(summary["summary"]["full"]["feat_sim"]) == {"within", "across", "levels"}
+    assert set(summary["summary"]["no_scale_gate"]["feat_sim"]) == {"within", "across"}
     for r in rows:  # point queries clicked on the objects' parts, scored against the part and the whole object
         assert r["point_clicks"] > 0 and 0.0 <= r["point_fine_iou"] <= 1.0 and 0.0 <= r["point_coarse_iou"] <= 1.0
     assert "point_fine_iou" in summary["summary"]["full"]

@@ -188,7 +188,7 @@ def test_scale_gates_are_trained_saved_and_snapshotted(rng):
     from omgs_engine.semantics.reader import SemanticReader
 
     img, depth, labels, k = _scene(rng)
-    mod = _module(scale_gates=True)
+    mod = _module()  # gates on by default
     mod.add_keyframe(0, img, depth, k, labels=labels)
     assert mod.gates is not None and any(p is mod.gates.logits for p in mod.parameters())
     # the module's L_corr is the gated loss over its sampled pixels (replay the same pixel draw)
@@ -220,8 +220,8 @@ def test_scale_gates_are_trained_saved_and_snapshotted(rng):
     prior = fixed.gates.logits.detach().clone()
     _fit(fixed, k, 5)
     assert not any(p is fixed.gates.logits for p in fixed.parameters()) and torch.equal(fixed.gates.logits, prior)
-    # without gates (the default, the paper's form): no gate parameters, the same feature at every level, a loss
-    plain = _module()
+    # without gates (the paper's plain form): no gate parameters, the same feature at every level, still a loss
+    plain = _module(scale_gates=False)
     plain.add_keyframe(0, img, depth, k, labels=labels)
     assert plain.gates is None and plain.gated(feat, 2) is feat
     assert "corr" in plain.loss_terms(_out(feat), SimpleNamespace(id=0, kind="keyframe", intrinsics=k))
