@@ -62,7 +62,11 @@ def env(server, monkeypatch):
 
 
 def _cli_json(capsys, argv: list[str]) -> tuple[int, dict]:
-    rc = cli_main([*argv, "--json"])
+    try:
+        rc = cli_main([*argv, "--json"])
+    except SystemExit as e:  # argparse refusing the arguments: say what it printed (seen intermittently in CI runs)
+        captured = capsys.readouterr()
+        pytest.fail(f"omgs-client {argv} exited {e.code}: {captured.err[-2000:]} {captured.out[-500:]}")
     out = capsys.readouterr().out
     return rc, json.loads(out)
 
