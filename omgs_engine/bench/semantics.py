@@ -237,13 +237,15 @@ MIN_PART_PIXELS = 30  # a part is clicked when it shows at least this many pixel
 
 
 def point_clicks(parts: np.ndarray, min_pixels: int = MIN_PART_PIXELS) -> list[tuple[int, int, int]]:
-    """One click per object part (instances >= 6; ``parts`` as ``RenderedView.parts``) with at least ``min_pixels``
-    pixels: (x, y, part id) at the part's pixel farthest from its boundary."""
+    """One click per object part (not the room's surfaces; ``parts`` as ``RenderedView.parts``) with at least
+    ``min_pixels`` pixels: (x, y, part id) at the part's pixel farthest from its boundary."""
     from scipy.ndimage import distance_transform_edt
+
+    from ..datasets.synthetic import FIRST_OBJECT_ID, PART_STRIDE
 
     out = []
     for pid in np.unique(parts):
-        if pid // 8 < 6:
+        if pid // PART_STRIDE < FIRST_OBJECT_ID:
             continue
         m = parts == pid
         if m.sum() < min_pixels:
@@ -256,13 +258,16 @@ def point_clicks(parts: np.ndarray, min_pixels: int = MIN_PART_PIXELS) -> list[t
 def point_scores(mapper, module, out, view, fine: list[float], coarse: list[float]) -> None:
     """Point queries at the finest and the coarsest level from each click of :func:`point_clicks` on a rendered
     view: IoU of the 2D mask with the clicked part (finest) and with its whole object (coarsest), appended."""
+    from ..datasets.synthetic import PART_STRIDE
+
     alpha = out.alpha.cpu().numpy()
     top = module.cfg.scale_levels - 1
     feats, means = mapper.gmap.features.detach(), mapper.gmap.means.detach()
     for x, y, pid in point_clicks(view.parts):
         if alpha[y, x] < 0.5:
             continue
-        for level, target, sink in ((0, view.parts == pid, fine), (top, view.instances == pid // 8, coarse)):
+        whole = view.instances == pid // PART_STRIDE
+        for level, target, sink in ((0, view.parts == pid, fine), (top, whole, coarse)):
             _, mask = module.point_selection(out.feature, x, y, level, feats, means)
             m = mask.cpu().numpy()
             sink.append(float((m & target).sum() / max((m | target).sum(), 1)))

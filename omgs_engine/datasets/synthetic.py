@@ -12,9 +12,9 @@ wobble, always looking at the objects. Rays through pixel centres are intersecte
 the nearest hit gives RGB, z-depth (metres), class label and instance id. Everything is deterministic by seed.
 
 Instance ids: 0 floor, 1 ceiling, 2-5 walls, 6.. objects (the stacked ones last). Class ids index :data:`CLASS_NAMES`.
-Part ids (``RenderedView.parts``, for part-level evaluation): 8 * instance + face, the face of a box its side (0-5:
-2 * axis of the box frame + 1 for the positive side), of a cylinder 0 side / 1 bottom cap / 2 top cap, a sphere and
-each room surface one part (0).
+Part ids (``RenderedView.parts``, for part-level evaluation): ``PART_STRIDE`` (8) * instance + face, the face of a
+box its side (0-5: 2 * axis of the box frame + 1 for the positive side), of a cylinder 0 side / 1 bottom cap / 2 top
+cap, a sphere and each room surface one part (0).
 
 ``write_tum`` writes the TUM layout (plus labels/, instances/, classes.json) that :mod:`.tum` reads back;
 ``write_video`` writes an mp4 (OpenCV's ``mp4v`` codec, the one opencv-headless can encode here).
@@ -39,6 +39,8 @@ from .base import Dataset, RawFrame, parse_size
 CLASS_NAMES: list[str] = ["floor", "wall", "ceiling", "chair", "table", "lamp", "sofa", "cabinet", "box", "ball",
                           "bin", "stool", "vase", "plant"]
 _CLS = {n: i for i, n in enumerate(CLASS_NAMES)}
+FIRST_OBJECT_ID = 6  # instance ids below are the room's surfaces (floor, ceiling, four walls)
+PART_STRIDE = 8  # part id = PART_STRIDE * instance + face (see render_view)
 
 # (class, shape, half-extents ranges (x, y, z) for boxes / (radius, -, half-height) for cylinders / (radius,) spheres)
 _TEMPLATES: list[tuple[str, str, tuple[tuple[float, float], ...]]] = [
@@ -220,7 +222,7 @@ def _stack_objects(rng: np.random.Generator, objects: list[SceneObject], texture
         offset = _rot_z(sup.yaw) @ np.array([rng.uniform(-room[0], room[0]), rng.uniform(-room[1], room[1]), 0.0])
         top = sup.center[2] + sup.half[2]
         center = np.array([sup.center[0] + offset[0], sup.center[1] + offset[1], top + half[2]])
-        iid = 6 + n_floor + j
+        iid = FIRST_OBJECT_ID + n_floor + j
         objects.append(SceneObject(iid, _CLS[cls], shape, center, half, float(rng.uniform(0, np.pi)), on=sup.instance_id))
         hue = (hue0 + (j + 0.5) / max(n_floor, 1)) % 1.0  # between the floor objects' hues
         colour = _hsv_to_rgb(hue, float(rng.uniform(0.6, 0.9)), float(rng.uniform(0.75, 0.95)))
@@ -349,7 +351,7 @@ class RenderedView:
     depth: np.ndarray  # [H, W] float32 z-depth, metres
     labels: np.ndarray  # [H, W] int32 class ids
     instances: np.ndarray  # [H, W] int32 instance ids
-    parts: np.ndarray | None = None  # [H, W] int32 part ids: 8 * instance + face (see :func:`render_view`)
+    parts: np.ndarray | None = None  # [H, W] int32 part ids: PART_STRIDE * instance + face (see render_view)
 
 
 @lru_cache(maxsize=4)
@@ -404,9 +406,8 @@ def render_view(scene: Scene, T_wc: np.ndarray, intrinsics: Intrinsics) -> Rende
             aux = extra[iid][order[a:b]] if iid in extra else None
             if obj.shape == "box":
                 n_s[a:b] = _box_normal(d_s[a:b], aux, obj)
-                local = n_s[a:b] @ _rot_z(obj.yaw)  # the normal in the box frame: one of +-x, +-y, +-z
-                axis = np.abs(local).argmax(1)
-                face_s[a:b] = 2 * axis + (local[np.arange(b - a), axis] > 0)
+                local = n_s[a:b] @ _rot_z(obj.yaw)  # the normal in the box frame, along the slab test's entry axis
+                face_s[a:b] = 2 * aux + (local[np.arange(b - a), aux] > 0)
             elif obj.shape == "sphere":
                 n_s[a:b] = (p_s[a:b] - obj.center) / obj.half[0]
             else:
@@ -428,7 +429,7 @@ def render_view(scene: Scene, T_wc: np.ndarray, intrinsics: Intrinsics) -> Rende
         depth=best_t.astype(np.float32).reshape(shape),
         labels=class_of[inst].reshape(shape),
         instances=inst.astype(np.int32).reshape(shape),
-        parts=(8 * inst + face).astype(np.int32).reshape(shape),
+        parts=(PART_STRIDE * inst + face).astype(np.int32).reshape(shape),
     )
 
 
