@@ -104,9 +104,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="subset of settings to run (default: full and the five ablations; no_scale_gate, the full "
                    "model with one feature at every scale level, and fixed_scale_gate, gates kept at their prior, "
                    "run only when named)")
-    p.add_argument("--segmenter", choices=["graph", "graph_depth"], default=None,
+    p.add_argument("--segmenter", choices=["graph", "graph_depth", "gt_masks"], default=None,
                    help="mask generator (default graph_depth: superpixels joined by the keyframe's depth; graph: the "
-                   "server's default, colour only)")
+                   "server's default, colour only; gt_masks: evaluation only, SAM-like parts / objects / groups from "
+                   "the scene's ground truth, see omgs_engine/eval/gt_masks.py)")
     p.add_argument("--segmenter-depth", dest="segmenter_depth", choices=["gt", "sweep"], default=None,
                    help="depth the segmenter and the mask sizes see (sweep: plane-sweep pointmaps as the classical "
                    "frontend makes them, from the neighbouring keyframes with GT poses; the map keeps GT depth)")

@@ -128,8 +128,18 @@ def sweep_keyframe(seq, kf_indices: list[int], k: int, kf_id: int, n_sparse: int
     return Keyframe(kf_id, frame.index, frame.timestamp, frame.image, frame.intrinsics, frame.gt_T_wc, pts, conf)
 
 
-def train_setting(name: str, seq, kf_indices: list[int], segmenter, args):
-    """Map the keyframes under one setting. Returns (mapper, module, prompts, class ids of the prompts)."""
+def segmenter_keyframes(seq, kf_indices: list[int], args) -> list | None:
+    """The keyframes the segmenter and the mask sizes see under ``--segmenter-depth``: None for ``gt`` (the mapped
+    keyframes themselves), the :func:`sweep_keyframe` pointmaps for ``sweep``. Computed once per scene and shared by
+    every setting."""
+    if args.segmenter_depth != "sweep":
+        return None
+    return [sweep_keyframe(seq, kf_indices, k, k) for k in range(len(kf_indices))]
+
+
+def train_setting(name: str, seq, kf_indices: list[int], segmenter, args, seg_keyframes: list | None = None):
+    """Map the keyframes under one setting. Returns (mapper, module, prompts, class ids of the prompts).
+    ``seg_keyframes`` (from :func:`segmenter_keyframes`): what the segmenter sees instead of the GT keyframes."""
     from ..config import OmgsConfig, apply_overrides
     from ..eval.oracle import OracleEncoder
     from ..mapping.mapper import Mapper
@@ -161,21 +171,13 @@ def train_setting(name: str, seq, kf_indices: list[int], segmenter, args):
     # new Gaussians get small random features from the map itself (zero would be a fixed point of L_corr)
     mapper = Mapper(cfg.mapping, device="cpu", feature_dim=cfg.semantics.feature_dim, seed=args.seed)
     mapper.add_loss(module)
-    sweep = args.segmenter_depth == "sweep"
-    cache = getattr(args, "_sweep_cache", None)
-    if sweep and cache is None:
-        cache = args._sweep_cache = {}
     for kf_id, i in enumerate(kf_indices):
         frame = seq[i]
         kf = keyframe_of(frame, kf_id)
         mapper.add_keyframe(kf)
-        if sweep:  # the segmenter and the mask sizes see a frontend-like pointmap; the map keeps the GT depth
-            key = (args.seed, i)
-            if key not in cache:
-                cache[key] = sweep_keyframe(seq, kf_indices, kf_id, kf_id)
-            module.add_keyframe_from(cache[key], labels=frame.labels, instances=frame.instances)
-        else:
-            module.add_keyframe_from(kf, labels=frame.labels, instances=frame.instances)
+        # with seg_keyframes the segmenter and the mask sizes see a frontend-like pointmap; the map keeps the GT depth
+        module.add_keyframe_from(kf if seg_keyframes is None else seg_keyframes[kf_id], labels=frame.labels,
+                                 instances=frame.instances)
         mapper.optimize()
     mapper.final_refine()
     return mapper, module, prompts, present
@@ -273,9 +275,10 @@ def point_scores(mapper, module, out, view, fine: list[float], coarse: list[floa
             sink.append(float((m & target).sum() / max((m | target).sum(), 1)))
 
 
-def run_setting(name: str, seq, kf_indices: list[int], eval_indices: list[int], segmenter, args) -> dict:
+def run_setting(name: str, seq, kf_indices: list[int], eval_indices: list[int], segmenter, args,
+                seg_keyframes: list | None = None) -> dict:
     t0 = time.perf_counter()
-    mapper, module, prompts, present = train_setting(name, seq, kf_indices, segmenter, args)
+    mapper, module, prompts, present = train_setting(name, seq, kf_indices, segmenter, args, seg_keyframes)
     train_s = time.perf_counter() - t0
     ev = evaluate(mapper, module, seq, eval_indices, prompts, present)
     per_class = ev.pop("per_class_iou")
@@ -324,7 +327,12 @@ def print_summary(summary: dict) -> None:
         print(f"{LABELS[name]:<22} {cells[0]:>15} {cells[1]:>15} {cells[2]:>15} {cells[3]:>14}  {dd}{pt}")
 
 
+def _fmt(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.3f}"
+
+
 def cmd_bench_semantics(args: argparse.Namespace) -> int:
+    from ..eval.gt_masks import GtMaskSegmenter
     from ..semantics.segmenters import GRAPH_SEGMENTERS
 
     for k, v in DEFAULTS.items():
@@ -345,10 +353,14 @@ def cmd_bench_semantics(args: argparse.Namespace) -> int:
         seq = build_scene(seed, args.frames, args.width, args.height, args.n_objects, args.n_stacked)
         kf_indices = list(range(0, len(seq), args.kf_every))
         eval_indices = [i + args.kf_every // 2 for i in kf_indices if i + args.kf_every // 2 < len(seq)]
-        segmenter = CachedSegmenter(GRAPH_SEGMENTERS[args.segmenter](min_area=args.min_mask_area,
-                                                                     colour=args.graph_colour))
+        if args.segmenter == "gt_masks":  # evaluation only: SAM-like nested masks from the scene's ground truth
+            segmenter = CachedSegmenter(GtMaskSegmenter(seq, min_area=args.min_mask_area))
+        else:
+            segmenter = CachedSegmenter(GRAPH_SEGMENTERS[args.segmenter](min_area=args.min_mask_area,
+                                                                         colour=args.graph_colour))
+        seg_keyframes = segmenter_keyframes(seq, kf_indices, args)
         for name in names:
-            row = {"seed": seed, **run_setting(name, seq, kf_indices, eval_indices, segmenter, args)}
+            row = {"seed": seed, **run_setting(name, seq, kf_indices, eval_indices, segmenter, args, seg_keyframes)}
             rows.append(row)
             if args.json:
                 print(json.dumps(row), flush=True)
@@ -356,7 +368,7 @@ def cmd_bench_semantics(args: argparse.Namespace) -> int:
                 print(f"seed {seed}  {LABELS[name]:<22} mIoU {row['miou']:.3f}  FWIoU {row['fwiou']:.3f}  "
                       f"Acc {row['acc']:.3f}  PSNR {row['psnr']:.2f}  feature cos within / across objects "
                       f"{row['feat_sim_within']:.2f} / {row['feat_sim_across']:.2f}  point IoU fine / coarse "
-                      f"{row['point_fine_iou'] or 0:.3f} / {row['point_coarse_iou'] or 0:.3f}  ({row['seconds']:.0f} s, "
+                      f"{_fmt(row['point_fine_iou'])} / {_fmt(row['point_coarse_iou'])}  ({row['seconds']:.0f} s, "
                       f"{row['gaussians']} Gaussians, {row['memory_entries']} memory entries)", flush=True)
     summary = summarize(rows, names)
     wall = round(time.perf_counter() - t_all, 1)

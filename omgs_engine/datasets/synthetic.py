@@ -175,7 +175,7 @@ def make_scene(seed: int, n_objects: int = 6, n_stacked: int = 0) -> Scene:
                 break
         footprints.append((float(xy[0]), float(xy[1]), reach))
         center = np.array([xy[0], xy[1], half[2]])
-        objects.append(SceneObject(6 + k, _CLS[cls], shape, center, half, float(rng.uniform(0, np.pi))))
+        objects.append(SceneObject(FIRST_OBJECT_ID + k, _CLS[cls], shape, center, half, float(rng.uniform(0, np.pi))))
     textures: dict[int, _Texture] = {}
     room_colours = [np.array([0.62, 0.47, 0.32]), np.array([0.85, 0.85, 0.8])] + [
         _hsv_to_rgb(float(rng.uniform()), 0.25, 0.8) for _ in range(4)]
@@ -401,7 +401,7 @@ def render_view(scene: Scene, T_wc: np.ndarray, intrinsics: Intrinsics) -> Rende
     rgb_s = np.empty_like(p_s)
     face_s = np.zeros(len(order), dtype=np.int32)
     for iid, a, b in zip(ids.tolist(), starts.tolist(), ends.tolist()):
-        if iid >= 6:
+        if iid >= FIRST_OBJECT_ID:
             obj = by_id[iid]
             aux = extra[iid][order[a:b]] if iid in extra else None
             if obj.shape == "box":

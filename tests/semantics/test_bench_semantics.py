@@ -156,18 +156,22 @@ def test_sweep_keyframe_is_a_frontend_like_pointmap():
     assert np.all(kf.points[~has] == 0)
 
 
-def test_bench_segmenter_depth_sweep(capsys):
-    from omgs_engine.bench.semantics import cmd_bench_semantics
+def test_bench_segmenter_depth_sweep(capsys, monkeypatch):
+    import omgs_engine.bench.semantics as bench
+
+    calls = []
+    real = bench.sweep_keyframe
+    monkeypatch.setattr(bench, "sweep_keyframe", lambda seq, kfs, k, kf_id: calls.append(k) or real(seq, kfs, k, kf_id))
 
     args = build_parser().parse_args(
         ["bench", "semantics", "--json", "--settings", "full", "no_memory", "--frames", "5", "--width", "40",
          "--height", "30", "--n-objects", "3", "--kf-every", "2", "--iterations-per-keyframe", "1",
          "--final-iterations", "1", "--sample-pixels", "100", "--embed-dim", "20", "--segmenter", "graph_depth",
          "--segmenter-depth", "sweep"])
-    assert cmd_bench_semantics(args) == 0
+    assert bench.cmd_bench_semantics(args) == 0
     *rows, summary = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
     assert summary["segmenter_depth"] == "sweep" and len(rows) == 2
-    assert len(args._sweep_cache) == 3  # one pointmap per keyframe, shared by the settings
+    assert calls == [0, 1, 2]  # one pointmap per keyframe, shared by the two settings
 
 
 def test_bench_set_overrides_every_setting_and_the_setting_wins():
