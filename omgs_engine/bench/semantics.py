@@ -31,7 +31,9 @@ surfaces and objects by the keyframe's depth) on rg chromaticity, read-out tempe
 are ``--segmenter graph --graph-colour lab --readout-temperature 1`` (the tables made before that date used them).
 ``--segmenter-depth sweep``: the segmenter and the mask sizes see a pointmap as the classical frontend makes it
 (:func:`sweep_keyframe`) instead of the GT depth; the map keeps the GT depth. ``--n-stacked N``: small objects
-standing on others. The measured tables are in ``semantics/README.md``.
+standing on others. ``--segmenter gt_masks`` (evaluation only, :mod:`omgs_engine.eval.gt_masks`): SAM-like nested
+masks from the scene's ground truth (faces, objects, an object with what stands on it) instead of a CPU stand-in, to
+measure the pipeline as it would run on SAM's masks. The measured tables are in ``semantics/README.md``.
 """
 
 from __future__ import annotations
