@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    key = secrets.token_urlsafe(16)
+    key = secrets.token_urlsafe(16).lstrip("-")  # a key starting with '-' would read as an option below
     port = _free_port()
     url = f"http://127.0.0.1:{port}"
     data_dir = Path(tempfile.mkdtemp(prefix="omgs-demo-data-"))

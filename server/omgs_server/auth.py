@@ -5,13 +5,13 @@ from __future__ import annotations
 import hashlib
 import hmac
 import os
-import secrets
 from pathlib import Path
 
 from fastapi import Depends, Request, WebSocket
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from .errors import ApiError
+from .tokens import new_token
 
 
 def key_digest(key: str) -> str:
@@ -45,7 +45,7 @@ def load_or_generate_key(data_dir: Path) -> tuple[str, bool]:
         key = path.read_text().strip()
         if key:
             return key, False
-    key = secrets.token_urlsafe(32)
+    key = new_token(32)
     tmp = path.with_suffix(".tmp")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:

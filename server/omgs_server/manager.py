@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import secrets
 import threading
 import time
 from pathlib import Path
@@ -17,6 +16,7 @@ from .errors import ApiError, validation_message
 from .session import Session
 from .settings import ServerSettings
 from .store import SESSION_ID_RE, SessionStore, session_dir
+from .tokens import new_token
 
 log = logging.getLogger("omgs.server")
 
@@ -98,7 +98,7 @@ class SessionManager:
             raise ApiError(422, "invalid_config", "config: " + validation_message(exc.errors(include_url=False)))
         except ValueError as exc:
             raise ApiError(422, "invalid_config", f"config: {exc}")
-        sid = secrets.token_urlsafe(24)
+        sid = new_token(24)
         with self._lock:
             if len(self._sessions) >= self.settings.max_sessions:
                 raise ApiError(503, "too_many_sessions", f"the server holds {len(self._sessions)} sessions, its "

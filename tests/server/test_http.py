@@ -182,3 +182,19 @@ def test_oversized_rest_body_gets_413(make_client):
     r = c.post("/v1/sessions", content=b"{" + b" " * 10000 + b"}", headers={**AUTH, "Content-Type": "application/json"})
     _err(r, 413, "request_too_large")
     assert _create(c)["state"] == "active"
+
+
+def test_session_ids_and_keys_never_start_with_a_dash(make_client, monkeypatch, tmp_path):
+    """A token starting with '-' reads as an option on a command line (omgs-client status -Xy..., --resume -Xy...):
+    the server draws again. Forced here by a token source whose first draws start with '-'."""
+    from types import SimpleNamespace
+
+    from omgs_server import tokens
+    from omgs_server.auth import load_or_generate_key
+
+    assert not any(tokens.new_token(24).startswith("-") for _ in range(2000))
+    c = make_client()
+    draws = iter(["-" + "a" * 31, "-" + "b" * 31, "c" * 32, "-" + "d" * 42, "e" * 43])
+    monkeypatch.setattr(tokens, "secrets", SimpleNamespace(token_urlsafe=lambda n: next(draws)))
+    assert _create(c)["session_id"] == "c" * 32
+    assert load_or_generate_key(tmp_path) == ("e" * 43, True)
