@@ -73,4 +73,5 @@ def test_bench_runs_on_gt_masks(capsys):
          "--sample-pixels", "100", "--embed-dim", "20", "--segmenter", "gt_masks"])
     assert cmd_bench_semantics(args) == 0
     row, summary = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
-    assert summary["segmenter"] == "gt_masks" and 0.0 <= row["miou"] <= 1.0 and row["memory_entries"] > 0
+    assert summary["segmenter"] == "gt_masks" and summary["graph_colour"] is None  # the GT masks use no colour
+    assert 0.0 <= row["miou"] <= 1.0 and row["memory_entries"] > 0
