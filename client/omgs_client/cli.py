@@ -135,7 +135,9 @@ def _resume_command(argv: Sequence[str], session_id: str) -> str:
         if a.startswith(("--resume=", "--api-key=")):
             continue
         out.append(a)
-    return shlex.join([*out, "--resume", session_id])
+    # an id from an older server may start with '-', which argparse would read as an option unless joined by '='
+    resume = [f"--resume={session_id}"] if session_id.startswith("-") else ["--resume", session_id]
+    return shlex.join([*out, *resume])
 
 
 def _load_config(spec: str | None, sets: Sequence[str] = ()) -> dict | None:

@@ -118,6 +118,11 @@ def test_resume_command_replaces_an_old_resume():
     cmd = cli._resume_command(["upload", "v.mp4", "--resume", "old", "--fps", "5", "--api-key", "secret"], "new")
     assert cmd == "omgs-client upload v.mp4 --fps 5 --resume new"
     assert cli._resume_command(["--api-key=s", "upload", "a b.mp4"], "x") == "omgs-client upload 'a b.mp4' --resume x"
+    # a dash-led id (older servers made them) is joined by '=', and the command parses back to it
+    legacy = cli._resume_command(["upload", "v.mp4"], "-Xy0123456789abcdef")
+    assert legacy == "omgs-client upload v.mp4 --resume=-Xy0123456789abcdef"
+    assert cli.build_parser().parse_args(legacy.split()[1:]).resume == "-Xy0123456789abcdef"
+    assert cli.build_parser().parse_args(["status", "--", "-Xy0123456789abcdef"]).session == "-Xy0123456789abcdef"
 
 
 def test_view_parsing(tmp_path):
