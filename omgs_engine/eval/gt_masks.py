@@ -29,7 +29,7 @@ def gt_masks(parts: np.ndarray, instances: np.ndarray, stands_on: dict[int, int]
     """Masks [N, H, W] bool of one view: parts ([H, W] part ids, ``PART_STRIDE`` * instance + face), instances
     ([H, W], < 0 = none), ``stands_on`` {instance: the instance it stands on}. Order: parts, objects, groups; masks
     with fewer than ``min_px`` pixels are dropped and duplicates kept once."""
-    from ..datasets.synthetic import FIRST_OBJECT_ID, PART_STRIDE
+    from ..datasets.synthetic import FIRST_OBJECT_ID
 
     unknown = [g for g in granularities if g not in GRANULARITIES]
     if unknown:
@@ -42,7 +42,7 @@ def gt_masks(parts: np.ndarray, instances: np.ndarray, stands_on: dict[int, int]
         for iid in ids:
             if iid < FIRST_OBJECT_ID:
                 continue
-            pids = [int(p) for p in np.unique(parts[instances == iid]) if p // PART_STRIDE == iid]
+            pids = np.unique(parts[instances == iid])
             if len(pids) > 1:
                 out += [parts == p for p in pids]
     if "object" in granularities:
