@@ -130,6 +130,17 @@ def _albedo(tex: _Texture, p: np.ndarray) -> np.ndarray:
     return base * (1 - mix[:, None]) + tex.tint * mix[:, None]
 
 
+_SHAPE_OF: dict[str, Shape] = {cls: shape for cls, shape, _ in _TEMPLATES}
+
+
+def _draw_half(rng: np.random.Generator, shape: str, ranges: tuple[tuple[float, float], ...]) -> np.ndarray:
+    """Half-extents [3] of a primitive drawn from its template ranges (see ``_TEMPLATES``)."""
+    if shape == "box":
+        return np.array([rng.uniform(*r) for r in ranges])
+    r = rng.uniform(*ranges[0])
+    return np.array([r, r, r]) if shape == "sphere" else np.array([r, r, rng.uniform(*ranges[2])])
+
+
 # small objects that can stand on others, and what they can stand on (flat tops wide enough for them)
 _STACKABLE = ("vase", "box", "ball", "plant", "lamp", "bin")
 _SUPPORTS = ("table", "cabinet", "sofa", "stool")
@@ -157,14 +168,7 @@ def make_scene(seed: int, n_objects: int = 6, n_stacked: int = 0) -> Scene:
     footprints: list[tuple[float, float, float]] = []  # (x, y, radius)
     for k in range(n_objects):
         cls, shape, ranges = _TEMPLATES[order[k % len(_TEMPLATES)]]
-        if shape == "box":
-            half = np.array([rng.uniform(*r) for r in ranges])
-        elif shape == "sphere":
-            r = rng.uniform(*ranges[0])
-            half = np.array([r, r, r])
-        else:
-            r = rng.uniform(*ranges[0])
-            half = np.array([r, r, rng.uniform(*ranges[2])])
+        half = _draw_half(rng, shape, ranges)
         reach = float(np.hypot(half[0], half[1]))
         for attempt in range(400):
             spread = 1.3 + 0.002 * attempt  # widen slowly when crowded
@@ -201,18 +205,8 @@ def _stack_objects(rng: np.random.Generator, objects: list[SceneObject], texture
     for j, si in enumerate(picks.tolist()):
         sup = supports[si]
         cls = _STACKABLE[int(rng.integers(len(_STACKABLE)))]
-        ranges = _STACK_HALF[cls]
-        if len(ranges) == 3:  # a box
-            half = np.array([rng.uniform(*r) for r in ranges])
-            shape: Shape = "box"
-        elif cls in ("lamp", "bin"):
-            r = rng.uniform(*ranges[0])
-            half = np.array([r, r, rng.uniform(*ranges[2])])
-            shape = "cylinder"
-        else:
-            r = rng.uniform(*ranges[0])
-            half = np.array([r, r, r])
-            shape = "sphere"
+        shape = _SHAPE_OF[cls]
+        half = _draw_half(rng, shape, _STACK_HALF[cls])
         # somewhere on the support's top, the whole footprint inside it (a stool's top is a disc)
         reach = float(np.hypot(half[0], half[1])) if shape == "box" else float(half[0])
         if sup.shape == "box":

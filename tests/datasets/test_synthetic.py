@@ -224,7 +224,7 @@ def test_klt_flow_agrees_with_ground_truth_motion(seq):
 
 
 def test_stacked_objects_stand_on_their_supports():
-    from omgs_engine.datasets.synthetic import make_scene
+    from omgs_engine.datasets.synthetic import _SHAPE_OF, make_scene
 
     for seed in range(6):
         flat, stacked = make_scene(seed), make_scene(seed, n_stacked=2)
@@ -237,6 +237,10 @@ def test_stacked_objects_stand_on_their_supports():
         for o in extra:
             sup = by_id[o.on]
             assert CLASS_NAMES[sup.class_id] in ("table", "cabinet", "sofa", "stool")
+            # the shape of its class (a stacked lamp or bin is a cylinder, as on the floor), with a real size
+            assert o.shape == _SHAPE_OF[CLASS_NAMES[o.class_id]] and np.all(o.half > 0)
+            if o.shape != "box":
+                assert o.half[0] == o.half[1]
             assert np.isclose(o.center[2] - o.half[2], sup.center[2] + sup.half[2])  # resting on its top
             c = np.cos(sup.yaw), np.sin(sup.yaw)
             d = o.center[:2] - sup.center[:2]
