@@ -333,13 +333,19 @@ def _fmt(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.3f}"
 
 
+def fill_defaults(args: argparse.Namespace) -> argparse.Namespace:
+    """Set every option the command line left unset (None) to its value in ``DEFAULTS`` (in place; returned)."""
+    for k, v in DEFAULTS.items():
+        if getattr(args, k, None) is None:
+            setattr(args, k, v)
+    return args
+
+
 def cmd_bench_semantics(args: argparse.Namespace) -> int:
     from ..eval.gt_masks import GtMaskSegmenter
     from ..semantics.segmenters import GRAPH_SEGMENTERS
 
-    for k, v in DEFAULTS.items():
-        if getattr(args, k, None) is None:
-            setattr(args, k, v)
+    fill_defaults(args)
     names = args.settings or list(SETTINGS)
     unknown = [n for n in names if n not in SETTINGS and n not in EXTRA_SETTINGS]
     if unknown:

@@ -98,14 +98,12 @@ def test_bench_command_prints_one_json_object_per_setting(capsys):
 
 
 def test_bench_passes_the_scale_level_spacing_to_the_module():
-    from omgs_engine.bench.semantics import DEFAULTS, CachedSegmenter, build_scene, train_setting
+    from omgs_engine.bench.semantics import CachedSegmenter, build_scene, fill_defaults, train_setting
     from omgs_engine.semantics.segmenters import GraphSegmenter
 
     args = build_parser().parse_args(["bench", "semantics", "--scale-level-spacing", "log"])
     assert args.scale_level_spacing == "log"
-    for key, value in DEFAULTS.items():
-        if getattr(args, key, None) is None:
-            setattr(args, key, value)
+    fill_defaults(args)
     args.iterations_per_keyframe, args.final_iterations, args.sample_pixels = 1, 1, 50
     seq = build_scene(0, 3, 40, 30, 2)
     _, module, _, _ = train_setting("full", seq, [0, 2], CachedSegmenter(GraphSegmenter(min_area=0.01)), args)
@@ -175,14 +173,12 @@ def test_bench_segmenter_depth_sweep(capsys, monkeypatch):
 
 
 def test_bench_set_overrides_every_setting_and_the_setting_wins():
-    from omgs_engine.bench.semantics import DEFAULTS, CachedSegmenter, build_scene, train_setting
+    from omgs_engine.bench.semantics import DEFAULTS, CachedSegmenter, build_scene, fill_defaults, train_setting
     from omgs_engine.semantics.segmenters import GraphSegmenter
 
     args = build_parser().parse_args(["bench", "semantics", "--set", "semantics.scale_gates=false",
                                       "--set", "semantics.scale_mode=fine"])
-    for key, value in DEFAULTS.items():
-        if getattr(args, key, None) is None:
-            setattr(args, key, value)
+    fill_defaults(args)
     args.iterations_per_keyframe, args.final_iterations, args.sample_pixels = 1, 1, 50
     seq = build_scene(0, 3, 40, 30, 2)
     seg = CachedSegmenter(GraphSegmenter(min_area=0.01))
@@ -192,9 +188,7 @@ def test_bench_set_overrides_every_setting_and_the_setting_wins():
     assert full.cfg.scale_mode == "fine" and coarse.cfg.scale_mode == "coarse"  # the setting's own switch wins
     assert full.readout.temperature == DEFAULTS["readout_temperature"]
     bad = build_parser().parse_args(["bench", "semantics", "--set", "semantics.no_such_key=1"])
-    for key, value in DEFAULTS.items():
-        if getattr(bad, key, None) is None:
-            setattr(bad, key, value)
+    fill_defaults(bad)
     with pytest.raises(ValueError):
         train_setting("full", seq, [0, 2], seg, bad)
 
