@@ -10,6 +10,11 @@ import argparse
 import importlib
 import sys
 
+from .choices import Align, Frontend, GraphColour, Renderer, ScaleLevelSpacing, Segmenter, names
+
+# bench semantics: the config's segmenters that need no weights, and the evaluation-only GT masks
+BENCH_SEGMENTERS = (*(s for s in names(Segmenter) if s != "sam"), "gt_masks")
+
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="YAML config file (defaults: the paper's values on CPU backends)")
@@ -35,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("eval", help="evaluate a trajectory (and renders / labels) against ground truth")
     p.add_argument("--gt", required=True, help="ground-truth trajectory (TUM format) or a dataset spec such as tum:PATH")
     p.add_argument("--est", required=True, help="estimated trajectory (TUM format)")
-    p.add_argument("--align", choices=["sim3", "se3", "none"], default="sim3")
+    p.add_argument("--align", choices=names(Align), default="sim3")
     p.add_argument("--max-dt", type=float, default=0.02, help="timestamp association tolerance, seconds")
     p.add_argument("--renders", default=None, help="folder of rendered PNGs named like the GT rgb files")
     p.add_argument("--labels", default=None, help="folder of predicted label PNGs (for mIoU)")
@@ -79,14 +84,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", nargs="+", default=["160x120", "320x240"], help="WxH (several allowed)")
     p.add_argument("--feature-dim", type=int, default=16)
     p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--backend", choices=["auto", "torch", "gsplat"], default="auto")
+    p.add_argument("--backend", choices=names(Renderer), default="auto")
     p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0 = torch's default)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(_handler="omgs_engine.bench.render:cmd_bench_render")
 
     p = bsub.add_parser("track", help="tracking only: fps and ATE")
     p.add_argument("--data", required=True)
-    p.add_argument("--frontend", choices=["classical", "mast3r"], default="classical")
+    p.add_argument("--frontend", choices=names(Frontend), default="classical")
     p.add_argument("--size", default=None, help="tracking resolution WxH (default: the data's own, at most 640 px on the long "
                    "side; 640x480 for TUM)")
     p.add_argument("--max-frames", type=int, default=None)
@@ -104,14 +109,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="subset of settings to run (default: full and the five ablations; no_scale_gate, the full "
                    "model with one feature at every scale level, and fixed_scale_gate, gates kept at their prior, "
                    "run only when named)")
-    p.add_argument("--segmenter", choices=["graph", "graph_depth", "gt_masks"], default=None,
+    p.add_argument("--segmenter", choices=BENCH_SEGMENTERS, default=None,
                    help="mask generator (default graph_depth: superpixels joined by the keyframe's depth; graph: the "
                    "server's default, colour only; gt_masks: evaluation only, SAM-like parts / objects / groups from "
                    "the scene's ground truth, see omgs_engine/eval/gt_masks.py)")
     p.add_argument("--segmenter-depth", dest="segmenter_depth", choices=["gt", "sweep"], default=None,
                    help="depth the segmenter and the mask sizes see (sweep: plane-sweep pointmaps as the classical "
                    "frontend makes them, from the neighbouring keyframes with GT poses; the map keeps GT depth)")
-    p.add_argument("--graph-colour", dest="graph_colour", choices=["lab", "chromaticity"], default=None,
+    p.add_argument("--graph-colour", dest="graph_colour", choices=names(GraphColour), default=None,
                    help="colour the graph segmenters work on (default chromaticity: invariant to shading and to a "
                    "texture's lightness; lab: the server's default)")
     p.add_argument("--json", action="store_true")
@@ -149,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--readout-temperature", dest="readout_temperature", type=float, default=None,
                    help="T of the memory read-out softmax((W_proj F) M^T / T) (default 0.3; the server's config "
                    "default is 1, the paper's form)")
-    p.add_argument("--scale-level-spacing", dest="scale_level_spacing", choices=["quantile", "log"], default=None,
+    p.add_argument("--scale-level-spacing", dest="scale_level_spacing", choices=names(ScaleLevelSpacing), default=None,
                    help="where the S scale levels sit (semantics.scale_level_spacing; default: the config's)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (0 = torch's default)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",

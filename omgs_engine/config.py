@@ -13,11 +13,21 @@ from __future__ import annotations
 import copy
 import os
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from .choices import (
+    Device,
+    Encoder,
+    Frontend,
+    GraphColour,
+    Renderer,
+    ScaleLevelSpacing,
+    ScaleMode,
+    Segmenter,
+)
 
 DEFAULT_WEIGHTS_DIR = "~/.cache/omgs/weights"
 
@@ -140,7 +150,7 @@ class Mast3rTrackingConfig(_Cfg):
 
 
 class TrackingConfig(_Cfg):
-    frontend: Literal["classical", "mast3r"] = "classical"
+    frontend: Frontend = "classical"
     classical: ClassicalTrackingConfig = ClassicalTrackingConfig()
     mast3r: Mast3rTrackingConfig = Mast3rTrackingConfig()
 
@@ -161,8 +171,8 @@ class DensifyConfig(_Cfg):
 
 
 class MappingConfig(_Cfg):
-    renderer: Literal["auto", "torch", "gsplat"] = Field("auto", description="auto: gsplat on CUDA, torch otherwise")
-    device: Literal["auto", "cpu", "cuda"] = "auto"
+    renderer: Renderer = Field("auto", description="auto: gsplat on CUDA, torch otherwise")
+    device: Device = "auto"
     map_resolution: int = Field(160, ge=32, description="long side of images used for mapping (CPU default); "
                                 "the GPU path uses the tracking resolution")
     iterations_per_keyframe: int = Field(30, ge=0)
@@ -215,26 +225,26 @@ class SemanticsConfig(_Cfg):
     enabled: bool = True
     feature_dim: int = Field(16, ge=2, le=256, description="d: per-Gaussian semantic feature")
     scale_levels: int = Field(4, ge=1, description="S")
-    scale_level_spacing: Literal["quantile", "log"] = Field("quantile", description="where the S levels sit on the "
-                                                         "scale axis: quantile = quantiles of all mask sizes at "
-                                                         "(k + 1/2)/S; log = centres of S equal bins in log size "
-                                                         "between the smallest and the largest mask size "
-                                                         "(semantics/scales.py)")
+    scale_level_spacing: ScaleLevelSpacing = Field("quantile", description="where the S levels sit on the "
+                                                   "scale axis: quantile = quantiles of all mask sizes at "
+                                                   "(k + 1/2)/S; log = centres of S equal bins in log size "
+                                                   "between the smallest and the largest mask size "
+                                                   "(semantics/scales.py)")
     sample_pixels: int = Field(2000, ge=16, description="|P|")
     weight_rgb: float = Field(1.0, ge=0)
     weight_corr: float = Field(0.05, ge=0)
     weight_lang: float = Field(0.05, ge=0)
-    segmenter: Literal["graph", "graph_depth", "sam"] = Field("graph", description="graph: CPU multi-scale stand-in "
-                                                              "for SAM; graph_depth: the same with the keyframe's "
-                                                              "depth joining superpixels into surfaces and objects")
-    graph_colour: Literal["lab", "chromaticity"] = Field("lab", description="colour the graph segmenters work on: "
-                                                  "Lab, or rg chromaticity (invariant to shading and to a "
-                                                  "texture's lightness; opt-in, see semantics/README.md)")
+    segmenter: Segmenter = Field("graph", description="graph: CPU multi-scale stand-in for SAM; graph_depth: "
+                                 "the same with the keyframe's depth joining superpixels into surfaces and "
+                                 "objects")
+    graph_colour: GraphColour = Field("lab", description="colour the graph segmenters work on: Lab, or rg "
+                                      "chromaticity (invariant to shading and to a texture's lightness; opt-in, "
+                                      "see semantics/README.md)")
     sam_path: str | None = Field(None, description="local folder of a transformers SAM model")
     sam_points_per_side: int = Field(32, ge=1)
     sam_pred_iou_thresh: float = 0.88
     sam_stability_thresh: float = 0.95
-    encoder: Literal["none", "clip", "siglip"] = Field("none", description="image-text model; none disables text queries")
+    encoder: Encoder = Field("none", description="image-text model; none disables text queries")
     encoder_path: str | None = Field(None, description="local folder of a transformers CLIP / SigLIP model")
     memory_tau: float = Field(0.9, gt=-1, le=1, description="tau_m: append when cos to every entry is below")
     memory_max: int = Field(4096, ge=1, description="bank size bound; see MemoryBank for the eviction policy")
@@ -247,7 +257,7 @@ class SemanticsConfig(_Cfg):
     use_contrastive: bool = True
     use_regression: bool = True
     use_memory: bool = True
-    scale_mode: Literal["multi", "coarse", "fine"] = "multi"
+    scale_mode: ScaleMode = "multi"
     scale_gates: bool = Field(True, description="Corr_f(s) on g_s * F with a learned soft channel gate per scale level "
                               "(SAGA's form, so that a point query at a level compares what that level trained); "
                               "off: the paper's Corr_f = <F_p1, F_p2>, the same feature at every level "

@@ -10,13 +10,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
+from ..choices import Align
 from ..lie import inv_pose, pose_from_tum, pose_to_tum
-
-Align = Literal["sim3", "se3", "none"]
 
 
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:

@@ -49,3 +49,37 @@ def test_values_are_validated():
 def test_missing_config_file(tmp_path):
     with pytest.raises(FileNotFoundError):
         load_config(tmp_path / "missing.yaml")
+
+
+def test_choice_names_are_the_config_and_cli_choices():
+    """One list of names per choice: the config rejects what the CLI does not offer, and the CLI offers all of it."""
+    import argparse
+    import typing
+
+    from omgs_engine.choices import Align, Frontend, GraphColour, Renderer, ScaleLevelSpacing, Segmenter, names
+    from omgs_engine.cli import BENCH_SEGMENTERS, build_parser
+
+    assert names(Frontend) == ("classical", "mast3r")
+    assert names(Segmenter) == ("graph", "graph_depth", "sam")
+    with pytest.raises(TypeError, match="not a Literal"):
+        names(int)
+    with pytest.raises(TypeError, match="not a Literal"):
+        names(typing.Literal[1, 2])
+    with pytest.raises(ValidationError, match="lab"):
+        OmgsConfig.model_validate({"semantics": {"graph_colour": "hsv"}})
+
+    def choices(argv: list[str], dest: str) -> tuple:
+        parser = build_parser()
+        sub = parser
+        for word in argv:  # walk down the sub-command parsers
+            action = next(a for a in sub._actions if isinstance(a, argparse._SubParsersAction))
+            sub = action.choices[word]
+        return tuple(next(a for a in sub._actions if a.dest == dest).choices)
+
+    assert choices(["eval"], "align") == names(Align)
+    assert choices(["bench", "render"], "backend") == names(Renderer)
+    assert choices(["bench", "track"], "frontend") == names(Frontend)
+    assert choices(["bench", "semantics"], "graph_colour") == names(GraphColour)
+    assert choices(["bench", "semantics"], "scale_level_spacing") == names(ScaleLevelSpacing)
+    # the bench runs without weights: no SAM, and the evaluation-only GT masks besides the config's segmenters
+    assert choices(["bench", "semantics"], "segmenter") == BENCH_SEGMENTERS == ("graph", "graph_depth", "gt_masks")

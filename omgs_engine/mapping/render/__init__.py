@@ -15,19 +15,19 @@ rasteriser, imported only when asked for; ``auto`` picks gsplat for CUDA tensors
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from ...choices import Renderer, names
 from .composite import composite
 from .pairs import build_pairs
 from .projection import project_gaussians, quat_to_rotmat
 
 __all__ = ["RenderOutput", "render", "gsplat_K", "quat_to_rotmat"]
 
-Backend = Literal["auto", "torch", "gsplat"]
+Backend = Renderer
 
 
 @dataclass
@@ -111,8 +111,8 @@ def render(
 ) -> RenderOutput:
     """Render colour [H,W,3], feature [H,W,d], expected depth [H,W] and alpha [H,W] of the Gaussians."""
     _validate(means, quats, scales, opacities, colors, features, viewmat, K, width, height, near, far, background)
-    if backend not in ("auto", "torch", "gsplat"):
-        raise ValueError(f"backend must be auto, torch or gsplat, got {backend!r}")
+    if backend not in names(Renderer):
+        raise ValueError(f"backend must be one of {', '.join(names(Renderer))}, got {backend!r}")
     if backend == "gsplat" or (backend == "auto" and means.is_cuda and _gsplat_available()):
         from .gsplat_backend import render_gsplat
 
