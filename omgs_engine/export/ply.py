@@ -47,7 +47,8 @@ def _write_to(gmap: GaussianMap, fh) -> None:
     n, d = len(gmap), gmap.feature_dim
     cols = [t["means"], torch.zeros(n, 3), (t["colors"] - 0.5) / SH_C0, t["logit_opacities"][:, None],
             t["log_scales"], t["quats"], t["features"]]
-    data = torch.cat([c.float().reshape(n, -1) for c in cols], dim=1).numpy()
+    widths = [3, 3, 3, 1, 3, 4, d]  # explicit: an empty map (nothing tracked yet) is a valid PLY of 0 vertices
+    data = torch.cat([c.float().reshape(n, w) for c, w in zip(cols, widths, strict=True)], dim=1).numpy()
     names = _fields(d)
     arr = np.empty(n, dtype=[(name, "f4") for name in names])
     for i, name in enumerate(names):

@@ -1,3 +1,5 @@
+import io
+
 import numpy as np
 import pytest
 import torch
@@ -67,3 +69,14 @@ def test_rejects_non_gaussian_ply(tmp_path):
     PlyData([PlyElement.describe(arr, "vertex")]).write(str(tmp_path / "pts.ply"))
     with pytest.raises(ValueError, match="not a 3DGS PLY"):
         read_ply(tmp_path / "pts.ply")
+
+
+def test_empty_map_is_a_valid_ply(tmp_path):
+    """Before the first keyframe (a monocular start without parallax yet) the map is empty: 0 vertices, same layout."""
+    g = GaussianMap(feature_dim=4)
+    p = write_ply(g, tmp_path / "empty.ply")
+    v = PlyData.read(str(p))["vertex"]
+    assert len(v.data) == 0 and [q.name for q in v.properties][-4:] == [f"f_sem_{i}" for i in range(4)]
+    assert PlyData.read(io.BytesIO(ply_bytes(g)))["vertex"].count == 0
+    back = read_ply(p)
+    assert len(back) == 0 and back.feature_dim == 4

@@ -101,6 +101,12 @@ def server(tmp_path_factory):
 def test_stream_render_query_export_finalize(server, frames):
     seq_frames, K = frames
     sid = _create(server, K, name="synthetic")
+    from plyfile import PlyData
+
+    # before any frame the map is empty: still a valid PLY (was a 500: the export could not shape 0 rows)
+    r = httpx.get(f"{server.url}/v1/sessions/{sid}/map?format=ply", headers=server.headers, timeout=60)
+    assert r.status_code == 200, r.text
+    assert PlyData.read(io.BytesIO(r.content))["vertex"].count == 0
     hello, answers, done = _stream(server, sid, [(i, _msg(i, ts, img)) for i, (ts, img) in enumerate(seq_frames)])
     assert hello["next_seq"] == 0
     assert [a["seq"] for a in answers] == list(range(N)), "exactly one answer per seq, in order"
@@ -153,8 +159,6 @@ def test_stream_render_query_export_finalize(server, frames):
     assert all(lo <= c <= hi for lo, c, hi in zip(q["bbox_min"], q["centroid"], q["bbox_max"]))
     r = httpx.post(f"{server.url}/v1/sessions/{sid}/query", headers=h, json={"text": "chair"}, timeout=60)
     assert r.status_code == 409 and r.json()["detail"]["code"] == "text_queries_unavailable"
-
-    from plyfile import PlyData
 
     r = httpx.get(f"{server.url}/v1/sessions/{sid}/map?format=ply", headers=h, timeout=120)
     assert r.status_code == 200, r.text
