@@ -3,6 +3,13 @@
 Writes into ``--out``: ``trajectory.txt`` (TUM, every frame with a pose), ``map.ply`` (3DGS PLY with semantic fields),
 ``renders/`` (held-out views: rendered next to the input), ``metrics.json`` (ATE when the data has GT poses, held-out
 PSNR / SSIM, fps, peak RSS, timings) and ``run.log``.
+
+Open-set segmentation, when the data has semantic labels: every class that occurs in the labels of the streamed frames
+is a text prompt (the paper's protocol: all GT object classes as prompts), each held-out view is labelled by the
+prompt of highest relevancy, ``labels/`` gets the label maps (uint16 PNG of class ids, 65535 where the map does not
+cover the pixel; named like the dataset's frames, so ``omgs eval --labels`` reads them) and ``metrics.json`` the
+mIoU / FWIoU / accuracy against the GT labels under ``segmentation``. Text needs an image-text model: with none
+configured (the CPU default) ``segmentation`` is null and ``segmentation_unavailable`` says why; nothing is guessed.
 """
 
 from __future__ import annotations
@@ -48,6 +55,7 @@ def run_offline(data: str, out: str | Path, cfg: OmgsConfig, *, size: tuple[int,
                     dataset.intrinsics.height)
         system = SlamSystem(cfg, device=cfg.mapping.device)
         heldout: list = []
+        label_ids: set[int] = set()  # GT classes seen in the streamed frames: the text prompts
         statuses: dict[str, int] = {}
         t0 = time.perf_counter()
         try:
@@ -58,6 +66,8 @@ def run_offline(data: str, out: str | Path, cfg: OmgsConfig, *, size: tuple[int,
                 iterator = tqdm(iterator, total=len(dataset), desc="omgs run", unit="frame", file=sys.stderr)
             non_kf = 0
             for frame in iterator:
+                if frame.labels is not None and dataset.class_names:
+                    label_ids.update(int(c) for c in np.unique(frame.labels) if 0 <= c < len(dataset.class_names))
                 try:
                     result = system.push(frame)
                 except ValueError as exc:
@@ -117,6 +127,9 @@ def run_offline(data: str, out: str | Path, cfg: OmgsConfig, *, size: tuple[int,
             metrics["heldout_views"] = len(ps)
             metrics["psnr"] = float(np.mean(ps)) if ps else None
             metrics["ssim"] = float(np.mean(ss)) if ss else None
+            if label_ids:
+                metrics.update(heldout_segmentation(system, dataset, heldout, pose_of, sorted(label_ids),
+                                                    out / "labels"))
             status = system.status()
             metrics["timings_ms"] = status["timings_ms"]
             metrics["dropped"] = status["dropped"]
@@ -132,12 +145,53 @@ def run_offline(data: str, out: str | Path, cfg: OmgsConfig, *, size: tuple[int,
         handler.close()
 
 
+def heldout_segmentation(system, dataset, heldout: list, pose_of: dict, class_ids: list[int], labels_dir: Path) -> dict:
+    """Text-prompt segmentation of the held-out views against their GT labels (see the module docstring)."""
+    from .datasets.io import write_label_png
+    from .eval.segmentation import confusion_matrix, segmentation_report
+
+    prompts = [dataset.class_names[c] for c in class_ids]
+    reason = system.text_query_unavailable_reason
+    if reason is not None:
+        return {"segmentation": None, "segmentation_unavailable": reason, "segmentation_prompts": prompts}
+    labels_dir.mkdir(parents=True, exist_ok=True)
+    names = dataset.frame_names()
+    lut = np.array(class_ids + [-1], dtype=np.int64)  # prompt index -> class id; -1 (index -1) stays unlabelled
+    c = len(dataset.class_names)
+    cm = np.zeros((c, c + 1), np.int64)
+    n = 0
+    for frame in heldout:
+        T = pose_of.get(frame.index)
+        if T is None or frame.labels is None:
+            continue
+        pred = lut[system.text_labels(T, dataset.intrinsics, prompts)]
+        write_label_png(labels_dir / names[frame.index], pred)
+        cm += confusion_matrix(frame.labels, pred, c)
+        n += 1
+    if n == 0:
+        return {"segmentation": None, "segmentation_unavailable": "no held-out view with a pose and GT labels",
+                "segmentation_prompts": prompts}
+    report = segmentation_report(cm, dataset.class_names)
+    report["per_class_iou"] = {k: v for k, v in report["per_class_iou"].items() if v is not None}
+    return {"segmentation": {**report, "views": n}, "segmentation_prompts": prompts}
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, args.overrides)
     metrics = run_offline(args.data, args.out, cfg, size=parse_size(args.size) if args.size else None, max_frames=args.max_frames,
                           stride=args.stride, progress=not args.no_progress)
     keys = ["frames", "frames_with_pose", "keyframes", "gaussians", "ate_rmse_m", "psnr", "ssim", "fps",
             "peak_rss_mb"]
-    print(json.dumps({k: metrics.get(k) for k in keys}, default=float))
+    summary = {k: metrics.get(k) for k in keys}
+    if "segmentation" in metrics:  # the data has labels: the open-set mIoU, or why there is none
+        seg = metrics["segmentation"]
+        summary["miou"] = None if seg is None else seg["miou"]
+        if seg is None:
+            print(f"omgs run: no open-set segmentation: {metrics['segmentation_unavailable']}", file=sys.stderr)
+    print(json.dumps(summary, default=float))
+    if not metrics.get("frames_with_pose"):
+        print("omgs run: no frame was tracked (a monocular start needs parallax: more frames, more motion or a "
+              "larger --size); the outputs are empty", file=sys.stderr)
+        return 1
     print(f"outputs written to {args.out}", file=sys.stderr)
     return 0

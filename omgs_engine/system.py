@@ -546,6 +546,25 @@ class SlamSystem:
                 raise TextQueryUnavailable(str(exc)) from None
         return self._result(sel)
 
+    def text_labels(self, T_wc: np.ndarray, intrinsics: Intrinsics, texts: list[str]) -> np.ndarray:
+        """Open-set segmentation of a view: int32 [H, W] index into ``texts`` of each rendered pixel's most relevant
+        prompt (LERF relevancy of its read-out), -1 where the map does not cover the pixel (alpha <= 0.5)."""
+        from .lie import is_valid_pose
+
+        if not texts or any(not t or not t.strip() for t in texts):
+            raise ValueError("text labels need a non-empty list of non-empty prompts")
+        T_wc = np.asarray(T_wc, dtype=np.float64)
+        if not is_valid_pose(T_wc):
+            raise ValueError("T_wc must be a finite 4x4 rigid (or similarity) transform")
+        self._require_text()
+        gmap, sem = self.snapshot()
+        with torch.no_grad(), self.timings.time("text_labels"):
+            out = gmap.render(T_wc, intrinsics, features=True)
+            try:
+                return sem.text_labels(out.feature, list(texts), out.alpha)
+            except RuntimeError as exc:
+                raise TextQueryUnavailable(str(exc)) from None
+
     def query_point(self, T_wc: np.ndarray, intrinsics: Intrinsics, x: int, y: int, scale: int) -> QueryResult:
         if not (0 <= x < intrinsics.width and 0 <= y < intrinsics.height):
             raise ValueError(f"pixel ({x}, {y}) outside the {intrinsics.width}x{intrinsics.height} view")

@@ -41,3 +41,65 @@ def tum_rpy_path() -> Path:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(0)
+
+
+# tiny random image-text models in the official transformers format (weights cannot be downloaded here)
+TINY_VISION = {"hidden_size": 16, "intermediate_size": 32, "num_hidden_layers": 1, "num_attention_heads": 2,
+               "image_size": 32, "patch_size": 8}
+
+
+def build_tiny_clip(path: Path) -> Path:
+    """A tiny random CLIP (letters as tokens) saved in the transformers format at ``path``."""
+    import string
+
+    import torch
+    from transformers import CLIPConfig, CLIPModel, CLIPTokenizer
+
+    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
+    for ch in string.ascii_lowercase:  # single letters, as word pieces and word ends; no merges
+        vocab[ch] = len(vocab)
+        vocab[ch + "</w>"] = len(vocab)
+    tok = CLIPTokenizer(vocab=vocab, merges=[])
+    text = {"vocab_size": len(vocab), "hidden_size": 16, "intermediate_size": 32, "num_hidden_layers": 1,
+            "num_attention_heads": 2, "max_position_embeddings": 32, "bos_token_id": 0, "eos_token_id": 1,
+            "pad_token_id": 1}
+    torch.manual_seed(0)
+    CLIPModel(CLIPConfig(text_config=text, vision_config=TINY_VISION, projection_dim=12)).save_pretrained(str(path))
+    tok.save_pretrained(str(path))
+    return path
+
+
+def build_tiny_siglip(path: Path) -> Path:
+    """A tiny random SigLIP (a small SentencePiece vocabulary) saved in the transformers format at ``path``."""
+    pytest.importorskip("sentencepiece")
+    import io
+
+    import sentencepiece as spm
+    import torch
+    from transformers import SiglipConfig, SiglipModel, SiglipTokenizer
+
+    buf = io.BytesIO()
+    spm.SentencePieceTrainer.train(
+        sentence_iterator=iter(["a chair on the floor", "the cat sat", "a table and a lamp"] * 20), model_writer=buf,
+        vocab_size=24, model_type="unigram", hard_vocab_limit=False, character_coverage=1.0, pad_id=0, eos_id=1,
+        unk_id=2, bos_id=-1, minloglevel=2)
+    path.mkdir(parents=True)
+    (path / "spiece.model").write_bytes(buf.getvalue())
+    tok = SiglipTokenizer(vocab_file=str(path / "spiece.model"), model_max_length=8)
+    text = {"vocab_size": 32, "hidden_size": 16, "intermediate_size": 32, "num_hidden_layers": 1,
+            "num_attention_heads": 2, "max_position_embeddings": 8, "bos_token_id": None, "eos_token_id": 1,
+            "pad_token_id": 0}
+    torch.manual_seed(0)
+    SiglipModel(SiglipConfig(text_config=text, vision_config=TINY_VISION)).save_pretrained(str(path))
+    tok.save_pretrained(str(path))
+    return path
+
+
+@pytest.fixture
+def make_tiny_clip():
+    return build_tiny_clip
+
+
+@pytest.fixture
+def make_tiny_siglip():
+    return build_tiny_siglip

@@ -116,3 +116,16 @@ def read_label_png(path: Path) -> np.ndarray:
     a = read_png_uint16(path).astype(np.int32)
     a[a == 65535] = -1
     return a
+
+
+def write_label_png(path: Path, labels: np.ndarray) -> None:
+    """[H, W] integer ids -> uint16 PNG with negative ids (unlabelled) as 65535: the inverse of read_label_png."""
+    import cv2
+
+    a = np.asarray(labels)
+    if a.ndim != 2 or not np.issubdtype(a.dtype, np.integer):
+        raise ValueError(f"a label map is a 2-D integer array, got {a.dtype} {a.shape}")
+    if a.size and a.max() >= 65535:
+        raise ValueError(f"label ids must be below 65535, got {int(a.max())}")
+    if not cv2.imwrite(str(path), np.where(a < 0, 65535, a).astype(np.uint16)):
+        raise OSError(f"could not write {path}")

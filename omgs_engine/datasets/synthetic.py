@@ -566,6 +566,7 @@ def write_tum(seq: Dataset, out_dir: str | Path) -> Path:
     import cv2
 
     from ..eval.trajectory import write_tum as write_traj
+    from .io import write_label_png
 
     out = Path(out_dir)
     for sub in ("rgb", "depth", "labels", "instances"):
@@ -583,7 +584,7 @@ def write_tum(seq: Dataset, out_dir: str | Path) -> Path:
             depth_lines.append(f"{f.timestamp:.6f} depth/{name}")
         for sub, a in (("labels", f.labels), ("instances", f.instances)):
             if a is not None:
-                cv2.imwrite(str(out / sub / name), np.where(a < 0, 65535, a).astype(np.uint16))
+                write_label_png(out / sub / name, a)
         if f.gt_T_wc is not None:
             ts.append(f.timestamp)
             poses.append(f.gt_T_wc)

@@ -83,6 +83,12 @@ class SemanticReader:
         rel = self.module.text_relevancy(feature, [text])[0] * (alpha > 0.5)
         return rel.float().cpu().numpy()
 
+    def text_labels(self, feature: Tensor, texts: list[str], alpha: Tensor) -> np.ndarray:
+        """Index into ``texts`` [H, W] int32 of each rendered pixel's most relevant prompt; -1 where empty."""
+        self._check_text()
+        idx = self.module.text_labels(feature, list(texts))
+        return torch.where(alpha > 0.5, idx, torch.full_like(idx, -1)).to(torch.int32).cpu().numpy()
+
     def query_text(self, gmap, text: str, T_wc=None, intrinsics: Intrinsics | None = None) -> ViewSelection:
         """Per-Gaussian relevancy (the read-out of each Gaussian's own feature) -> 3D selection; with a view, also the
         relevancy map and the mask by the same rule."""

@@ -1,7 +1,5 @@
-"""Tiny random CLIP and SigLIP written in the official formats and loaded through the real loaders."""
-
-import io
-import string
+"""Tiny random CLIP and SigLIP written in the official formats (``make_tiny_clip`` / ``make_tiny_siglip`` in the
+tests' conftest) and loaded through the real loaders."""
 
 import numpy as np
 import pytest
@@ -9,48 +7,6 @@ import torch
 
 from omgs_engine.config import SemanticsConfig
 from omgs_engine.semantics.encoders import ClipEncoder, ImageTextEncoder, SiglipEncoder, load_encoder, region_crops
-
-VISION = {"hidden_size": 16, "intermediate_size": 32, "num_hidden_layers": 1, "num_attention_heads": 2,
-          "image_size": 32, "patch_size": 8}
-
-
-def _tiny_clip(path):
-    from transformers import CLIPConfig, CLIPModel, CLIPTokenizer
-
-    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
-    for ch in string.ascii_lowercase:  # single letters, as word pieces and word ends; no merges
-        vocab[ch] = len(vocab)
-        vocab[ch + "</w>"] = len(vocab)
-    tok = CLIPTokenizer(vocab=vocab, merges=[])
-    text = {"vocab_size": len(vocab), "hidden_size": 16, "intermediate_size": 32, "num_hidden_layers": 1,
-            "num_attention_heads": 2, "max_position_embeddings": 32, "bos_token_id": 0, "eos_token_id": 1,
-            "pad_token_id": 1}
-    torch.manual_seed(0)
-    CLIPModel(CLIPConfig(text_config=text, vision_config=VISION, projection_dim=12)).save_pretrained(str(path))
-    tok.save_pretrained(str(path))
-    return path
-
-
-def _tiny_siglip(path):
-    pytest.importorskip("sentencepiece")
-    import sentencepiece as spm
-    from transformers import SiglipConfig, SiglipModel, SiglipTokenizer
-
-    buf = io.BytesIO()
-    spm.SentencePieceTrainer.train(
-        sentence_iterator=iter(["a chair on the floor", "the cat sat", "a table and a lamp"] * 20), model_writer=buf,
-        vocab_size=24, model_type="unigram", hard_vocab_limit=False, character_coverage=1.0, pad_id=0, eos_id=1,
-        unk_id=2, bos_id=-1, minloglevel=2)
-    path.mkdir(parents=True)
-    (path / "spiece.model").write_bytes(buf.getvalue())
-    tok = SiglipTokenizer(vocab_file=str(path / "spiece.model"), model_max_length=8)
-    text = {"vocab_size": 32, "hidden_size": 16, "intermediate_size": 32, "num_hidden_layers": 1,
-            "num_attention_heads": 2, "max_position_embeddings": 8, "bos_token_id": None, "eos_token_id": 1,
-            "pad_token_id": 0}
-    torch.manual_seed(0)
-    SiglipModel(SiglipConfig(text_config=text, vision_config=VISION)).save_pretrained(str(path))
-    tok.save_pretrained(str(path))
-    return path
 
 
 def _masks():
@@ -62,8 +18,8 @@ def _masks():
 
 
 @pytest.mark.parametrize("kind", ["clip", "siglip"])
-def test_tiny_model_through_load_encoder(tmp_path, rng, kind):
-    path = (_tiny_clip if kind == "clip" else _tiny_siglip)(tmp_path / kind)
+def test_tiny_model_through_load_encoder(tmp_path, rng, kind, make_tiny_clip, make_tiny_siglip):
+    path = (make_tiny_clip if kind == "clip" else make_tiny_siglip)(tmp_path / kind)
     enc, reason = load_encoder(SemanticsConfig(encoder=kind, encoder_path=str(path)))
     assert isinstance(enc, ClipEncoder if kind == "clip" else SiglipEncoder)
     assert isinstance(enc, ImageTextEncoder) and kind in reason

@@ -1,0 +1,67 @@
+"""``omgs run`` end to end on a short synthetic sequence: its outputs, and the open-set segmentation of the held-out
+views by text prompts (a tiny random CLIP through the real loader: the numbers are meaningless, the path is real)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from omgs_engine.cli import main
+from omgs_engine.config import OmgsConfig
+from omgs_engine.datasets import open_dataset
+from omgs_engine.datasets.io import read_label_png
+from omgs_engine.eval.cli import label_metrics
+from omgs_engine.run import heldout_segmentation, run_offline
+from omgs_engine.system import SlamSystem
+
+DATA = "synthetic:0?frames=30&size=160x120"
+FAST = {"mapping": {"iterations_per_keyframe": 5, "final_iterations": 10}, "system": {"heldout_every": 4},
+        "semantics": {"sample_pixels": 256}}
+
+
+def test_run_writes_labels_that_omgs_eval_scores_alike(tmp_path, make_tiny_clip):
+    clip = make_tiny_clip(tmp_path / "clip")
+    cfg = OmgsConfig().merged({**FAST, "semantics": {**FAST["semantics"], "encoder": "clip",
+                                                     "encoder_path": str(clip)}})
+    out = tmp_path / "run"
+    metrics = run_offline(DATA, out, cfg, progress=False)
+    assert metrics["frames_with_pose"] == 30 and metrics["ate_rmse_m"] < 0.05
+    assert {p.name for p in out.iterdir()} >= {"trajectory.txt", "map.ply", "metrics.json", "renders", "labels"}
+    assert json.loads((out / "metrics.json").read_text())["segmentation"] == metrics["segmentation"]
+
+    ds = open_dataset(DATA)
+    seen = sorted({int(c) for f in ds for c in np.unique(f.labels) if c >= 0})
+    assert metrics["segmentation_prompts"] == [ds.class_names[c] for c in seen]  # every GT class is a prompt
+    seg = metrics["segmentation"]
+    files = sorted(p.name for p in (out / "labels").iterdir())
+    assert seg["views"] == len(files) == metrics["heldout_views"] > 0
+    assert set(files) <= set(ds.frame_names())
+    for name in files:
+        pred = read_label_png(out / "labels" / name)
+        assert pred.shape == (120, 160) and set(np.unique(pred)) <= set(seen) | {-1}
+    assert 0.0 <= seg["miou"] <= 1.0 and seg["labelled_pixels"] == len(files) * 160 * 120
+    # omgs eval --labels reads the maps back to the same numbers
+    again = label_metrics(ds, out / "labels")
+    assert again["miou"] == pytest.approx(seg["miou"]) and again["n_label_maps"] == len(files)
+
+
+def test_without_an_encoder_segmentation_says_why(tmp_path):
+    ds = open_dataset("synthetic:0?frames=4&size=64x48")
+    frames = list(ds)
+    with SlamSystem(OmgsConfig()) as system:  # the CPU default: no image-text model
+        res = heldout_segmentation(system, ds, frames, {f.index: f.gt_T_wc for f in frames}, [0, 1],
+                                   tmp_path / "labels")
+    assert res["segmentation"] is None and res["segmentation_prompts"] == ds.class_names[:2]
+    assert "no image-text encoder configured" in res["segmentation_unavailable"]
+    assert not (tmp_path / "labels").exists()  # nothing guessed, nothing written
+
+
+def test_cli_fails_when_nothing_was_tracked(tmp_path, capsys):
+    # 96x72 over 24 frames: the classical frontend's monocular start never finds enough parallax
+    rc = main(["run", "--data", "synthetic:0?frames=24&size=96x72", "--out", str(tmp_path / "r"), "--no-progress",
+               "--set", "mapping.final_iterations=5"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "no frame was tracked" in err and "no open-set segmentation" in err
+    assert (tmp_path / "r" / "map.ply").is_file()  # the (empty) outputs are still written
