@@ -90,14 +90,24 @@ class GtMaskSegmenter:
         self.min_area = float(min_area)
         self.granularities = tuple(granularities)
         self.stands_on = {o.instance_id: o.on for o in seq.scene.objects if o.on >= 0}
-        self._frames = {self._key(seq.view(r).image): r for r in range(len(seq))}
+        self._frames: dict[bytes, int] = {}  # image hash -> frame, filled as far as a lookup had to look
+        self._hashed = 0
+
+    def _frame_of(self, image: np.ndarray) -> int | None:
+        """The frame whose image this is: hashes the sequence's frames in order only until it is found (a lazily
+        rendered sequence renders no more views than it must)."""
+        key = self._key(image)
+        while key not in self._frames and self._hashed < len(self.seq):
+            self._frames.setdefault(self._key(self.seq.view(self._hashed).image), self._hashed)
+            self._hashed += 1
+        return self._frames.get(key)
 
     @staticmethod
     def _key(image: np.ndarray) -> bytes:
         return hashlib.sha1(np.ascontiguousarray(image).tobytes()).digest() + repr(image.shape).encode()
 
     def __call__(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        r = self._frames.get(self._key(image))
+        r = self._frame_of(image)
         if r is None:
             raise ValueError("GT masks: the image is not a frame of this synthetic sequence")
         view = self.seq.view(r)

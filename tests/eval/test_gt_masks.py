@@ -63,6 +63,23 @@ def test_segmenter_answers_for_the_frames_of_its_sequence_only():
         seg(np.zeros_like(seq[1].image))
 
 
+def test_segmenter_renders_no_more_views_than_a_lookup_needs():
+    seq = render_sequence(10, frames=4, width=64, height=48, n_objects=6, n_stacked=2)
+    image_1 = seq.view(1).image
+    calls: list[int] = []
+    view = seq.view
+    seq.view = lambda r: (calls.append(r), view(r))[1]
+    seg = GtMaskSegmenter(seq)
+    assert calls == []  # building it looks at no frame
+    seg(image_1)
+    assert calls == [0, 1, 1]  # hashed frames 0 and 1 until found, then frame 1's GT for the masks
+    seg(image_1)
+    assert calls == [0, 1, 1, 1]  # found without hashing again
+    with pytest.raises(ValueError, match="not a frame"):
+        seg(np.zeros_like(image_1))
+    assert sorted(set(calls)) == [0, 1, 2, 3]  # a miss looks through the rest, once
+
+
 def test_bench_runs_on_gt_masks(capsys):
     from omgs_engine.bench.semantics import cmd_bench_semantics
     from omgs_engine.cli import build_parser
