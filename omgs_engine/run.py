@@ -152,6 +152,8 @@ def heldout_segmentation(system, dataset, heldout: list, pose_of: dict, class_id
 
     prompts = [dataset.class_names[c] for c in class_ids]
     reason = system.text_query_unavailable_reason
+    if reason is None and not dataset.class_names_known:
+        reason = f"the classes of {dataset.name} have no names (add a classes.json): text prompts need them"
     if reason is not None:
         return {"segmentation": None, "segmentation_unavailable": reason, "segmentation_prompts": prompts}
     labels_dir.mkdir(parents=True, exist_ok=True)

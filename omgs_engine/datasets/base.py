@@ -53,11 +53,13 @@ class Dataset:
     """A sequence of frames with intrinsics and optional ground truth.
 
     ``intrinsics`` are those of the frames as yielded (after undistortion and resize). ``class_names[i]`` names label id
-    ``i`` (None when the data has no semantic labels).
+    ``i`` (None when the data has no semantic labels); ``class_names_known`` is False when they are placeholders
+    (``class_<id>``: labels without a names file), which no text prompt can use.
     """
 
     name: str = "dataset"
     class_names: list[str] | None = None
+    class_names_known: bool = True
     has_depth: bool = False
     intrinsics_guessed: bool = False  # True when no calibration was found (image folders, videos)
     intrinsics_note: str = ""

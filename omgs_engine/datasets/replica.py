@@ -63,7 +63,10 @@ class ReplicaDataset(Dataset):
         self.has_depth = (results / f"depth{self._ids[0]:06d}.png").is_file()
         self._sem = root / "semantic_class" if (root / "semantic_class").is_dir() else None
         if self._sem is not None:
-            self.class_names = read_class_names(root / "classes.json") or [f"class_{i}" for i in range(256)]
+            self.class_names = read_class_names(root / "classes.json")
+            if self.class_names is None:
+                self.class_names = [f"class_{i}" for i in range(256)]
+                self.class_names_known = False
         native = (read_intrinsics_yaml(root / "intrinsics.yaml")[0] if (root / "intrinsics.yaml").is_file()
                   else REPLICA_INTRINSICS)
         super().__init__(native, len(self._ids), size=size, max_frames=max_frames, stride=stride, undistort=undistort)

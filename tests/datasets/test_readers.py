@@ -59,6 +59,7 @@ def test_replica_nice_slam_layout_with_semantics(tmp_path):
     (tmp_path / "traj.txt").write_text("\n".join(lines) + "\n")
     ds = open_dataset(f"replica:{tmp_path}", size=(600, 340))
     assert len(ds) == 3 and ds.has_gt and ds.has_depth and ds.class_names[7] == "class_7"
+    assert not ds.class_names_known  # no classes.json: placeholders, which text prompts cannot use
     f = ds[1]
     assert f.depth[0, 0] == pytest.approx(2.0)  # 13107 / 6553.5
     assert f.labels.shape == (340, 600) and f.labels[0, 0] == 0 and f.labels[0, -1] == 7

@@ -58,6 +58,19 @@ def test_without_an_encoder_segmentation_says_why(tmp_path):
     assert not (tmp_path / "labels").exists()  # nothing guessed, nothing written
 
 
+def test_unnamed_classes_are_not_prompted(tmp_path, make_tiny_clip):
+    ds = open_dataset("synthetic:0?frames=4&size=64x48")
+    ds.class_names_known = False  # as a Replica folder with labels but no classes.json
+    frames = list(ds)
+    cfg = OmgsConfig().merged({"semantics": {"encoder": "clip", "encoder_path": str(make_tiny_clip(tmp_path / "c"))}})
+    with SlamSystem(cfg) as system:
+        assert system.text_query_unavailable_reason is None
+        res = heldout_segmentation(system, ds, frames, {f.index: f.gt_T_wc for f in frames}, [0, 1],
+                                   tmp_path / "labels")
+    assert res["segmentation"] is None and "have no names" in res["segmentation_unavailable"]
+    assert not (tmp_path / "labels").exists()
+
+
 def test_cli_fails_when_nothing_was_tracked(tmp_path, capsys):
     # 96x72 over 24 frames: the classical frontend's monocular start never finds enough parallax
     rc = main(["run", "--data", "synthetic:0?frames=24&size=96x72", "--out", str(tmp_path / "r"), "--no-progress",
