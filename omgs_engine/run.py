@@ -149,6 +149,7 @@ def heldout_segmentation(system, dataset, heldout: list, pose_of: dict, class_id
     """Text-prompt segmentation of the held-out views against their GT labels (see the module docstring)."""
     from .datasets.io import write_label_png
     from .eval.segmentation import confusion_matrix, segmentation_report
+    from .system import TextQueryUnavailable
 
     prompts = [dataset.class_names[c] for c in class_ids]
     reason = system.text_query_unavailable_reason
@@ -156,7 +157,6 @@ def heldout_segmentation(system, dataset, heldout: list, pose_of: dict, class_id
         reason = f"the classes of {dataset.name} have no names (add a classes.json): text prompts need them"
     if reason is not None:
         return {"segmentation": None, "segmentation_unavailable": reason, "segmentation_prompts": prompts}
-    labels_dir.mkdir(parents=True, exist_ok=True)
     names = dataset.frame_names()
     lut = np.array(class_ids + [-1], dtype=np.int64)  # prompt index -> class id; -1 (index -1) stays unlabelled
     c = len(dataset.class_names)
@@ -166,7 +166,11 @@ def heldout_segmentation(system, dataset, heldout: list, pose_of: dict, class_id
         T = pose_of.get(frame.index)
         if T is None or frame.labels is None:
             continue
-        pred = lut[system.text_labels(T, dataset.intrinsics, prompts)]
+        try:
+            pred = lut[system.text_labels(T, dataset.intrinsics, prompts)]
+        except TextQueryUnavailable as exc:  # e.g. no keyframe reached the memory bank
+            return {"segmentation": None, "segmentation_unavailable": str(exc), "segmentation_prompts": prompts}
+        labels_dir.mkdir(parents=True, exist_ok=True)
         write_label_png(labels_dir / names[frame.index], pred)
         cm += confusion_matrix(frame.labels, pred, c)
         n += 1

@@ -14,7 +14,7 @@ from omgs_engine.datasets import open_dataset
 from omgs_engine.datasets.io import read_label_png
 from omgs_engine.eval.cli import label_metrics
 from omgs_engine.run import heldout_segmentation, run_offline
-from omgs_engine.system import SlamSystem
+from omgs_engine.system import SlamSystem, TextQueryUnavailable
 
 DATA = "synthetic:0?frames=30&size=160x120"
 FAST = {"mapping": {"iterations_per_keyframe": 5, "final_iterations": 10}, "system": {"heldout_every": 4},
@@ -51,6 +51,12 @@ def test_without_an_encoder_segmentation_says_why(tmp_path):
     ds = open_dataset("synthetic:0?frames=4&size=64x48")
     frames = list(ds)
     with SlamSystem(OmgsConfig()) as system:  # the CPU default: no image-text model
+        with pytest.raises(TextQueryUnavailable, match="no image-text encoder"):
+            system.text_labels(frames[0].gt_T_wc, ds.intrinsics, ["floor"])
+        with pytest.raises(ValueError, match="non-empty"):
+            system.text_labels(frames[0].gt_T_wc, ds.intrinsics, ["floor", " "])
+        with pytest.raises(ValueError, match="T_wc"):
+            system.text_labels(np.full((4, 4), np.nan), ds.intrinsics, ["floor"])
         res = heldout_segmentation(system, ds, frames, {f.index: f.gt_T_wc for f in frames}, [0, 1],
                                    tmp_path / "labels")
     assert res["segmentation"] is None and res["segmentation_prompts"] == ds.class_names[:2]
@@ -58,17 +64,21 @@ def test_without_an_encoder_segmentation_says_why(tmp_path):
     assert not (tmp_path / "labels").exists()  # nothing guessed, nothing written
 
 
-def test_unnamed_classes_are_not_prompted(tmp_path, make_tiny_clip):
+def test_with_an_encoder_but_no_answer_yet_or_no_class_names(tmp_path, make_tiny_clip):
     ds = open_dataset("synthetic:0?frames=4&size=64x48")
-    ds.class_names_known = False  # as a Replica folder with labels but no classes.json
     frames = list(ds)
+    poses = {f.index: f.gt_T_wc for f in frames}
     cfg = OmgsConfig().merged({"semantics": {"encoder": "clip", "encoder_path": str(make_tiny_clip(tmp_path / "c"))}})
     with SlamSystem(cfg) as system:
         assert system.text_query_unavailable_reason is None
-        res = heldout_segmentation(system, ds, frames, {f.index: f.gt_T_wc for f in frames}, [0, 1],
-                                   tmp_path / "labels")
-    assert res["segmentation"] is None and "have no names" in res["segmentation_unavailable"]
-    assert not (tmp_path / "labels").exists()
+        with pytest.raises(TextQueryUnavailable, match="memory bank"):  # no keyframe encoded yet
+            system.text_labels(frames[0].gt_T_wc, ds.intrinsics, ["floor"])
+        early = heldout_segmentation(system, ds, frames, poses, [0, 1], tmp_path / "early")
+        ds.class_names_known = False  # as a Replica folder with labels but no classes.json
+        unnamed = heldout_segmentation(system, ds, frames, poses, [0, 1], tmp_path / "unnamed")
+    assert early["segmentation"] is None and "memory bank" in early["segmentation_unavailable"]
+    assert unnamed["segmentation"] is None and "have no names" in unnamed["segmentation_unavailable"]
+    assert not (tmp_path / "early").exists() and not (tmp_path / "unnamed").exists()
 
 
 def test_cli_fails_when_nothing_was_tracked(tmp_path, capsys):
