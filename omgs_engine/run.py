@@ -2,7 +2,8 @@
 
 Writes into ``--out``: ``trajectory.txt`` (TUM, every frame with a pose), ``map.ply`` (3DGS PLY with semantic fields),
 ``renders/`` (held-out views: rendered next to the input), ``metrics.json`` (ATE when the data has GT poses, held-out
-PSNR / SSIM, fps, peak RSS, timings) and ``run.log``.
+PSNR / SSIM, fps, peak RSS, timings) and ``run.log``. A frame that cannot be read is skipped with a warning and
+listed under ``frames_unreadable``; the run goes on.
 
 Open-set segmentation, when the data has semantic labels: every class that occurs in the labels of the streamed frames
 is a text prompt (the paper's protocol: all GT object classes as prompts), each held-out view is labelled by the
@@ -58,14 +59,21 @@ def run_offline(data: str, out: str | Path, cfg: OmgsConfig, *, size: tuple[int,
         label_ids: set[int] = set()  # GT classes seen in the streamed frames: the text prompts
         statuses: dict[str, int] = {}
         t0 = time.perf_counter()
+        unreadable: list[dict] = []
         try:
-            iterator = iter(dataset)
+            iterator = range(len(dataset))
             if progress:
                 from tqdm import tqdm
 
                 iterator = tqdm(iterator, total=len(dataset), desc="omgs run", unit="frame", file=sys.stderr)
             non_kf = 0
-            for frame in iterator:
+            for i in iterator:
+                try:
+                    frame = dataset[i]
+                except (ValueError, OSError) as exc:  # a corrupt or missing file: that frame only, the run goes on
+                    logger.warning("frame %d unreadable: %s", i, exc)
+                    unreadable.append({"frame": i, "error": str(exc)})
+                    continue
                 if frame.labels is not None and dataset.class_names:
                     label_ids.update(int(c) for c in np.unique(frame.labels) if 0 <= c < len(dataset.class_names))
                 try:
@@ -100,6 +108,7 @@ def run_offline(data: str, out: str | Path, cfg: OmgsConfig, *, size: tuple[int,
                 "keyframes": system.counters["keyframes"],
                 "gaussians": system.num_gaussians,
                 "status_counts": statuses,
+                "frames_unreadable": unreadable,
                 "fps": len(dataset) / total_time if total_time > 0 else None,
                 "fps_streaming": len(dataset) / track_time if track_time > 0 else None,
                 "wall_s": total_time,
@@ -189,6 +198,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     keys = ["frames", "frames_with_pose", "keyframes", "gaussians", "ate_rmse_m", "psnr", "ssim", "fps",
             "peak_rss_mb"]
     summary = {k: metrics.get(k) for k in keys}
+    if metrics.get("frames_unreadable"):
+        bad = metrics["frames_unreadable"]
+        print(f"omgs run: {len(bad)} frame(s) could not be read and were skipped (first: frame {bad[0]['frame']}: "
+              f"{bad[0]['error']}); all are listed in metrics.json", file=sys.stderr)
     if "segmentation" in metrics:  # the data has labels: the open-set mIoU, or why there is none
         seg = metrics["segmentation"]
         summary["miou"] = None if seg is None else seg["miou"]

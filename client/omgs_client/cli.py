@@ -244,6 +244,9 @@ def cmd_upload(args, argv: Sequence[str]) -> int:
             _log(f"stream done: {done.frames_received} frames answered ({done.frames_tracked} tracked, "
                  f"{done.frames_skipped} skipped, {done.frames_rejected} rejected), {done.keyframes} keyframes, "
                  f"{elapsed:.1f} s")
+            if src.unreadable:
+                _log(f"{len(src.unreadable)} file(s) could not be read and were not sent, first: "
+                     f"{src.unreadable[0][1]}")
         except (KeyboardInterrupt, StreamError, ConnectionFailed) as exc:
             if bar is not None:
                 bar.close()
@@ -267,6 +270,7 @@ def cmd_upload(args, argv: Sequence[str]) -> int:
                 st.close()
 
         result: dict[str, Any] = {"answers": counts, "tracking_status": status_hist, "frame_errors": errors,
+                                  "unreadable_files": [{"index": i, "error": e} for i, e in src.unreadable],
                                   "done": done.model_dump()}
         return _finish_upload(args, c, info, out_dir, k, result)
 

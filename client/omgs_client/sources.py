@@ -115,6 +115,8 @@ class FrameSource:
                                                                self.native_size, cv2.CV_32FC1)
         #: intrinsics of the frames this source yields (pinhole: undistorted, resized)
         self.intrinsics = native_k.undistorted().scaled(*self.size)
+        #: (source_index, reason) of the files the last iteration could not read and skipped
+        self.unreadable: list[tuple[int, str]] = []
 
     @property
     def intrinsics_guessed(self) -> bool:
@@ -132,11 +134,16 @@ class FrameSource:
 
         sub = FrameSubsampler(self.fps)
         k = 0
+        self.unreadable = []
         for source_index, ts, bgr, handle in self._raw():
             if not sub.keep(ts):
                 continue
             if bgr is None:
-                bgr = self._load(handle)
+                try:
+                    bgr = self._load(handle)
+                except ValueError as exc:  # a corrupt or vanished file: skipped, so the rest still streams; the
+                    self.unreadable.append((source_index, str(exc)))  # seqs stay those of the readable frames
+                    continue
             if bgr.ndim == 2:
                 rgb = cv2.cvtColor(bgr, cv2.COLOR_GRAY2RGB)
             elif bgr.shape[2] == 4:

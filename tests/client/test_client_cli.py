@@ -76,6 +76,27 @@ def test_upload_streams_finalizes_and_downloads(monkeypatch, tmp_path, video, ca
     assert json.loads((tmp_path / "o" / "session.json").read_text())["session_id"] == SID
 
 
+def test_upload_of_a_folder_skips_an_unreadable_file(monkeypatch, tmp_path, capsys):
+    import cv2
+
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for i in range(6):
+        cv2.imwrite(str(folder / f"{i:03d}.png"), np.full((24, 32, 3), (i * 20, 80, 160), np.uint8))
+    (folder / "003.png").write_bytes(b"not a png")
+    with FakeStreamServer(window=4, delay_s=0.0) as srv:
+        state: dict = {}
+        _patch_client(monkeypatch, srv, state)
+        rc = cli.main(["upload", str(folder), "--out", str(tmp_path / "o"), "--json", "--no-progress"])
+        cap = capsys.readouterr()
+        s = srv.sessions[SID]
+    assert rc == 0, cap.err
+    res = json.loads(cap.out)
+    assert s.processed == list(range(5)) and res["answers"]["pose"] == 5  # the other five frames, seqs 0-4
+    assert [u["index"] for u in res["unreadable_files"]] == [3] and "003.png" in res["unreadable_files"][0]["error"]
+    assert "1 file(s) could not be read" in cap.err
+
+
 def test_interrupt_then_resume(monkeypatch, tmp_path, video, capsys):
     real_open = cli.open_source
 

@@ -132,6 +132,21 @@ def test_image_folder_source_names_and_tum_list(tmp_path):
     assert src.estimated_length() == 3
 
 
+def test_unreadable_files_are_skipped_and_listed(tmp_path):
+    for i in range(5):
+        cv2.imwrite(str(tmp_path / f"{i}.png"), np.full((20, 30, 3), 10 * i, np.uint8))
+    (tmp_path / "2.png").write_bytes(b"\x89PNG truncated")  # a corrupt file in the middle
+    src = ImageFolderSource(tmp_path)
+    out = list(src)
+    assert [int(f.image[0, 0, 0]) for f in out] == [0, 10, 30, 40]  # the rest still streams
+    assert [f.index for f in out] == [0, 1, 2, 3] and [f.source_index for f in out] == [0, 1, 3, 4]
+    assert len(src.unreadable) == 1 and src.unreadable[0][0] == 2 and "2.png" in src.unreadable[0][1]
+    assert [f.index for f in src] == [0, 1, 2, 3] and len(src.unreadable) == 1  # same seqs again (resume), listed once
+    (tmp_path / "0.png").write_bytes(b"")
+    with pytest.raises(ValueError, match="cannot read"):  # the first file sets the size: no stream without it
+        ImageFolderSource(tmp_path)
+
+
 def test_distortion_from_yaml_is_undistorted_by_the_source(tmp_path):
     img = _smooth_image(120, 160)
     cv2.imwrite(str(tmp_path / "0001.png"), img[..., ::-1])

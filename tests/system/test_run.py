@@ -81,10 +81,23 @@ def test_with_an_encoder_but_no_answer_yet_or_no_class_names(tmp_path, make_tiny
     assert not (tmp_path / "early").exists() and not (tmp_path / "unnamed").exists()
 
 
-def test_cli_fails_when_nothing_was_tracked(tmp_path, capsys):
+def test_cli_skips_an_unreadable_frame_and_fails_when_nothing_was_tracked(tmp_path, capsys, monkeypatch):
+    from omgs_engine.datasets.synthetic import SyntheticSequence
+
+    read = SyntheticSequence._raw_read
+
+    def corrupt_third(self, r):
+        if r == 3:
+            raise ValueError("cannot decode image 3 (simulated)")
+        return read(self, r)
+
+    monkeypatch.setattr(SyntheticSequence, "_raw_read", corrupt_third)
     # 96x72 over 24 frames: the classical frontend's monocular start never finds enough parallax
     rc = main(["run", "--data", "synthetic:0?frames=24&size=96x72", "--out", str(tmp_path / "r"), "--no-progress",
                "--set", "mapping.final_iterations=5"])
     err = capsys.readouterr().err
     assert rc == 1 and "no frame was tracked" in err and "no open-set segmentation" in err
+    assert "1 frame(s) could not be read" in err
+    metrics = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    assert metrics["frames_unreadable"] == [{"frame": 3, "error": "cannot decode image 3 (simulated)"}]
     assert (tmp_path / "r" / "map.ply").is_file()  # the (empty) outputs are still written
