@@ -104,6 +104,7 @@ ERROR_CODES = {
     "image_too_large": "image bytes over max_image_bytes",
     "resolution_too_large": "image width/height over the limit",
     "resolution_changed": "image resolution differs from the session's first frame",
+    "intrinsics_mismatch": "the first frame's aspect ratio differs from the session's intrinsics (send its own)",
     "corrupt_image": "the image bytes are not a decodable JPEG or PNG",
     "non_monotonic_seq": "seq not greater than the highest seen and not an answered seq",
     "frame_rejected": "the engine rejected the frame (its message says why)",

@@ -14,15 +14,26 @@ class ImageError(ValueError):
         self.code = code
 
 
+# EXIF orientations that turn the stored image by 90 degrees (transpose, 90 cw, transverse, 90 ccw)
+_QUARTER_TURNS = {5, 6, 7, 8}
+
+
 def image_size(data: bytes) -> tuple[int, int]:
-    """(width, height) from the header only (no decoding: a tiny file cannot make us allocate a huge image)."""
+    """(width, height) as displayed, from the header only (no decoding: a tiny file cannot make us allocate a huge
+    image). A JPEG's EXIF orientation counts, as OpenCV's decoder applies it: a phone's portrait photo, stored
+    landscape with orientation 6, is a portrait frame."""
     from PIL import Image, UnidentifiedImageError
 
     try:
         with Image.open(io.BytesIO(data)) as im:
             if im.format not in ("JPEG", "PNG", "MPO"):
                 raise ImageError("corrupt_image", f"image must be JPEG or PNG, got {im.format}")
-            return int(im.size[0]), int(im.size[1])
+            w, h = int(im.size[0]), int(im.size[1])
+            try:
+                turned = im.getexif().get(0x0112, 1) in _QUARTER_TURNS
+            except Exception:  # noqa: BLE001 - a broken EXIF block: the stored layout, as the decoder then keeps it
+                turned = False
+            return (h, w) if turned else (w, h)
     except (UnidentifiedImageError, OSError, SyntaxError) as exc:
         raise ImageError("corrupt_image", f"not a decodable JPEG or PNG: {exc}") from None
 

@@ -60,6 +60,9 @@ def error_answer(seq: int | None, code: str, message: str) -> Answer:
     return Answer(seq, "error", pack(P.ErrorAnswer(seq=seq, code=code, message=message)))
 
 
+ASPECT_TOLERANCE = 0.02  # a resize that rounds one side (1296x968 -> 320x239) stays well inside
+
+
 def frame_intrinsics(k: list[float] | None, width: int, height: int, default: P.Intrinsics | None) -> Intrinsics:
     """The intrinsics of a ``width x height`` frame: its own ``[fx, fy, cx, cy]``, else the session's, scaled."""
     if k is not None:
@@ -73,7 +76,14 @@ def frame_intrinsics(k: list[float] | None, width: int, height: int, default: P.
         raise FrameError("intrinsics_required", "the frame has no intrinsics and the session was created without "
                          "any: send 'intrinsics': [fx, fy, cx, cy] with the frame or at session creation")
     K = Intrinsics(default.fx, default.fy, default.cx, default.cy, default.width, default.height)
-    return K if (K.width, K.height) == (width, height) else K.scaled(width, height)
+    if (K.width, K.height) == (width, height):
+        return K
+    if abs((width / height) / (K.width / K.height) - 1.0) > ASPECT_TOLERANCE:
+        # scaling would stretch fx and fy apart: a cropped or rotated frame is another camera model
+        raise FrameError("intrinsics_mismatch", f"image is {width}x{height} but the session's intrinsics are for "
+                         f"{K.width}x{K.height}, another aspect ratio: send this frame's own 'intrinsics' (a "
+                         "rotated frame, e.g. a JPEG whose EXIF orientation turns it, needs rotated intrinsics)")
+    return K.scaled(width, height)
 
 
 

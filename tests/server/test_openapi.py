@@ -22,3 +22,21 @@ def test_openapi_covers_the_contract():
         assert p in paths, p
     assert "HTTPBearer" in doc["components"]["securitySchemes"]
     assert "ErrorResponse" in doc["components"]["schemas"]
+
+
+def test_every_error_code_the_server_raises_is_in_the_contract():
+    """The codes in ``raise ApiError(status, "code", ...)`` / ``FrameError("code", ...)`` / ``ImageError("code", ...)``
+    across the server's source are all listed (with their meaning) in ``omgs_client.protocol.ERROR_CODES``."""
+    import re
+    from pathlib import Path
+
+    import omgs_server
+    from omgs_client.protocol import ERROR_CODES
+
+    used: set[str] = set()
+    for path in Path(omgs_server.__file__).parent.glob("*.py"):
+        src = path.read_text()
+        used |= set(re.findall(r'(?:FrameError|ImageError)\(\s*"([a-z_]+)"', src))
+        used |= set(re.findall(r'ApiError\(\s*\d+,\s*"([a-z_]+)"', src))
+    assert {"intrinsics_mismatch", "corrupt_image", "session_not_found"} <= used  # the scan finds them
+    assert used <= set(ERROR_CODES), sorted(used - set(ERROR_CODES))

@@ -1,0 +1,70 @@
+"""The server's image boundary: header checks before decoding, the error codes, EXIF orientation, and the intrinsics
+a frame gets from its session's."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+from omgs_client import protocol as P
+from omgs_server.images import ImageError, decode_rgb, image_size
+from omgs_server.session import FrameError, frame_intrinsics
+from PIL import Image, ImageOps
+
+LIMITS = {"max_bytes": 10**7, "max_side": 4096, "max_pixels": 10**8}
+
+
+def _jpeg(rgb: np.ndarray, orientation: int | None = None) -> bytes:
+    buf = io.BytesIO()
+    kw = {}
+    if orientation is not None:
+        exif = Image.Exif()
+        exif[0x0112] = orientation
+        kw["exif"] = exif.tobytes()
+    Image.fromarray(rgb).save(buf, "JPEG", quality=95, **kw)
+    return buf.getvalue()
+
+
+@pytest.mark.parametrize("orientation", [1, 3, 6, 8])
+def test_exif_orientation_is_applied_as_displayed(orientation):
+    """A phone's portrait photo is stored landscape with orientation 6 or 8: it was rejected as corrupt, because the
+    decoder turns it and the header size does not."""
+    rgb = np.zeros((48, 64, 3), np.uint8)
+    rgb[:8, :16] = (255, 0, 0)  # a red block in the stored top-left corner, to see where it ends up
+    rgb[40:, 48:] = (0, 0, 255)
+    data = _jpeg(rgb, orientation)
+    shown = np.asarray(ImageOps.exif_transpose(Image.open(io.BytesIO(data))).convert("RGB"))
+    out = decode_rgb(data, **LIMITS)
+    assert image_size(data) == (shown.shape[1], shown.shape[0]) and out.shape == shown.shape
+    assert (orientation in (6, 8)) == (out.shape[:2] == (64, 48))
+    assert np.abs(out.astype(int) - shown.astype(int)).max() <= 8  # two JPEG decoders, the same pixels
+
+
+def test_limits_and_codes():
+    rgb = np.full((48, 64, 3), 128, np.uint8)
+    with pytest.raises(ImageError, match="image is 48x64; limits") as e:
+        decode_rgb(_jpeg(rgb, 6), max_bytes=10**7, max_side=63, max_pixels=10**8)  # 64 px, whichever way it is
+    assert e.value.code == "resolution_too_large"
+    with pytest.raises(ImageError) as e:
+        decode_rgb(_jpeg(rgb), max_bytes=100, max_side=4096, max_pixels=10**8)
+    assert e.value.code == "image_too_large"
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, "GIF")
+    for data, text in ((b"", "empty"), (b"\xff\xd8\xff\xdb garbage", "not a decodable"), (buf.getvalue(), "GIF")):
+        with pytest.raises(ImageError, match=text) as e:
+            decode_rgb(data, **LIMITS)
+        assert e.value.code == "corrupt_image"
+
+
+def test_session_intrinsics_scale_to_a_resized_frame_but_not_to_another_shape():
+    K = P.Intrinsics(fx=500.0, fy=500.0, cx=319.5, cy=239.5, width=640, height=480)
+    half = frame_intrinsics(None, 320, 240, K)
+    assert (half.fx, half.fy, half.cx, half.cy) == (250.0, 250.0, 159.5, 119.5)
+    assert frame_intrinsics(None, 321, 240, K).width == 321  # a rounded side is still the same camera
+    for w, h in ((480, 640), (640, 360)):  # a portrait (rotated) frame, a crop: scaling would stretch fx and fy apart
+        with pytest.raises(FrameError, match="another aspect ratio") as e:
+            frame_intrinsics(None, w, h, K)
+        assert e.value.code == "intrinsics_mismatch"
+    own = frame_intrinsics([400.0, 400.0, 239.5, 319.5], 480, 640, K)  # the frame's own intrinsics always win
+    assert (own.width, own.height, own.fx) == (480, 640, 400.0)
