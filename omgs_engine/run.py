@@ -1,7 +1,8 @@
 """``omgs run``: the whole system offline on a dataset, with every output a user expects.
 
 Writes into ``--out``: ``trajectory.txt`` (TUM, every frame with a pose), ``map.ply`` (3DGS PLY with semantic fields),
-``renders/`` (held-out views: rendered next to the input), ``metrics.json`` (ATE when the data has GT poses, held-out
+``renders/`` (held-out views rendered from their estimated poses, named like the dataset's frames, so ``omgs eval
+--renders`` scores them), ``compare/`` (the same views next to their input), ``metrics.json`` (ATE when the data has GT poses, held-out
 PSNR / SSIM, fps, peak RSS, timings) and ``run.log``. A frame that cannot be read is skipped with a warning and
 listed under ``frames_unreadable``; the run goes on.
 
@@ -43,7 +44,8 @@ def run_offline(data: str, out: str | Path, cfg: OmgsConfig, *, size: tuple[int,
     from .system import SlamSystem
 
     out = Path(out)
-    (out / "renders").mkdir(parents=True, exist_ok=True)
+    for sub in ("renders", "compare"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
     logger = logging.getLogger("omgs.run")
     handler = logging.FileHandler(out / "run.log", mode="w")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
@@ -123,6 +125,7 @@ def run_offline(data: str, out: str | Path, cfg: OmgsConfig, *, size: tuple[int,
             ps, ss = [], []
             import cv2
 
+            names = dataset.frame_names()
             for frame in heldout:
                 T = pose_of.get(frame.index)
                 if T is None:
@@ -131,8 +134,9 @@ def run_offline(data: str, out: str | Path, cfg: OmgsConfig, *, size: tuple[int,
                 ref = frame.image
                 ps.append(psnr(img.astype(np.float32) / 255, ref.astype(np.float32) / 255))
                 ss.append(ssim(img.astype(np.float32) / 255, ref.astype(np.float32) / 255))
-                side = np.concatenate([ref, img], axis=1)
-                cv2.imwrite(str(out / "renders" / f"{frame.index:06d}.png"), side[:, :, ::-1])
+                cv2.imwrite(str(out / "renders" / names[frame.index]), img[:, :, ::-1])
+                cv2.imwrite(str(out / "compare" / names[frame.index]),
+                            np.concatenate([ref, img], axis=1)[:, :, ::-1])
             metrics["heldout_views"] = len(ps)
             metrics["psnr"] = float(np.mean(ps)) if ps else None
             metrics["ssim"] = float(np.mean(ss)) if ss else None

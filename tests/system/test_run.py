@@ -12,7 +12,7 @@ from omgs_engine.cli import main
 from omgs_engine.config import OmgsConfig
 from omgs_engine.datasets import open_dataset
 from omgs_engine.datasets.io import read_label_png
-from omgs_engine.eval.cli import label_metrics
+from omgs_engine.eval.cli import image_metrics, label_metrics
 from omgs_engine.run import heldout_segmentation, run_offline
 from omgs_engine.system import SlamSystem, TextQueryUnavailable
 
@@ -28,7 +28,8 @@ def test_run_writes_labels_that_omgs_eval_scores_alike(tmp_path, make_tiny_clip)
     out = tmp_path / "run"
     metrics = run_offline(DATA, out, cfg, progress=False)
     assert metrics["frames_with_pose"] == 30 and metrics["ate_rmse_m"] < 0.05
-    assert {p.name for p in out.iterdir()} >= {"trajectory.txt", "map.ply", "metrics.json", "renders", "labels"}
+    assert {p.name for p in out.iterdir()} >= {"trajectory.txt", "map.ply", "metrics.json", "renders", "compare",
+                                               "labels"}
     assert json.loads((out / "metrics.json").read_text())["segmentation"] == metrics["segmentation"]
 
     ds = open_dataset(DATA)
@@ -42,9 +43,13 @@ def test_run_writes_labels_that_omgs_eval_scores_alike(tmp_path, make_tiny_clip)
         pred = read_label_png(out / "labels" / name)
         assert pred.shape == (120, 160) and set(np.unique(pred)) <= set(seen) | {-1}
     assert 0.0 <= seg["miou"] <= 1.0 and seg["labelled_pixels"] == len(files) * 160 * 120
-    # omgs eval --labels reads the maps back to the same numbers
+    # omgs eval --labels / --renders read the maps and the renders back to the same numbers
     again = label_metrics(ds, out / "labels")
     assert again["miou"] == pytest.approx(seg["miou"]) and again["n_label_maps"] == len(files)
+    images = image_metrics(ds, out / "renders")
+    assert images["n_images"] == metrics["heldout_views"] and images["psnr"] == pytest.approx(metrics["psnr"])
+    assert images["ssim"] == pytest.approx(metrics["ssim"])
+    assert sorted(p.name for p in (out / "compare").iterdir()) == sorted(p.name for p in (out / "renders").iterdir())
 
 
 def test_without_an_encoder_segmentation_says_why(tmp_path):
