@@ -185,8 +185,22 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(handler(args) or 0)
     except (FileNotFoundError, ValueError) as exc:  # user errors: one clear line, no traceback
-        print(f"omgs {args.command}: error: {exc}", file=sys.stderr)
+        print(f"omgs {args.command}: error: {_user_message(exc)}", file=sys.stderr)
         return 2
+
+
+def _user_message(exc: Exception) -> str:
+    """The error as a user reads it; a config's pydantic ValidationError as ``key: problem`` lines, without the
+    input dump (the whole config tree) pydantic appends."""
+    errors = getattr(exc, "errors", None)
+    if type(exc).__name__ != "ValidationError" or not callable(errors):
+        return str(exc)
+    lines = []
+    for e in errors():
+        where = ".".join(str(p) for p in e.get("loc", ()))
+        msg = str(e.get("msg", "")).removeprefix("Value error, ")
+        lines.append(f"{where}: {msg}" if where else msg)
+    return "invalid configuration: " + "; ".join(lines)
 
 
 if __name__ == "__main__":

@@ -313,6 +313,9 @@ class OmgsConfig(_Cfg):
             raise ValueError(f"semantics.encoder={self.semantics.encoder!r} needs semantics.encoder_path")
         if self.semantics.segmenter == "sam" and not self.semantics.sam_path:
             raise ValueError("semantics.segmenter='sam' needs semantics.sam_path")
+        if self.tracking.frontend == "mast3r" and not self.tracking.mast3r.checkpoint:
+            raise ValueError("tracking.frontend='mast3r' needs tracking.mast3r.checkpoint (the MASt3R .pth file); "
+                             "see `omgs weights`")
         return self
 
     def merged(self, overrides: dict[str, Any]) -> "OmgsConfig":

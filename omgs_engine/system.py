@@ -160,6 +160,10 @@ class SlamSystem:
 
         tune_allocator()
         self.cfg = cfg or OmgsConfig()
+        if self.cfg.tracking.frontend == "mast3r":  # fail here, not on every frame: the frontend is made lazily
+            ckpt = self.cfg.resolve_weight(self.cfg.tracking.mast3r.checkpoint)
+            if ckpt is None or not ckpt.is_file():
+                raise FileNotFoundError(f"MASt3R checkpoint not found: {ckpt} (see `omgs weights` for where it goes)")
         preload(self.cfg)
         self.device = self._resolve_device(device)
         if self.cfg.system.threads:

@@ -28,10 +28,13 @@ def test_unknown_keys_are_errors(tmp_path):
 def test_yaml_and_overrides(tmp_path):
     p = tmp_path / "c.yaml"
     p.write_text("mapping:\n  final_iterations: 7\nsemantics:\n  scale_levels: 3\n")
-    cfg = load_config(p, ["mapping.final_iterations=11", "tracking.frontend=mast3r"])
+    cfg = load_config(p, ["mapping.final_iterations=11", "tracking.frontend=mast3r",
+                          "tracking.mast3r.checkpoint=m.pth"])
     assert cfg.mapping.final_iterations == 11
     assert cfg.semantics.scale_levels == 3
     assert cfg.tracking.frontend == "mast3r"
+    with pytest.raises(ValidationError, match="needs tracking.mast3r.checkpoint"):  # found at load, not per frame
+        load_config(p, ["tracking.frontend=mast3r"])
     assert parse_override("a.b=[1, 2]") == {"a": {"b": [1, 2]}}
 
 
@@ -83,3 +86,14 @@ def test_choice_names_are_the_config_and_cli_choices():
     assert choices(["bench", "semantics"], "scale_level_spacing") == names(ScaleLevelSpacing)
     # the bench runs without weights: no SAM, and the evaluation-only GT masks besides the config's segmenters
     assert choices(["bench", "semantics"], "segmenter") == BENCH_SEGMENTERS == ("graph", "graph_depth", "gt_masks")
+
+
+def test_cli_states_config_errors_by_key(capsys):
+    from omgs_engine.cli import main
+
+    assert main(["config", "--set", "mapping.nope=1", "--set", "mapping.iterations_per_keyframe=-3"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("omgs config: error: invalid configuration: ")
+    assert "mapping.nope: Extra inputs are not permitted" in err
+    assert "mapping.iterations_per_keyframe: Input should be greater than or equal to 0" in err
+    assert "input_value" not in err and "pydantic.dev" not in err and len(err.splitlines()) == 1

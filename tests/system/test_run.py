@@ -106,3 +106,13 @@ def test_cli_skips_an_unreadable_frame_and_fails_when_nothing_was_tracked(tmp_pa
     metrics = json.loads((tmp_path / "r" / "metrics.json").read_text())
     assert metrics["frames_unreadable"] == [{"frame": 3, "error": "cannot decode image 3 (simulated)"}]
     assert (tmp_path / "r" / "map.ply").is_file()  # the (empty) outputs are still written
+
+
+def test_a_missing_mast3r_checkpoint_stops_before_the_first_frame(tmp_path, capsys):
+    """It was a per-frame rejection: every frame answered with the same error, then "no frame was tracked"."""
+    cfg = OmgsConfig().merged({"tracking": {"frontend": "mast3r", "mast3r": {"checkpoint": str(tmp_path / "no.pth")}}})
+    with pytest.raises(FileNotFoundError, match="MASt3R checkpoint not found"):
+        SlamSystem(cfg)
+    rc = main(["run", "--data", "synthetic:0?frames=4&size=64x48", "--out", str(tmp_path / "r"), "--no-progress",
+               "--set", "tracking.frontend=mast3r"])
+    assert rc == 2 and "needs tracking.mast3r.checkpoint" in capsys.readouterr().err
