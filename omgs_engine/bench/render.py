@@ -101,6 +101,15 @@ def run_one(n: int, width: int, height: int, feature_dim: int, repeats: int, bac
 
 def cmd_bench_render(args: argparse.Namespace) -> int:
     sizes = [parse_size(s) for s in args.size]
+    if args.backend == "gsplat":  # checked here, once, rather than as a traceback from every child process
+        import importlib.util
+
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ValueError("--backend gsplat needs CUDA (this torch sees no GPU); use --backend torch or auto")
+        if importlib.util.find_spec("gsplat") is None:
+            raise ValueError("--backend gsplat needs the gsplat package (pip install gsplat); use --backend torch")
     for width, height in sizes:
         for n in args.gaussians:
             cfg = json.dumps([n, width, height, args.feature_dim, args.repeats, args.backend,

@@ -2,7 +2,11 @@ import json
 import subprocess
 import sys
 
+import pytest
+import torch
+
 from omgs_engine.bench.render import random_scene, run_one
+from omgs_engine.cli import main
 
 
 def test_random_scene_is_in_front_of_the_camera():
@@ -27,3 +31,11 @@ def test_cli_prints_json_lines():
     assert out.returncode == 0, out.stderr
     rows = [json.loads(line) for line in out.stdout.strip().splitlines()]
     assert len(rows) == 1 and rows[0]["gaussians"] == 100 and rows[0]["width"] == 32
+
+
+def test_gsplat_backend_without_cuda_is_one_clear_error(capsys):
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA: the gsplat benchmark can run")
+    assert main(["bench", "render", "--gaussians", "100", "--size", "32x24", "--backend", "gsplat"]) == 2
+    err = capsys.readouterr().err
+    assert "--backend gsplat needs CUDA" in err and "Traceback" not in err
