@@ -190,17 +190,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _user_message(exc: Exception) -> str:
-    """The error as a user reads it; a config's pydantic ValidationError as ``key: problem`` lines, without the
-    input dump (the whole config tree) pydantic appends."""
-    errors = getattr(exc, "errors", None)
-    if type(exc).__name__ != "ValidationError" or not callable(errors):
-        return str(exc)
-    lines = []
-    for e in errors():
-        where = ".".join(str(p) for p in e.get("loc", ()))
-        msg = str(e.get("msg", "")).removeprefix("Value error, ")
-        lines.append(f"{where}: {msg}" if where else msg)
-    return "invalid configuration: " + "; ".join(lines)
+    """The error as a user reads it: a config's validation error as ``key: problem`` (see validation_problems)."""
+    from .config import validation_problems
+
+    problems = validation_problems(exc)
+    return str(exc) if problems is None else f"invalid configuration: {problems}"
 
 
 if __name__ == "__main__":

@@ -338,6 +338,21 @@ class OmgsConfig(_Cfg):
         return Path(os.environ.get("OMGS_WEIGHTS_DIR") or DEFAULT_WEIGHTS_DIR).expanduser()
 
 
+def validation_problems(exc: BaseException) -> str | None:
+    """A pydantic ValidationError as ``key.path: problem; ...`` (without the dump of the whole input that its str()
+    appends), for one-line user errors; None for any other exception."""
+    from pydantic import ValidationError
+
+    if not isinstance(exc, ValidationError):
+        return None
+    parts = []
+    for e in exc.errors():
+        where = ".".join(str(p) for p in e.get("loc", ()))
+        msg = str(e.get("msg", "")).removeprefix("Value error, ")
+        parts.append(f"{where}: {msg}" if where else msg)
+    return "; ".join(parts)
+
+
 def _deep_merge(base: dict, over: dict, prefix: str = "") -> None:
     if not isinstance(over, dict):
         raise ValueError(f"config overrides must be a mapping, got {type(over).__name__}")

@@ -23,7 +23,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from pydantic import ValidationError
+
     from omgs_engine.allocator import tune_allocator
+    from omgs_engine.config import load_config, validation_problems
 
     from .app import StartupError, create_app, resolve_keys
     from .settings import ServerSettings
@@ -31,7 +34,19 @@ def main(argv: list[str] | None = None) -> int:
     overrides = {k: v for k, v in {"host": args.host, "port": args.port, "device": args.device,
                                    "data_dir": args.data_dir, "engine_config": args.engine_config}.items()
                  if v is not None}
-    settings = ServerSettings(**overrides)
+    try:
+        settings = ServerSettings(**overrides)
+    except ValidationError as exc:
+        print(f"omgs-server: invalid setting ({validation_problems(exc)}); see the OMGS_* table in "
+              "server/omgs_server/README.md", file=sys.stderr)
+        return 2
+    if settings.engine_config is not None:  # the base every session starts from: checked before binding
+        try:
+            load_config(settings.engine_config)
+        except (FileNotFoundError, ValueError) as exc:
+            print(f"omgs-server: engine config {settings.engine_config}: {validation_problems(exc) or exc}",
+                  file=sys.stderr)
+            return 2
     tune_allocator()
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:

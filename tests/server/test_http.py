@@ -177,6 +177,23 @@ def test_cli_refuses_auth_off_on_public_address(tmp_path):
     assert r.returncode == 2 and "non-loopback" in r.stderr
 
 
+def test_cli_states_bad_settings_and_a_bad_engine_config_before_binding(tmp_path, monkeypatch, capsys):
+    from omgs_server.cli import main
+
+    monkeypatch.setenv("OMGS_MAX_SESSIONS", "many")
+    assert main(["--port", "1", "--data-dir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "invalid setting (max_sessions: Input should be a valid integer" in err and "Traceback" not in err
+    monkeypatch.delenv("OMGS_MAX_SESSIONS")
+    bad = tmp_path / "engine.yaml"
+    bad.write_text("mapping:\n  nope: 1\n")
+    for path, text in ((tmp_path / "none.yaml", "config file not found"), (bad, "mapping.nope: Extra inputs")):
+        assert main(["--port", "1", "--data-dir", str(tmp_path), "--engine-config", str(path)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"omgs-server: engine config {path}: ") and text in err
+    assert not (tmp_path / "api_key").exists()  # refused before anything was set up
+
+
 def test_oversized_rest_body_gets_413(make_client):
     c = make_client(max_body_bytes=4096)
     r = c.post("/v1/sessions", content=b"{" + b" " * 10000 + b"}", headers={**AUTH, "Content-Type": "application/json"})
