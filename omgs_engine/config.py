@@ -338,19 +338,25 @@ class OmgsConfig(_Cfg):
         return Path(os.environ.get("OMGS_WEIGHTS_DIR") or DEFAULT_WEIGHTS_DIR).expanduser()
 
 
-def validation_problems(exc: BaseException) -> str | None:
-    """A pydantic ValidationError as ``key.path: problem; ...`` (without the dump of the whole input that its str()
-    appends), for one-line user errors; None for any other exception."""
-    from pydantic import ValidationError
-
-    if not isinstance(exc, ValidationError):
-        return None
+def format_validation_errors(errors, drop_body: bool = False) -> str:
+    """pydantic / FastAPI error dicts -> one line ``key.path: problem; ...`` (``drop_body``: FastAPI's leading
+    ``body`` left out of the path). Without the dump of the whole input that a ValidationError's str() appends."""
     parts = []
-    for e in exc.errors():
-        where = ".".join(str(p) for p in e.get("loc", ()))
-        msg = str(e.get("msg", "")).removeprefix("Value error, ")
+    for e in errors:
+        loc = tuple(e.get("loc", ()))
+        if drop_body and len(loc) > 1 and loc[0] == "body":
+            loc = loc[1:]
+        where = ".".join(str(p) for p in loc)
+        msg = str(e.get("msg", "invalid")).removeprefix("Value error, ")
         parts.append(f"{where}: {msg}" if where else msg)
     return "; ".join(parts)
+
+
+def validation_problems(exc: BaseException) -> str | None:
+    """A pydantic ValidationError as one line (:func:`format_validation_errors`); None for any other exception."""
+    from pydantic import ValidationError
+
+    return format_validation_errors(exc.errors()) if isinstance(exc, ValidationError) else None
 
 
 def _deep_merge(base: dict, over: dict, prefix: str = "") -> None:

@@ -25,12 +25,10 @@ def error_body(code: str, message: str) -> dict:
 
 
 def validation_message(errors) -> str:
-    """pydantic / FastAPI error list -> one readable line: ``body.width: Input should be greater than 0; ...``."""
-    parts = []
-    for e in errors:
-        loc = ".".join(str(p) for p in e.get("loc", ()) if p != "body" or len(e.get("loc", ())) == 1)
-        parts.append(f"{loc}: {e.get('msg', 'invalid')}" if loc else str(e.get("msg", "invalid")))
-    return "; ".join(parts)[:2000] or "invalid request"
+    """pydantic / FastAPI error list -> one readable line: ``width: Input should be greater than 0; ...``."""
+    from omgs_engine.config import format_validation_errors
+
+    return format_validation_errors(errors, drop_body=True)[:2000] or "invalid request"
 
 
 _STATUS_CODES = {401: "unauthorized", 404: "not_found", 405: "method_not_allowed", 413: "invalid_request",
