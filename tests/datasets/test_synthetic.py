@@ -119,6 +119,8 @@ def test_open_dataset_synthetic_options():
     assert [f.index for f in d] == [0, 1, 2]
     np.testing.assert_allclose(d.timestamps(), [0, 2 / 30, 4 / 30])
     assert len(d.scene.objects) == 2
+    stacked = open_dataset("synthetic:2?frames=2&size=48x32&stacked=2")  # as omgs synth --stacked 2
+    assert sum(o.on >= 0 for o in stacked.scene.objects) == 2
     with pytest.raises(ValueError, match="unknown synthetic option"):
         open_dataset("synthetic:1?colour=red")
     with pytest.raises(ValueError, match="integer seed"):
