@@ -75,6 +75,8 @@ def open_dataset(spec: str, *, size: tuple[int, int] | None = None, max_frames: 
     """
     if not isinstance(spec, str) or not spec:
         raise ValueError("dataset spec must be a non-empty string such as tum:PATH or synthetic:0")
+    if max_frames is not None and max_frames < 1:
+        raise ValueError(f"max_frames must be >= 1 (or None for all), got {max_frames}")
     kind, sep, rest = spec.partition(":")
     if not sep or kind not in KINDS:
         kind, rest = _guess_kind(Path(spec)), spec

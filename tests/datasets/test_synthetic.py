@@ -121,6 +121,8 @@ def test_open_dataset_synthetic_options():
     assert len(d.scene.objects) == 2
     stacked = open_dataset("synthetic:2?frames=2&size=48x32&stacked=2")  # as omgs synth --stacked 2
     assert sum(o.on >= 0 for o in stacked.scene.objects) == 2
+    with pytest.raises(ValueError, match="max_frames must be >= 1"):
+        open_dataset("synthetic:0", max_frames=-2)
     with pytest.raises(ValueError, match="unknown synthetic option"):
         open_dataset("synthetic:1?colour=red")
     with pytest.raises(ValueError, match="integer seed"):
