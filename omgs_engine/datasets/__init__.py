@@ -88,7 +88,7 @@ def open_dataset(spec: str, *, size: tuple[int, int] | None = None, max_frames: 
         if size is not None:
             opts["width"], opts["height"] = int(size[0]), int(size[1])
         if max_frames is not None:  # render only the frames that will be used (the path does not depend on length)
-            opts["frames"] = min(opts.get("frames", 60), (max_frames - 1) * stride + 1) if max_frames > 0 else 0
+            opts["frames"] = min(opts.get("frames", 60), (max_frames - 1) * stride + 1)
         return render_sequence(**opts).select(max_frames=max_frames, stride=stride)
     if not rest:
         raise ValueError(f"dataset spec {spec!r} needs a path after '{kind}:'")
