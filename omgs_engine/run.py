@@ -165,11 +165,15 @@ def heldout_segmentation(system, dataset, heldout: list, pose_of: dict, class_id
     from .system import TextQueryUnavailable
 
     prompts = [dataset.class_names[c] for c in class_ids]
+
+    def unavailable(reason: str) -> dict:
+        return {"segmentation": None, "segmentation_unavailable": reason, "segmentation_prompts": prompts}
+
     reason = system.text_query_unavailable_reason
     if reason is None and not dataset.class_names_known:
         reason = f"the classes of {dataset.name} have no names (add a classes.json): text prompts need them"
     if reason is not None:
-        return {"segmentation": None, "segmentation_unavailable": reason, "segmentation_prompts": prompts}
+        return unavailable(reason)
     names = dataset.frame_names()
     lut = np.array(class_ids + [-1], dtype=np.int64)  # prompt index -> class id; -1 (index -1) stays unlabelled
     c = len(dataset.class_names)
@@ -182,14 +186,13 @@ def heldout_segmentation(system, dataset, heldout: list, pose_of: dict, class_id
         try:
             pred = lut[system.text_labels(T, dataset.intrinsics, prompts)]
         except TextQueryUnavailable as exc:  # e.g. no keyframe reached the memory bank
-            return {"segmentation": None, "segmentation_unavailable": str(exc), "segmentation_prompts": prompts}
+            return unavailable(str(exc))
         labels_dir.mkdir(parents=True, exist_ok=True)
         write_label_png(labels_dir / names[frame.index], pred)
         cm += confusion_matrix(frame.labels, pred, c)
         n += 1
     if n == 0:
-        return {"segmentation": None, "segmentation_unavailable": "no held-out view with a pose and GT labels",
-                "segmentation_prompts": prompts}
+        return unavailable("no held-out view with a pose and GT labels")
     report = segmentation_report(cm, dataset.class_names)
     report["per_class_iou"] = {k: v for k, v in report["per_class_iou"].items() if v is not None}
     return {"segmentation": {**report, "views": n}, "segmentation_prompts": prompts}

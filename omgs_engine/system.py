@@ -161,9 +161,9 @@ class SlamSystem:
         tune_allocator()
         self.cfg = cfg or OmgsConfig()
         if self.cfg.tracking.frontend == "mast3r":  # fail here, not on every frame: the frontend is made lazily
-            ckpt = self.cfg.resolve_weight(self.cfg.tracking.mast3r.checkpoint)
-            if ckpt is None or not ckpt.is_file():
-                raise FileNotFoundError(f"MASt3R checkpoint not found: {ckpt} (see `omgs weights` for where it goes)")
+            from .tracking import mast3r_checkpoint
+
+            mast3r_checkpoint(self.cfg)
         preload(self.cfg)
         self.device = self._resolve_device(device)
         if self.cfg.system.threads:
@@ -503,11 +503,7 @@ class SlamSystem:
                text: str | None = None) -> np.ndarray:
         """Render the map from a camera. rgb: uint8 [H,W,3]; depth: float32 [H,W] metres (0 = empty);
         features: uint8 [H,W,3] PCA colouring; relevancy: float32 [H,W] in [0, 1] for ``text``."""
-        from .lie import is_valid_pose
-
-        T_wc = np.asarray(T_wc, dtype=np.float64)
-        if not is_valid_pose(T_wc):
-            raise ValueError("T_wc must be a finite 4x4 rigid (or similarity) transform")
+        T_wc = self._checked_pose(T_wc)
         if output == "relevancy":
             if not text:
                 raise ValueError("relevancy renders need a text")
@@ -529,6 +525,16 @@ class SlamSystem:
                 return sem.relevancy_map(out.feature, text, out.alpha)
             except RuntimeError as exc:
                 raise TextQueryUnavailable(str(exc)) from None
+
+    @staticmethod
+    def _checked_pose(T_wc) -> np.ndarray:
+        """A view pose as float64 [4, 4]; ValueError unless it is a finite rigid (or similarity) transform."""
+        from .lie import is_valid_pose
+
+        T_wc = np.asarray(T_wc, dtype=np.float64)
+        if not is_valid_pose(T_wc):
+            raise ValueError("T_wc must be a finite 4x4 rigid (or similarity) transform")
+        return T_wc
 
     def _require_text(self) -> None:
         reason = self.text_query_unavailable_reason
@@ -553,13 +559,9 @@ class SlamSystem:
     def text_labels(self, T_wc: np.ndarray, intrinsics: Intrinsics, texts: list[str]) -> np.ndarray:
         """Open-set segmentation of a view: int32 [H, W] index into ``texts`` of each rendered pixel's most relevant
         prompt (LERF relevancy of its read-out), -1 where the map does not cover the pixel (alpha <= 0.5)."""
-        from .lie import is_valid_pose
-
         if not texts or any(not t or not t.strip() for t in texts):
             raise ValueError("text labels need a non-empty list of non-empty prompts")
-        T_wc = np.asarray(T_wc, dtype=np.float64)
-        if not is_valid_pose(T_wc):
-            raise ValueError("T_wc must be a finite 4x4 rigid (or similarity) transform")
+        T_wc = self._checked_pose(T_wc)
         self._require_text()
         gmap, sem = self.snapshot()
         with torch.no_grad(), self.timings.time("text_labels"):

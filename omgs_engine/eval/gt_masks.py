@@ -111,6 +111,8 @@ class GtMaskSegmenter:
         if r is None:
             raise ValueError("GT masks: the image is not a frame of this synthetic sequence")
         view = self.seq.view(r)
-        min_px = max(4, round(self.min_area * image.shape[0] * image.shape[1]))  # as the graph segmenters
+        from ..semantics.segmenters import min_mask_pixels
+
+        min_px = min_mask_pixels(self.min_area, image.shape)  # the graph segmenters' rule
         masks = gt_masks(view.parts, view.instances, self.stands_on, min_px, self.granularities)
         return masks, np.ones(len(masks), dtype=np.float32)

@@ -123,6 +123,12 @@ def rg_chromaticity(image: np.ndarray) -> np.ndarray:
     return x / x.sum(axis=-1, keepdims=True)
 
 
+def min_mask_pixels(min_area: float, shape: tuple[int, ...]) -> int:
+    """The smallest mask a segmenter keeps, in pixels of an image of ``shape`` (H, W, ...): ``min_area`` of it, and
+    never under 4 pixels."""
+    return max(4, round(min_area * shape[0] * shape[1]))
+
+
 class GraphSegmenter:
     """Multi-scale graph segmentation, the CPU stand-in for SAM (named so in docs and API answers).
 
@@ -180,8 +186,7 @@ class GraphSegmenter:
         return seg_image, chroma * (100.0 * CHROMA_GAIN)
 
     def _min_px(self, image: np.ndarray) -> int:
-        """The smallest mask kept, in pixels of this image."""
-        return max(4, round(self.min_area * image.shape[0] * image.shape[1]))
+        return min_mask_pixels(self.min_area, image.shape)
 
     def _felzenszwalb(self, image: np.ndarray, scale: float) -> np.ndarray:
         """Felzenszwalb regions [H, W] of a uint8 image (already in ``colour``: see ``_colour_images``) at ``scale``
