@@ -1,0 +1,25 @@
+"""SlamSystem: the frontend, the mapper and the semantic worker running together.
+
+Data flows one way: ``push(frame)`` tracks in the caller's thread and returns the pose; keyframes (and every
+``mapping_frame_every``-th frame when no keyframe was made) go to the mapping worker; keyframes also go to the semantic
+worker (segmentation + image-text encoding), whose results feed the mapper's extra loss. Readers (render, query,
+export, status) work on a snapshot of the map taken under a short lock; they never wait for tracking.
+
+Queue policy when the workers fall behind (both queues are bounded by ``system.mapping_queue`` /
+``system.semantic_queue``):
+
+- mapping: keyframes are never dropped (they are the map). When the queue is full a new *mapping frame* is dropped and
+  counted (``dropped.mapping_frames``); the worker drains every pending job before optimising, so a backlog of
+  keyframes shares one optimisation budget instead of blocking tracking.
+- semantics: when full, the oldest keyframe waiting for segmentation is skipped and counted
+  (``dropped.semantic_keyframes``); its Gaussians still get features through the neighbouring keyframes' losses.
+
+With ``system.synchronous`` the same jobs run inline after each frame (deterministic: used by evaluation and tests).
+"""
+
+from .preload import preload
+from .queries import QueryResult, RenderKind, TextQueryUnavailable
+from .slam import SlamSystem
+from .timing import StageTimer
+
+__all__ = ["QueryResult", "RenderKind", "SlamSystem", "StageTimer", "TextQueryUnavailable", "preload"]

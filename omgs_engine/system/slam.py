@@ -1,0 +1,276 @@
+"""SlamSystem, the coordinator: tracking in the caller's thread, jobs to the workers, status and lifecycle.
+
+Its workers (:mod:`.workers`), readers (:mod:`.queries`) and checkpoints (:mod:`.checkpoint`) are mixed in.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..camera import Intrinsics, resize_image
+from ..config import OmgsConfig
+from ..frame import Frame
+from ..tracking import make_frontend
+from ..tracking.base import Frontend, Keyframe, TrackResult, TrackStatus
+from .checkpoint import Checkpoints
+from .preload import preload
+from .queries import Readers
+from .timing import StageTimer
+from .workers import Workers, _MapJob
+
+
+class SlamSystem(Workers, Readers, Checkpoints):
+    """One mapping session's engine. Drive it with :meth:`push`, read it with render / query / export / status."""
+
+    def __init__(self, cfg: OmgsConfig | None = None, device: str = "cpu"):
+        from ..allocator import tune_allocator
+        from ..mapping.gaussians import GaussianMap
+        from ..mapping.mapper import Mapper
+
+        tune_allocator()
+        self.cfg = cfg or OmgsConfig()
+        if self.cfg.tracking.frontend == "mast3r":  # fail here, not on every frame: the frontend is made lazily
+            from ..tracking import mast3r_checkpoint
+
+            mast3r_checkpoint(self.cfg)
+        preload(self.cfg)
+        self.device = self._resolve_device(device)
+        if self.cfg.system.threads:
+            torch.set_num_threads(self.cfg.system.threads)
+        torch.manual_seed(self.cfg.seed)
+        self.timings = StageTimer()
+        self._frontend: Frontend | None = None
+        self._input_intrinsics: Intrinsics | None = None
+        self._track_intrinsics: Intrinsics | None = None
+        feature_dim = self.cfg.semantics.feature_dim
+        self._mapper = Mapper(self.cfg.mapping, GaussianMap(feature_dim=feature_dim, device=self.device),
+                              device=self.device, feature_dim=feature_dim,
+                              densify=self.cfg.tracking.frontend == "classical", seed=self.cfg.seed)
+        self._semantics = self._make_semantics()
+        if self._semantics is not None:
+            self._mapper.add_loss(self._semantics)
+
+        self._map_lock = threading.RLock()  # guards the map, the mapper and the semantic module
+        self._cv = threading.Condition()  # guards the two job queues and the counters below
+        self._map_jobs: collections.deque[_MapJob] = collections.deque()
+        self._sem_jobs: collections.deque[Keyframe] = collections.deque()
+        self._busy = {"mapping": False, "semantics": False}
+        self._stop = False
+        self.worker_errors: list[str] = []
+        self.counters = {"frames_received": 0, "frames_tracked": 0, "frames_rejected": 0, "keyframes": 0,
+                         "mapping_frames": 0, "mapping_iterations": 0}
+        self.dropped = {"mapping_frames": 0, "semantic_keyframes": 0}
+        self._last_status: TrackStatus | None = None
+        self._frames_since_map = 0
+        self._state = "initializing"
+        self._threads: list[threading.Thread] = []
+        if not self.cfg.system.synchronous:
+            self._threads = [threading.Thread(target=self._mapping_loop, name="omgs-mapping", daemon=True)]
+            if self._semantics is not None:
+                self._threads.append(threading.Thread(target=self._semantic_loop, name="omgs-semantics", daemon=True))
+            for t in self._threads:
+                t.start()
+
+    # ------------------------------------------------------------------------------------------------ construction
+
+    @staticmethod
+    def _resolve_device(device: str) -> str:
+        if device == "auto":
+            return "cuda" if torch.cuda.is_available() else "cpu"
+        if device == "cuda" and not torch.cuda.is_available():
+            raise ValueError("device 'cuda' requested but torch sees no CUDA device")
+        if device not in ("cpu", "cuda"):
+            raise ValueError(f"device must be cpu, cuda or auto, got {device!r}")
+        return device
+
+    def _make_semantics(self):
+        if not self.cfg.semantics.enabled:
+            return None
+        from ..semantics.encoders import load_encoder
+        from ..semantics.module import SemanticModule
+        from ..semantics.segmenters import build_segmenter
+        root = self.cfg.weights_root()
+        encoder, reason = load_encoder(self.cfg.semantics, root, device=self.device)
+        return SemanticModule(self.cfg.semantics, segmenter=build_segmenter(self.cfg.semantics, root),
+                              encoder=encoder, encoder_reason=reason, device=self.device, seed=self.cfg.seed)
+
+    @property
+    def text_query_unavailable_reason(self) -> str | None:
+        if self._semantics is None:
+            return "semantics are disabled in this session's config (semantics.enabled=false)"
+        if self._semantics.encoder is None:
+            return self._semantics.encoder_reason
+        return None
+
+    def backends(self) -> dict[str, str]:
+        renderer = self.cfg.mapping.renderer
+        if renderer == "auto":
+            renderer = "gsplat" if self.device == "cuda" else "torch"
+        sem = self.cfg.semantics
+        masks = ("SAM (" + str(sem.sam_path) + ")") if sem.segmenter == "sam" else \
+            "graph (multi-scale graph segmentation: CPU stand-in for SAM)"
+        image_text = "none (text queries unavailable: no image-text model configured)" if sem.encoder == "none" \
+            else f"{sem.encoder} ({sem.encoder_path})"
+        geometry = "classical (CPU monocular frontend, no learned weights)" \
+            if self.cfg.tracking.frontend == "classical" else f"mast3r ({self.cfg.tracking.mast3r.checkpoint})"
+        if not self.cfg.semantics.enabled:
+            masks = image_text = "disabled"
+        return {"geometry": geometry, "renderer": f"{renderer} splatter" if renderer == "torch" else renderer,
+                "masks": masks, "image_text": image_text}
+
+    @property
+    def _gmap(self):
+        return self._mapper.gmap  # the mapper owns the map (a restore may replace it)
+
+    # ------------------------------------------------------------------------------------------------ tracking
+
+    def _prepare(self, frame: Frame) -> Frame:
+        """Validate a frame against the session camera and downscale it to the tracking resolution."""
+        if self._input_intrinsics is None:
+            K = frame.intrinsics
+            # the MASt3R frontend resizes to its network input itself; the classical one tracks at track_long_side
+            long_side = self.cfg.system.track_long_side if self.cfg.tracking.frontend == "classical" else None
+            track_K = K.fit_long_side(long_side) if long_side and max(K.width, K.height) > long_side else K
+            self._input_intrinsics, self._track_intrinsics = K, track_K
+        elif frame.intrinsics != self._input_intrinsics:
+            raise ValueError(f"frame {frame.index}: camera changed mid-session "
+                             f"({frame.intrinsics.width}x{frame.intrinsics.height} vs "
+                             f"{self._input_intrinsics.width}x{self._input_intrinsics.height} / other intrinsics)")
+        tK = self._track_intrinsics
+        assert tK is not None
+        if (tK.width, tK.height) == (frame.intrinsics.width, frame.intrinsics.height):
+            return frame
+        return Frame(frame.index, frame.timestamp, resize_image(frame.image, tK.width, tK.height), tK)
+
+    def push(self, frame: Frame) -> TrackResult:
+        """Track one frame (in the caller's thread) and queue mapping work. Raises ValueError for a bad frame."""
+        with self._cv:
+            self.counters["frames_received"] += 1
+        try:
+            f = self._prepare(frame)
+        except ValueError:
+            with self._cv:
+                self.counters["frames_rejected"] += 1
+            raise
+        if self._frontend is None:
+            self._frontend = make_frontend(self.cfg, f.intrinsics, device=self.device)
+        with self.timings.time("tracking"):
+            result = self._frontend.track(f)
+        self._after_track(f, result)
+        if self.cfg.system.synchronous:
+            self._run_pending_semantics()
+            self._run_pending_mapping()
+        return result
+
+    def _after_track(self, f: Frame, result: TrackResult) -> None:
+        self._last_status = result.status
+        jobs: list[_MapJob] = []
+        if result.moved_keyframes:
+            jobs.append(_MapJob("pose", moved=dict(result.moved_keyframes)))
+        if result.new_keyframe is not None:
+            # a frontend may make several keyframes in one call (the classical one makes both views of its
+            # two-view initialisation): they come in order in info["new_keyframes"]
+            for kf in result.info.get("new_keyframes") or [result.new_keyframe]:
+                jobs.append(_MapJob("keyframe", keyframe=kf))
+            self._frames_since_map = 0
+        elif result.T_wc is not None:
+            self._frames_since_map += 1
+            if self._frames_since_map >= self.cfg.mapping.mapping_frame_every:
+                self._frames_since_map = 0
+                jobs.append(_MapJob("mapping", frame_index=f.index, image=f.image, T_wc=result.T_wc,
+                                    intrinsics=f.intrinsics))
+        with self._cv:
+            if result.T_wc is not None:
+                self.counters["frames_tracked"] += 1
+            if result.status in (TrackStatus.TRACKING, TrackStatus.RELOCALIZED):
+                self._state = "tracking"
+            elif result.status == TrackStatus.LOST:
+                self._state = "lost"
+            for job in jobs:
+                if job.kind == "mapping" and self._queued_mapping_frames() >= self.cfg.system.mapping_queue:
+                    self.dropped["mapping_frames"] += 1
+                    continue
+                self._map_jobs.append(job)
+                if job.kind == "keyframe":
+                    self.counters["keyframes"] += 1
+                    if self._semantics is not None:
+                        if len(self._sem_jobs) >= self.cfg.system.semantic_queue:
+                            self._sem_jobs.popleft()
+                            self.dropped["semantic_keyframes"] += 1
+                        self._sem_jobs.append(job.keyframe)
+            self._cv.notify_all()
+
+
+    def status(self) -> dict[str, Any]:
+        with self._cv:
+            counters = dict(self.counters)
+            queues = {"mapping": len(self._map_jobs), "semantics": len(self._sem_jobs)}
+            errors = list(self.worker_errors)
+            dropped = dict(self.dropped)
+            state = "failed" if errors else self._state
+        reason = self.text_query_unavailable_reason
+        return {
+            "state": state,
+            **counters,
+            "gaussians": self.num_gaussians,
+            "tracking_status": None if self._last_status is None else self._last_status.value,
+            "timings_ms": self.timings.summary(),
+            "queue_depths": queues,
+            "dropped": dropped,
+            "worker_errors": errors,
+            "backends": self.backends(),
+            "text_queries": {"available": reason is None, "reason": reason},
+            "semantics": None if self._semantics is None else self._semantics.status(),
+        }
+
+    def trajectory(self) -> list[tuple[int, float, np.ndarray]]:
+        if self._frontend is None:
+            return []
+        return self._frontend.trajectory()
+
+    def keyframes(self) -> list[Keyframe]:
+        return [] if self._frontend is None else self._frontend.keyframes()
+
+    # ------------------------------------------------------------------------------------------------ lifecycle
+
+    def finish(self, iterations: int | None = None) -> dict:
+        """Drain the queues, run the final refinement over all keyframes, and return its statistics."""
+        self._state = "finalizing"
+        flush = getattr(self._frontend, "flush", None)  # background keyframe work of the last frames
+        moved = flush() if flush is not None else {}
+        if moved:
+            with self._cv:
+                self._map_jobs.append(_MapJob("pose", moved=dict(moved)))
+                self._cv.notify_all()
+        self.wait_idle()
+        self._raise_worker_errors()
+        with self._map_lock, self.timings.time("final_refine"):
+            stats = self._mapper.final_refine(iterations)
+        self._state = "ready"
+        return stats or {}
+
+    def close(self) -> None:
+        """Stop the worker threads (pending jobs are abandoned). Idempotent."""
+        with self._cv:
+            self._stop = True
+            self._cv.notify_all()
+        for t in self._threads:
+            t.join(timeout=30)
+        close = getattr(self._frontend, "close", None)  # a frontend's own background thread
+        if close is not None:
+            close()
+        alive = [t.name for t in self._threads if t.is_alive()]
+        self._threads = []
+        if alive:
+            raise RuntimeError(f"worker threads did not stop: {alive}")
+
+    def __enter__(self) -> SlamSystem:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,167 @@
+"""The background workers of a running system: the mapping and the semantic thread and their job queues.
+
+See the package docstring for the queue policy. With ``system.synchronous`` the same jobs run inline after each frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import traceback
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from ..camera import Intrinsics
+from ..threads import lower_thread_priority
+from ..tracking.base import Keyframe
+
+log = logging.getLogger("omgs.system")
+
+
+@dataclass
+class _MapJob:
+    kind: Literal["keyframe", "mapping", "pose"]
+    keyframe: Keyframe | None = None
+    frame_index: int = -1
+    image: np.ndarray | None = None
+    T_wc: np.ndarray | None = None
+    intrinsics: Intrinsics | None = None
+    moved: dict[int, np.ndarray] | None = None
+
+
+
+class Workers:
+    """Queue and worker methods of :class:`~omgs_engine.system.SlamSystem` (mixed into it)."""
+
+    def _queued_mapping_frames(self) -> int:
+        return sum(1 for j in self._map_jobs if j.kind != "pose")
+
+    # ------------------------------------------------------------------------------------------------ workers
+
+    def _take(self, which: str) -> list:
+        """Block until jobs arrive (or stop); return all pending jobs of a queue and mark the worker busy."""
+        q = self._map_jobs if which == "mapping" else self._sem_jobs
+        with self._cv:
+            while not q and not self._stop:
+                self._cv.wait(timeout=0.5)
+            jobs = list(q)
+            q.clear()
+            self._busy[which] = bool(jobs)
+            return jobs
+
+    def _done(self, which: str) -> None:
+        with self._cv:
+            self._busy[which] = False
+            self._cv.notify_all()
+
+    def _apply_map_jobs(self, jobs: list[_MapJob]) -> int:
+        """Insert keyframes / mapping frames and move keyframes; return how many new views arrived."""
+        new_views = 0
+        for job in jobs:  # a pointmap still being built by the frontend is waited for here, not under the lock
+            if job.kind == "keyframe":
+                with self.timings.time("pointmap_wait"):
+                    _ = job.keyframe.points
+        with self._map_lock:
+            for job in jobs:
+                if job.kind == "pose":
+                    for kf_id, T in job.moved.items():
+                        self._mapper.update_pose(kf_id, T)
+                elif job.kind == "keyframe":
+                    with self.timings.time("map_insert"):
+                        self._mapper.add_keyframe(job.keyframe)
+                    new_views += 1
+                else:
+                    self._mapper.add_mapping_frame(job.frame_index, job.image, job.T_wc, job.intrinsics)
+                    with self._cv:
+                        self.counters["mapping_frames"] += 1
+                    new_views += 1
+        return new_views
+
+    def _optimize(self, iterations: int) -> None:
+        """Run mapping iterations one at a time so readers can take snapshots in between."""
+        for _ in range(iterations):
+            if self._stop:
+                return
+            with self._map_lock, self.timings.time("mapping_iteration"):
+                self._mapper.optimize(1)
+            with self._cv:
+                self.counters["mapping_iterations"] += 1
+
+    def _run_pending_mapping(self) -> None:
+        with self._cv:
+            jobs = list(self._map_jobs)
+            self._map_jobs.clear()
+        if jobs:
+            n = self._apply_map_jobs(jobs)
+            if n:
+                self._optimize(self.cfg.mapping.iterations_per_keyframe)
+
+    def _run_pending_semantics(self) -> None:
+        with self._cv:
+            kfs = list(self._sem_jobs)
+            self._sem_jobs.clear()
+        for kf in kfs:
+            self._process_semantic_keyframe(kf)
+
+    def _process_semantic_keyframe(self, kf: Keyframe) -> None:
+        assert self._semantics is not None
+        with self.timings.time("semantics_keyframe"):
+            prepared = self._semantics.prepare_keyframe_from(kf)  # segmentation + encoding: heavy, no lock
+            with self._map_lock:
+                self._semantics.commit_keyframe(prepared)  # memory bank, scale levels: under the lock
+
+    def _worker(self, which: str, body) -> None:
+        lower_thread_priority(self.cfg.system.worker_nice)
+        while True:
+            jobs = self._take(which)
+            if not jobs:
+                if self._stop:
+                    return
+                continue
+            try:
+                body(jobs)
+            except Exception as exc:  # noqa: BLE001  reported in status, re-raised by finish(); the worker stops
+                msg = f"{which} worker failed: {type(exc).__name__}: {exc}"
+                log.error("%s\n%s", msg, traceback.format_exc())
+                with self._cv:
+                    self.worker_errors.append(msg)
+                    self._busy[which] = False
+                    self._cv.notify_all()
+                return
+            finally:
+                self._done(which)
+
+    def _mapping_loop(self) -> None:
+        def body(jobs):
+            if self._apply_map_jobs(jobs):
+                self._optimize(self.cfg.mapping.iterations_per_keyframe)
+
+        self._worker("mapping", body)
+
+    def _semantic_loop(self) -> None:
+        def body(kfs):
+            for kf in kfs:
+                self._process_semantic_keyframe(kf)
+
+        self._worker("semantics", body)
+
+    def wait_idle(self, timeout: float | None = None) -> bool:
+        """Block until both queues are empty and no worker is busy (or a worker failed). True when idle."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        if self.cfg.system.synchronous:
+            self._run_pending_semantics()
+            self._run_pending_mapping()
+            return True
+        with self._cv:
+            while (self._map_jobs or self._sem_jobs or any(self._busy.values())) and not self.worker_errors:
+                remaining = None if deadline is None else deadline - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    return False
+                self._cv.wait(timeout=0.2 if remaining is None else min(0.2, remaining))
+        return not self.worker_errors
+
+    def _raise_worker_errors(self) -> None:
+        if self.worker_errors:
+            raise RuntimeError("; ".join(self.worker_errors))
