@@ -16,7 +16,6 @@ configured (the CPU default) ``segmentation`` is null and ``segmentation_unavail
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import resource
@@ -26,8 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import OmgsConfig, load_config
-from .datasets.base import parse_size
+from .config import OmgsConfig
 
 
 def peak_rss_mb() -> float:
@@ -196,28 +194,3 @@ def heldout_segmentation(system, dataset, heldout: list, pose_of: dict, class_id
     report = segmentation_report(cm, dataset.class_names)
     report["per_class_iou"] = {k: v for k, v in report["per_class_iou"].items() if v is not None}
     return {"segmentation": {**report, "views": n}, "segmentation_prompts": prompts}
-
-
-def cmd_run(args: argparse.Namespace) -> int:
-    cfg = load_config(args.config, args.overrides)
-    metrics = run_offline(args.data, args.out, cfg, size=parse_size(args.size) if args.size else None, max_frames=args.max_frames,
-                          stride=args.stride, progress=not args.no_progress)
-    keys = ["frames", "frames_with_pose", "keyframes", "gaussians", "ate_rmse_m", "psnr", "ssim", "fps",
-            "peak_rss_mb"]
-    summary = {k: metrics.get(k) for k in keys}
-    if metrics.get("frames_unreadable"):
-        bad = metrics["frames_unreadable"]
-        print(f"omgs run: {len(bad)} frame(s) could not be read and were skipped (first: frame {bad[0]['frame']}: "
-              f"{bad[0]['error']}); all are listed in metrics.json", file=sys.stderr)
-    if "segmentation" in metrics:  # the data has labels: the open-set mIoU, or why there is none
-        seg = metrics["segmentation"]
-        summary["miou"] = None if seg is None else seg["miou"]
-        if seg is None:
-            print(f"omgs run: no open-set segmentation: {metrics['segmentation_unavailable']}", file=sys.stderr)
-    print(json.dumps(summary, default=float))
-    if not metrics.get("frames_with_pose"):
-        print("omgs run: no frame was tracked (a monocular start needs parallax: more frames, more motion or a "
-              "larger --size); the outputs are empty", file=sys.stderr)
-        return 1
-    print(f"outputs written to {args.out}", file=sys.stderr)
-    return 0

@@ -20,12 +20,9 @@ Integrity policy (only hashes that come from a public source):
 
 from __future__ import annotations
 
-import argparse
 import hashlib
-import json
 import os
 import re
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -315,32 +312,3 @@ def _expected_for(client, f: WeightFile, src: str, sha256: str | None, no_verify
         return Expected("none", "", "nothing (--no-verify)")
     raise ValueError(f"no public sha256 is known for {f.name}; pass --sha256 HEX (from a source you trust) "
                      "or --no-verify to download unchecked and see its hash")
-
-
-# ------------------------------------------------------------------------------------------------------------- CLI
-
-
-def cmd_weights(args: argparse.Namespace) -> int:
-    """``omgs weights`` (list) and ``omgs weights fetch NAME``."""
-    weights_dir = resolve_weights_dir(getattr(args, "weights_dir_fetch", None) or args.weights_dir)
-    if getattr(args, "weights_command", None) == "fetch":
-        try:
-            fetch_model(args.name, weights_dir, url=args.url, sha256=args.sha256,
-                        no_verify=getattr(args, "no_verify", False))
-        except FetchError as exc:
-            print(f"omgs weights fetch: error: {exc}", file=sys.stderr)
-            return 1
-        return 0
-    rows = status(weights_dir)
-    if args.json:
-        sys.stdout.write(json.dumps({"weights_dir": str(weights_dir), "models": rows}) + "\n")
-        return 0
-    print(f"weights folder: {weights_dir}")
-    header = f"{'name':<20} {'role':<32} {'present':<8} {'licence':<34} path"
-    print(header)
-    print("-" * len(header))
-    for r in rows:
-        lic = r["licence"] + ("" if r["commercial_use"] else " (non-commercial)")
-        print(f"{r['name']:<20} {r['role']:<32} {'yes' if r['present'] else 'no':<8} {lic:<34} {r['path']}")
-    print("\nfetch one with: omgs weights fetch NAME   (see `omgs weights --json` for files, URLs and config keys)")
-    return 0

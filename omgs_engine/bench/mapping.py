@@ -21,8 +21,6 @@ measures mostly the aliasing (training views can memorise their own; held-out vi
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 import time
 
@@ -30,7 +28,7 @@ import numpy as np
 import torch
 
 from ..camera import Intrinsics
-from ..config import MappingConfig, OmgsConfig, apply_overrides
+from ..config import MappingConfig
 from ..frame import Frame
 from ..mapping.losses import psnr, ssim
 from ..mapping.mapper import Mapper
@@ -177,33 +175,7 @@ def run(data: str, size: tuple[int, int], frames: int, keyframe_every: int, mapp
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    from ..allocator import tune_allocator
+if __name__ == "__main__":  # the command line lives in omgs_engine.cli.bench_mapping
+    from omgs_engine.cli.bench_mapping import main
 
-    tune_allocator()
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data", default="synthetic:0")
-    p.add_argument("--size", default="160x120")
-    p.add_argument("--frames", type=int, default=60)
-    p.add_argument("--keyframe-every", type=int, default=5)
-    p.add_argument("--mapping-every", type=int, default=0, help="0: every non-keyframe is held out")
-    p.add_argument("--threads", type=int, default=0)
-    p.add_argument("--no-fill-holes", action="store_true",
-                   help="leave pixels without sensor depth empty (default: nearest valid depth, confidence 0.5)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="mapping config override, e.g. --set iterations_per_keyframe=50")
-    p.add_argument("--save-dir", default=None, help="write render / GT / error PNGs of every view here")
-    p.add_argument("--verbose", action="store_true")
-    args = p.parse_args(argv)
-    w, h = (int(x) for x in args.size.lower().split("x"))
-    cfg = apply_overrides(OmgsConfig(), [f"mapping.{s}" for s in args.set]).mapping
-    if not any(s.startswith("map_resolution=") for s in args.set):
-        cfg = cfg.model_copy(update={"map_resolution": max(w, h)})
-    log = (lambda m: print(m, file=sys.stderr, flush=True)) if args.verbose else None
-    print(json.dumps(run(args.data, (w, h), args.frames, args.keyframe_every, args.mapping_every, cfg,
-                         args.threads, log, not args.no_fill_holes, args.save_dir)))
-    return 0
-
-
-if __name__ == "__main__":
     sys.exit(main())

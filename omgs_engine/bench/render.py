@@ -10,16 +10,12 @@ Each configuration runs in its own subprocess so that its peak RSS is its own. P
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import resource
 import statistics
-import subprocess
 import sys
 import time
-
-from ..datasets.base import parse_size
 
 
 def random_scene(n: int, width: int, height: int, feature_dim: int, seed: int = 0, device: str = "cpu"):
@@ -97,37 +93,6 @@ def run_one(n: int, width: int, height: int, feature_dim: int, repeats: int, bac
         "forward_cpu_ms": round(statistics.median(fwd_cpu), 2), "backward_cpu_ms": round(statistics.median(bwd_cpu), 2),
         "visible": int((out.radii > 0).sum()), "peak_rss_mb": round(rss_kb / 1024.0, 1),
     }
-
-
-def cmd_bench_render(args: argparse.Namespace) -> int:
-    sizes = [parse_size(s) for s in args.size]
-    if args.backend == "gsplat":  # checked here, once, rather than as a traceback from every child process
-        import importlib.util
-
-        import torch
-
-        if not torch.cuda.is_available():
-            raise ValueError("--backend gsplat needs CUDA (this torch sees no GPU); use --backend torch or auto")
-        if importlib.util.find_spec("gsplat") is None:
-            raise ValueError("--backend gsplat needs the gsplat package (pip install gsplat); use --backend torch")
-    for width, height in sizes:
-        for n in args.gaussians:
-            cfg = json.dumps([n, width, height, args.feature_dim, args.repeats, args.backend,
-                              getattr(args, "threads", 0)])
-            proc = subprocess.run([sys.executable, "-m", "omgs_engine.bench.render", cfg],
-                                  capture_output=True, text=True)
-            if proc.returncode != 0:
-                print(proc.stderr, file=sys.stderr)
-                return proc.returncode
-            row = json.loads(proc.stdout.strip().splitlines()[-1])
-            if args.json:
-                print(json.dumps(row), flush=True)
-            else:
-                print(f"{n:>7d} gaussians {width}x{height}: forward {row['forward_ms']:8.1f} ms  backward "
-                      f"{row['backward_ms']:8.1f} ms  total {row['total_ms']:8.1f} ms  peak RSS "
-                      f"{row['peak_rss_mb']:7.1f} MB  (CPU time {row['forward_cpu_ms']:.0f} + "
-                      f"{row['backward_cpu_ms']:.0f} ms, {row['threads']} threads, {row['visible']} visible, {row['device']})", flush=True)
-    return 0
 
 
 if __name__ == "__main__":

@@ -39,8 +39,6 @@ measure the pipeline as it would run on SAM's masks. The measured tables are in 
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import time
 
 import numpy as np
@@ -329,71 +327,9 @@ def print_summary(summary: dict) -> None:
         print(f"{LABELS[name]:<22} {cells[0]:>15} {cells[1]:>15} {cells[2]:>15} {cells[3]:>14}  {dd}{pt}")
 
 
-def _fmt(value: float | None) -> str:
-    return "n/a" if value is None else f"{value:.3f}"
-
-
 def fill_defaults(args: argparse.Namespace) -> argparse.Namespace:
     """Set every option the command line left unset (None) to its value in ``DEFAULTS`` (in place; returned)."""
     for k, v in DEFAULTS.items():
         if getattr(args, k, None) is None:
             setattr(args, k, v)
     return args
-
-
-def cmd_bench_semantics(args: argparse.Namespace) -> int:
-    from ..eval.gt_masks import GtMaskSegmenter
-    from ..semantics.segmenters import GRAPH_SEGMENTERS
-
-    fill_defaults(args)
-    names = args.settings or list(SETTINGS)
-    unknown = [n for n in names if n not in SETTINGS and n not in EXTRA_SETTINGS]
-    if unknown:
-        print(f"unknown settings {unknown}; choose from {list(SETTINGS) + list(EXTRA_SETTINGS)}", file=sys.stderr)
-        return 2
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    seeds = list(getattr(args, "seeds", None) or [args.seed])
-    t_all = time.perf_counter()
-    rows = []
-    for seed in seeds:
-        args.seed = seed
-        seq = build_scene(seed, args.frames, args.width, args.height, args.n_objects, args.n_stacked)
-        kf_indices = list(range(0, len(seq), args.kf_every))
-        eval_indices = [i + args.kf_every // 2 for i in kf_indices if i + args.kf_every // 2 < len(seq)]
-        if args.segmenter == "gt_masks":  # evaluation only: SAM-like nested masks from the scene's ground truth
-            segmenter = CachedSegmenter(GtMaskSegmenter(seq, min_area=args.min_mask_area))
-        else:
-            segmenter = CachedSegmenter(GRAPH_SEGMENTERS[args.segmenter](min_area=args.min_mask_area,
-                                                                         colour=args.graph_colour))
-        seg_keyframes = segmenter_keyframes(seq, kf_indices, args)
-        for name in names:
-            row = {"seed": seed, **run_setting(name, seq, kf_indices, eval_indices, segmenter, args, seg_keyframes)}
-            rows.append(row)
-            if args.json:
-                print(json.dumps(row), flush=True)
-            else:
-                print(f"seed {seed}  {LABELS[name]:<22} mIoU {row['miou']:.3f}  FWIoU {row['fwiou']:.3f}  "
-                      f"Acc {row['acc']:.3f}  PSNR {row['psnr']:.2f}  feature cos within / across objects "
-                      f"{row['feat_sim_within']:.2f} / {row['feat_sim_across']:.2f}  point IoU fine / coarse "
-                      f"{_fmt(row['point_fine_iou'])} / {_fmt(row['point_coarse_iou'])}  ({row['seconds']:.0f} s, "
-                      f"{row['gaussians']} Gaussians, {row['memory_entries']} memory entries)", flush=True)
-    summary = summarize(rows, names)
-    wall = round(time.perf_counter() - t_all, 1)
-    if args.json:
-        print(json.dumps({"summary": summary, "seeds": seeds, "wall_seconds": wall,
-                          "oracle": {"cone": args.oracle_cone, "noise": args.oracle_noise,
-                                     "ref_area": args.oracle_ref_area, "part_bias": args.oracle_part_bias,
-                                     "part_floor": args.oracle_part_floor},
-                          "scene": {"width": args.width, "height": args.height, "min_mask_area": args.min_mask_area,
-                                    "n_objects": args.n_objects, "n_stacked": args.n_stacked},
-                          "segmenter": args.segmenter,
-                          "graph_colour": None if args.segmenter == "gt_masks" else args.graph_colour,
-                          "segmenter_depth": args.segmenter_depth, "readout_temperature": args.readout_temperature,
-                          "scale_level_spacing": getattr(args, "scale_level_spacing", None) or "config default",
-                          "overrides": list(getattr(args, "overrides", None) or [])}),
-              flush=True)
-    else:
-        print_summary(summary)
-        print(f"({len(seeds)} seeds x {len(names)} settings, {wall:.0f} s wall)")
-    return 0

@@ -228,7 +228,7 @@ def test_klt_flow_agrees_with_ground_truth_motion(seq):
 
 
 def test_stacked_objects_stand_on_their_supports():
-    from omgs_engine.datasets.synthetic import _SHAPE_OF, make_scene
+    from omgs_engine.datasets.synthetic.scene import _SHAPE_OF, make_scene
 
     for seed in range(6):
         flat, stacked = make_scene(seed), make_scene(seed, n_stacked=2)

@@ -81,7 +81,7 @@ def test_segmenter_renders_no_more_views_than_a_lookup_needs():
 
 
 def test_bench_runs_on_gt_masks(capsys):
-    from omgs_engine.bench.semantics import cmd_bench_semantics
+    from omgs_engine.cli.bench_semantics import cmd_bench_semantics
     from omgs_engine.cli import build_parser
 
     args = build_parser().parse_args(

@@ -76,7 +76,7 @@ def test_bench_command_prints_one_json_object_per_setting(capsys):
         ["bench", "semantics", "--json", "--settings", "full", "no_memory", "no_scale_gate", "--frames", "5",
          "--width", "40", "--height", "30", "--n-objects", "3", "--kf-every", "2", "--iterations-per-keyframe", "2",
          "--final-iterations", "2", "--sample-pixels", "100", "--embed-dim", "20", "--seeds", "0", "1"])
-    from omgs_engine.bench.semantics import cmd_bench_semantics
+    from omgs_engine.cli.bench_semantics import cmd_bench_semantics
 
     assert cmd_bench_semantics(args) == 0
     *rows, summary = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
@@ -113,7 +113,7 @@ def test_bench_passes_the_scale_level_spacing_to_the_module():
 
 
 def test_bench_runs_the_depth_aware_segmenter_and_caches_by_image_and_depth(capsys):
-    from omgs_engine.bench.semantics import cmd_bench_semantics
+    from omgs_engine.cli.bench_semantics import cmd_bench_semantics
     from omgs_engine.semantics.segmenters import DepthGraphSegmenter
 
     args = build_parser().parse_args(
@@ -156,6 +156,7 @@ def test_sweep_keyframe_is_a_frontend_like_pointmap():
 
 def test_bench_segmenter_depth_sweep(capsys, monkeypatch):
     import omgs_engine.bench.semantics as bench
+    from omgs_engine.cli.bench_semantics import cmd_bench_semantics
 
     calls = []
     real = bench.sweep_keyframe
@@ -166,7 +167,7 @@ def test_bench_segmenter_depth_sweep(capsys, monkeypatch):
          "--height", "30", "--n-objects", "3", "--kf-every", "2", "--iterations-per-keyframe", "1",
          "--final-iterations", "1", "--sample-pixels", "100", "--embed-dim", "20", "--segmenter", "graph_depth",
          "--segmenter-depth", "sweep"])
-    assert bench.cmd_bench_semantics(args) == 0
+    assert cmd_bench_semantics(args) == 0
     *rows, summary = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
     assert summary["segmenter_depth"] == "sweep" and len(rows) == 2
     assert calls == [0, 1, 2]  # one pointmap per keyframe, shared by the two settings

@@ -12,7 +12,7 @@ from omgs_engine.cli import main
 from omgs_engine.config import OmgsConfig
 from omgs_engine.datasets import open_dataset
 from omgs_engine.datasets.io import read_label_png
-from omgs_engine.eval.cli import image_metrics, label_metrics
+from omgs_engine.eval.report import image_metrics, label_metrics
 from omgs_engine.run import heldout_segmentation, run_offline
 from omgs_engine.system import SlamSystem, TextQueryUnavailable
 

@@ -1,5 +1,5 @@
-"""``omgs eval``: ATE / RPE of a TUM-format estimate against a GT trajectory or a dataset, plus optional image
-(PSNR / SSIM / LPIPS) and segmentation (mIoU / FWIoU / pixel accuracy) metrics; a JSON report and a trajectory plot.
+"""The parts of an evaluation report (``omgs eval``): the GT of a spec, image (PSNR / SSIM / LPIPS) and segmentation
+(mIoU / FWIoU / pixel accuracy) metrics of saved outputs against a dataset, the trajectory plot.
 
 Renders and label maps are matched to the dataset's frames by file name (:meth:`Dataset.frame_names`): renders are
 RGB PNGs (resized GT is compared when the sizes differ), labels are uint16 PNGs of class ids (65535 = unlabelled).
@@ -7,17 +7,14 @@ RGB PNGs (resized GT is compared when the sizes differ), labels are uint16 PNGs 
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
-from .trajectory import AteResult, ate, read_tum, rpe
+from .trajectory import AteResult, read_tum
 
 
-def _load_gt(spec: str):
+def load_gt(spec: str):
     """-> (timestamps, poses, dataset or None)."""
     p = Path(spec)
     if p.is_file():
@@ -61,7 +58,8 @@ def plot_trajectory(result: AteResult, path: str | Path, title: str = "") -> Pat
     return path
 
 
-def _weights_dir() -> str:
+def default_weights_dir() -> str:
+    """The weights folder (env ``OMGS_WEIGHTS_DIR`` or the config default), where LPIPS looks for its weights."""
     from ..weights import resolve_weights_dir
 
     return str(resolve_weights_dir(None))
@@ -128,49 +126,12 @@ def label_metrics(ds, labels_dir: Path) -> dict:
     return {**segmentation_report(cm, ds.class_names), "n_label_maps": n}
 
 
-def _json_safe(x):
+def json_safe(x):
     """Non-finite floats (a PSNR of identical images) become None so the report is strict JSON."""
     if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
+        return {k: json_safe(v) for k, v in x.items()}
     if isinstance(x, list):
-        return [_json_safe(v) for v in x]
+        return [json_safe(v) for v in x]
     if isinstance(x, float) and not np.isfinite(x):
         return None
     return x
-
-
-def cmd_eval(args: argparse.Namespace) -> int:
-    gt_t, gt_T, ds = _load_gt(args.gt)
-    est_t, est_T = read_tum(args.est)
-    res = ate(est_t, est_T, gt_t, gt_T, align=args.align, max_dt=args.max_dt)
-    report: dict = {**res.to_dict(), "gt": str(args.gt), "est": str(args.est), "n_estimated": len(est_t),
-                    "n_gt": len(gt_t)}
-    if res.n_matched > 1:
-        report["rpe"] = rpe(est_t, est_T, gt_t, gt_T, delta=1, align=args.align, max_dt=args.max_dt).to_dict()
-    if args.renders or args.labels:
-        if ds is None:
-            raise ValueError("--renders / --labels need --gt to be a dataset spec (e.g. tum:PATH), not a file")
-        if args.renders:
-            report["images"] = image_metrics(ds, Path(args.renders), _weights_dir())
-        if args.labels:
-            report["segmentation"] = label_metrics(ds, Path(args.labels))
-    report = _json_safe(report)
-    if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
-        plot_trajectory(res, out / "trajectory.png")
-    if args.json:
-        sys.stdout.write(json.dumps(report) + "\n")
-    else:
-        print(f"ATE RMSE {res.ate_rmse_m:.6f} m (mean {res.ate_mean_m:.6f}, median {res.ate_median_m:.6f}, "
-              f"max {res.ate_max_m:.6f}) over {res.n_matched} poses, align {res.align}, scale {res.scale:.6f}")
-        if "rpe" in report:
-            r = report["rpe"]
-            print(f"RPE (1 frame) {r['rpe_trans_rmse_m']:.6f} m, {r['rpe_rot_rmse_deg']:.4f} deg")
-        for key in ("images", "segmentation"):
-            if key in report:
-                print(f"{key}: " + json.dumps({k: v for k, v in report[key].items() if k != "per_class_iou"}))
-        if args.out:
-            print(f"wrote {Path(args.out) / 'report.json'} and {Path(args.out) / 'trajectory.png'}")
-    return 0

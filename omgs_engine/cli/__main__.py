@@ -1,0 +1,7 @@
+"""``python -m omgs_engine.cli``: the ``omgs`` command."""
+
+import sys
+
+from . import main
+
+sys.exit(main())
