@@ -180,13 +180,10 @@ class MappingConfig(_Cfg):
     window_keyframes: int = Field(8, ge=1, description="recent keyframes in each mapping window")
     random_past_keyframes: int = Field(2, ge=0)
     final_iterations: int = Field(300, ge=0, description="final refinement over all keyframes (paper: 30k on a GPU)")
-    ssim_lambda: float = Field(0.2, ge=0, le=1, description="L_rgb = (1-l) L1 + l (1 - SSIM); 0 (plain L1) was "
-                               "measured 0.1-0.2 dB lower on held-out synthetic views")
+    ssim_lambda: float = Field(0.2, ge=0, le=1, description="l in L_rgb = (1-l) L1 + l (1 - SSIM), in [0, 1]")
     isotropic_weight: float = Field(10.0, ge=0, description="isotropic-scale regulariser weight (0 disables)")
     exposure_compensation: bool = Field(True, description="learn exp(a) c + b per training view; the first "
-                                        "keyframe has none and fixes the colour gauge of the map (without that "
-                                        "anchor all views drifted together and held-out renders were 1.7 % too "
-                                        "bright on the antialiased synthetic scene)")
+                                        "keyframe has none and fixes the colour gauge of the map")
     fill_holes: bool = Field(True, description="interpolate depth into pointmap pixels without a point (push-pull, "
                              "low confidence) so sparse pointmaps cover whole surfaces; dense MASt3R pointmaps have "
                              "no holes to fill")
@@ -196,13 +193,10 @@ class MappingConfig(_Cfg):
     voxel_size: float = Field(0.0, ge=0, description="de-duplication voxel; 0 = from pixel footprint")
     pixel_stride: int = Field(1, ge=1, description="keep one pointmap pixel in stride x stride (at least the "
                               "tracking-to-map resolution ratio, so one Gaussian per map pixel)")
-    init_opacity: float = Field(0.9, gt=0, lt=1, description="opacity of new Gaussians (0.9 with init_scale 0.5: "
-                                "sharper first renders than 0.5 / 1.0, measured on the synthetic scene)")
-    init_scale: float = Field(0.5, gt=0, description="initial Gaussian scale in pixel footprints (depth / focal). "
-                              "Measured with GT depth (bench.mapping, 10 frames, keyframe every 3): 0.3 gives "
-                              "+0.3 dB held-out PSNR on point-sampled synthetic frames and +0.9 dB after the online "
-                              "phase (+0.04 dB after 400 final iterations) on antialiased ones, +0.03 dB on TUM but "
-                              "TUM SSIM -0.02; 1.0 blurs (-1.3 dB synthetic); 0.5 kept")
+    init_opacity: float = Field(0.9, gt=0, lt=1, description="opacity of new Gaussians, in (0, 1); chosen with "
+                                "init_scale on the synthetic scene")
+    init_scale: float = Field(0.5, gt=0, description="initial Gaussian scale in pixel footprints (depth / focal), "
+                              "> 0; chosen on the synthetic scene and the 200 TUM frames")
     prune_opacity: float = Field(0.005, ge=0, le=1)
     prune_screen_fraction: float = Field(0.1, gt=0, description="prune Gaussians larger than this fraction of the view")
     prune_interval: int = Field(50, ge=1, description="mapping iterations between pruning passes")
@@ -248,8 +242,8 @@ class SemanticsConfig(_Cfg):
     encoder_path: str | None = Field(None, description="local folder of a transformers CLIP / SigLIP model")
     memory_tau: float = Field(0.9, gt=-1, le=1, description="tau_m: append when cos to every entry is below")
     memory_max: int = Field(4096, ge=1, description="bank size bound; see MemoryBank for the eviction policy")
-    readout_temperature: float = Field(1.0, gt=0, description="T of softmax((W_proj F) M^T / T) M; 0.3 with "
-                                       "graph_depth on chromaticity (semantics/README.md), 1 = the paper's form")
+    readout_temperature: float = Field(1.0, gt=0, description="T > 0 of softmax((W_proj F) M^T / T) M; 1 = the "
+                                       "paper's form")
     relevancy_negatives: list[str] = ["object", "things", "stuff", "texture"]
     relevancy_threshold: float = Field(0.5, ge=0, le=1, description="text mask / 3D selection: margin of relevancy "
                                        "over 0.5, as a fraction of the best element's margin (semantics/query.py)")
@@ -265,12 +259,10 @@ class SemanticsConfig(_Cfg):
     scale_gate_prior: float = Field(2.0, ge=0, description="initial gate logits: +a on each level's own block of "
                                     "~d/S channels, -a elsewhere (sigmoid 0.88 / 0.12 at a = 2)")
     scale_gate_learned: bool = Field(True, description="False: the gates stay at their prior, a fixed soft channel "
-                                     "partition per level (a diagnostic: the learned gates drift to one shared gate)")
+                                     "partition per level (a diagnostic)")
     closed_set_classes: int = Field(0, ge=0, description="> 0 adds a closed-set cross-entropy head on GT labels")
     weight_closed_set: float = Field(0.05, ge=0, description="weight of the closed-set cross-entropy")
-    head_lr: float = Field(0.05, gt=0, description="Adam lr of W_proj (and the closed-set head, the scale gates); "
-                           "at 0.01 the memory attention stayed near uniform over a few hundred entries within CPU "
-                           "budgets")
+    head_lr: float = Field(0.05, gt=0, description="Adam lr of W_proj (and the closed-set head, the scale gates)")
     graph_max_side: int = Field(160, ge=32, description="the graph segmenter runs at most at this long side")
     point_query_thresholds: tuple[float, float] = Field((0.9, 0.6), description="cosine threshold of a point query "
                                                        "at the finest and the coarsest scale level")
