@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = cfg.model_copy(update={"map_resolution": max(w, h)})
     log = (lambda m: print(m, file=sys.stderr, flush=True)) if args.verbose else None
     print(json.dumps(mapping.run(args.data, (w, h), args.frames, args.keyframe_every, args.mapping_every, cfg,
-                         args.threads, log, not args.no_fill_holes, args.save_dir)))
+                                 args.threads, log, not args.no_fill_holes, args.save_dir)))
     return 0
 
 

@@ -41,7 +41,6 @@ class QueryResult:
                 "centroid": arr(self.centroid)}
 
 
-
 class Readers:
     """Render / query / export methods of :class:`~omgs_engine.system.SlamSystem` (mixed into it)."""
 

@@ -205,6 +205,7 @@ class SlamSystem(Workers, Readers, Checkpoints):
                         self._sem_jobs.append(job.keyframe)
             self._cv.notify_all()
 
+    # ------------------------------------------------------------------------------------------------ status
 
     def status(self) -> dict[str, Any]:
         with self._cv:

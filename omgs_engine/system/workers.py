@@ -31,14 +31,11 @@ class _MapJob:
     moved: dict[int, np.ndarray] | None = None
 
 
-
 class Workers:
     """Queue and worker methods of :class:`~omgs_engine.system.SlamSystem` (mixed into it)."""
 
     def _queued_mapping_frames(self) -> int:
         return sum(1 for j in self._map_jobs if j.kind != "pose")
-
-    # ------------------------------------------------------------------------------------------------ workers
 
     def _take(self, which: str) -> list:
         """Block until jobs arrive (or stop); return all pending jobs of a queue and mark the worker busy."""
