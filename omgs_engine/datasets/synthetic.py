@@ -565,7 +565,7 @@ def write_tum(seq: Dataset, out_dir: str | Path) -> Path:
     """Write ``seq`` in the TUM RGB-D layout plus labels/ and instances/ (uint16 PNG, 65535 = none) and classes.json."""
     import cv2
 
-    from ..eval.trajectory import write_tum as write_traj
+    from ..io.tum import write_tum as write_traj
     from .io import write_label_png
 
     out = Path(out_dir)

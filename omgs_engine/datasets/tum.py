@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..camera import Intrinsics
-from ..eval.trajectory import associate, read_tum
+from ..io.tum import associate, read_tum
 from .base import Dataset, RawFrame
 from .io import (
     nearest_within,

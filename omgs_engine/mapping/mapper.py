@@ -29,7 +29,7 @@ from torch import Tensor
 
 from ..camera import Intrinsics, resize_image
 from ..config import MappingConfig
-from ..tracking.base import Keyframe
+from ..keyframe import Keyframe
 from .densify import DensityControl
 from .depth_fill import fill_pointmap
 from .gaussians import GaussianMap

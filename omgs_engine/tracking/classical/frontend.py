@@ -39,7 +39,8 @@ from ...config import ClassicalTrackingConfig
 from ...frame import Frame
 from ...lie import hat, inv_pose, so3_log
 from ...threads import lower_thread_priority
-from ..base import Keyframe, TrackResult, TrackStatus
+from ...keyframe import Keyframe
+from ..base import TrackResult, TrackStatus
 from .bundle import bundle_adjust
 from .features import KLTTracker, OrbMatcher, detect_corners, to_gray
 from .geometry import (
@@ -51,10 +52,10 @@ from .geometry import (
     rotation_between,
     solve_pnp,
     triangulate,
-    two_view_init,
 )
 from .map import KeyframeState, SparseMap
 from .pointmap import build_pointmap, dense_depth
+from .twoview import two_view_init
 
 
 class ClassicalFrontend:

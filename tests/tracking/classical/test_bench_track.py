@@ -7,7 +7,7 @@ import json
 import numpy as np
 
 from omgs_engine.cli import main
-from omgs_engine.eval.trajectory import read_tum
+from omgs_engine.io.tum import read_tum
 
 
 def test_bench_track_prints_the_issue_fields_and_writes_every_posed_frame(tmp_path, capsys):

@@ -18,8 +18,8 @@ from omgs_engine.tracking.classical.geometry import (
     rotation_between,
     solve_pnp,
     triangulate,
-    two_view_init,
 )
+from omgs_engine.tracking.classical.twoview import two_view_init
 
 K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
 
