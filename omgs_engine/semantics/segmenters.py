@@ -401,20 +401,12 @@ def geometric_partitions(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, m
 
 
 def _components(n: int, ei: np.ndarray, ej: np.ndarray) -> np.ndarray:
-    """Connected components of n nodes under the edges (ei, ej) -> a root id [n] per node (union-find)."""
-    parent = np.arange(n)
+    """Connected components of n nodes under the edges (ei, ej) -> a component id [n] per node."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
 
-    def find(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    for x, y in zip(ei.tolist(), ej.tolist()):
-        rx, ry = find(x), find(y)
-        if rx != ry:
-            parent[ry] = rx
-    return np.array([find(x) for x in range(n)])
+    graph = coo_matrix((np.ones(len(ei), np.int8), (ei, ej)), shape=(n, n))
+    return connected_components(graph, directed=False)[1]
 
 
 # --------------------------------------------------------------------------------------------------------------------
