@@ -11,8 +11,9 @@ import torch
 from torch import Tensor
 
 from ..config import DensifyConfig
+from ..lie import quat_wxyz_to_rotmat_t
 from .gaussians import GaussianMap
-from .render import RenderOutput, quat_to_rotmat
+from .render import RenderOutput
 
 
 class DensityControl:
@@ -68,7 +69,7 @@ class DensityControl:
         if n_split:
             idx = torch.nonzero(split).squeeze(1)
             p = {k: v.detach()[idx].repeat(2, *([1] * (v.dim() - 1))) for k, v in gmap.param_dict().items()}
-            R = quat_to_rotmat(p["quats"])
+            R = quat_wxyz_to_rotmat_t(p["quats"])
             s = torch.exp(p["log_scales"])
             offset = (R @ (torch.randn_like(s) * s)[:, :, None]).squeeze(-1)
             gmap.append(p["means"] + offset, p["quats"], p["log_scales"] - torch.log(torch.tensor(1.6)),

@@ -21,9 +21,10 @@ import torch
 from torch import Tensor
 
 from ...choices import Renderer, names
+from ...lie import quat_wxyz_to_rotmat_t as quat_to_rotmat  # the one quaternion -> matrix, under its old name
 from .composite import composite
 from .pairs import build_pairs
-from .projection import project_gaussians, quat_to_rotmat
+from .projection import project_gaussians
 
 __all__ = ["RenderOutput", "render", "gsplat_K", "quat_to_rotmat"]
 

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ...lie import quat_wxyz_to_rotmat_t
+
 ALPHA_MIN = 1.0 / 255.0  # a Gaussian contributes to a pixel only where its alpha reaches this
 SIGMA_CUT = 3.0  # and only inside its 3-sigma ellipse
 
@@ -25,20 +27,6 @@ class Projection:
     conics: Tensor  # [N, 3] inverse 2D covariance (a, b, c) of [[a, b], [b, c]]
     depths: Tensor  # [N] camera-space z
     radii: Tensor  # [N] int32 footprint radius in pixels (of the bounding circle)
-
-
-def quat_to_rotmat(quats: Tensor) -> Tensor:
-    """[N, 4] wxyz (any norm) -> [N, 3, 3] rotation matrices."""
-    q = quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(quats.shape[:-1] + (3, 3))
 
 
 def footprint_d2(opacities: Tensor) -> Tensor:
@@ -82,7 +70,7 @@ def project_gaussians(
     ty = z * torch.clamp(y / z, min=-(cy / fy + 0.3 * tan_y), max=(height - cy) / fy + 0.3 * tan_y)
 
     # W = R_view R_q S: columns are the camera-frame principal axes; then rows of J W.
-    W = R @ (quat_to_rotmat(quats) * scales[:, None, :])  # [N, 3, 3]
+    W = R @ (quat_wxyz_to_rotmat_t(quats) * scales[:, None, :])  # [N, 3, 3]
     zi = 1.0 / z
     row0 = (fx * zi)[:, None] * W[:, 0] - (fx * tx * zi * zi)[:, None] * W[:, 2]  # [N, 3]
     row1 = (fy * zi)[:, None] * W[:, 1] - (fy * ty * zi * zi)[:, None] * W[:, 2]
