@@ -19,7 +19,8 @@ import torch
 from ...camera import Intrinsics, Undistorter
 from ...config import Mast3rTrackingConfig
 from ...frame import Frame
-from ..base import Keyframe, TrackResult, TrackStatus
+from ...keyframe import Keyframe
+from ..base import TrackResult, TrackStatus
 from .backend import Edge, KeyframeGraph, pooled_descriptor, retrieve
 from .inference import Mast3rInference, image_tensor, prepare_image, stack_encoded
 from .matching import match_pointmaps
