@@ -27,7 +27,8 @@ LAYERS = {
     "system": SYSTEM,  # system.py today, the system/ package once it is split
     "export": TOOLS, "eval": TOOLS, "bench": TOOLS,
     "cli": CLI,  # cli.py today, the cli/ package once the commands move there
-    "run": CLI,  # `omgs run`: library function and command together until they move to system/ and cli/
+    "run": TOOLS,  # `omgs run`'s library function (run_offline); its command is cli/run.py
+    "entry": CLI,  # the console-script shim that names the missing extra
 }
 # layers whose packages may import each other
 SIBLINGS_ALLOWED = {CORE, TOOLS}
@@ -39,6 +40,9 @@ ALLOWED: set[tuple[str, str]] = {
     # SlamSystem.export_ply calls export.ply.write_ply (system.py:598): to go when the PLY writer moves below system
     # or the export moves out of SlamSystem (system.py is being split into system/ separately)
     ("omgs_engine.system", "omgs_engine.export"),
+    # `python -m omgs_engine.bench.mapping` (the documented bench command) runs cli.bench_mapping.main from the
+    # module's __main__ block: to go when the docs and scripts call `omgs bench mapping`
+    ("omgs_engine.bench", "omgs_engine.cli"),
 }
 
 
