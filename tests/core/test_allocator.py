@@ -5,6 +5,7 @@ import sys
 
 import pytest
 
+from omgs_engine import allocator
 from omgs_engine.allocator import tune_allocator
 
 GLIBC = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
@@ -25,5 +26,53 @@ def test_tuning_applies_once_and_can_be_switched_off():
     assert _run("0").split() == ["False", "False"]
 
 
-def test_tune_allocator_is_idempotent_in_process():
-    assert tune_allocator() == tune_allocator()
+class _FakeLibc:
+    """Records mallopt calls; answers 1 (accepted) unless the parameter is in ``refuse``."""
+
+    def __init__(self, refuse=()):
+        self.calls: list[tuple[int, int]] = []
+        self.refuse = set(refuse)
+
+    def mallopt(self, param, value):
+        self.calls.append((param, value))
+        return 0 if param in self.refuse else 1
+
+
+@pytest.fixture
+def fake_libc(monkeypatch):
+    """A fresh, un-applied allocator module whose C library is a recorder (glibc assumed)."""
+    lib = _FakeLibc()
+    monkeypatch.setattr(allocator, "_done", None)
+    monkeypatch.setattr(allocator.ctypes, "CDLL", lambda name: lib)
+    monkeypatch.setattr(allocator.platform, "system", lambda: "Linux")
+    monkeypatch.setattr(allocator.platform, "libc_ver", lambda: ("glibc", "2.36"))
+    monkeypatch.delenv("OMGS_MALLOC_TUNING", raising=False)
+    return lib
+
+
+def test_tuning_sets_the_three_glibc_parameters_once(fake_libc):
+    assert tune_allocator() is True
+    expected = {(allocator.M_MMAP_THRESHOLD, 32 << 20), (allocator.M_TRIM_THRESHOLD, 1 << 30),
+                (allocator.M_TOP_PAD, 64 << 20)}
+    assert set(fake_libc.calls) == expected and len(fake_libc.calls) == 3
+    assert tune_allocator() is True
+    assert len(fake_libc.calls) == 3  # the second call is answered from the first, mallopt is not called again
+
+
+@pytest.mark.parametrize("value", ["0", "false", "off", " No "])
+def test_switched_off_calls_nothing(fake_libc, monkeypatch, value):
+    monkeypatch.setenv("OMGS_MALLOC_TUNING", value)
+    assert tune_allocator() is False
+    assert fake_libc.calls == []
+
+
+def test_a_refused_parameter_reports_false(fake_libc):
+    fake_libc.refuse = {allocator.M_TRIM_THRESHOLD}
+    assert tune_allocator() is False
+    assert tune_allocator() is False
+
+
+def test_not_glibc_is_a_no_op(fake_libc, monkeypatch):
+    monkeypatch.setattr(allocator.platform, "libc_ver", lambda: ("", ""))
+    assert tune_allocator() is False
+    assert fake_libc.calls == []
