@@ -165,3 +165,47 @@ def test_async_stream_iterates_answers_until_done():
     got, done = asyncio.run(main())
     assert [a.seq for a in got] == list(range(12)) and done.next_seq == 12
     assert got[5].timestamp == pytest.approx(0.5)
+
+
+def test_backoff_delays_are_jittered_bounded_and_reproducible():
+    import random
+
+    from omgs_client.stream import Backoff
+
+    b = Backoff(0.1, 3.0, rng=random.Random(7))
+    episode = [d for d, _ in zip(b.delays(), range(200))]
+    assert all(0.1 <= d <= 3.0 for d in episode)  # never below the base (no hammering), never above the cap
+    assert len(set(episode)) > 50  # jittered: not one fixed schedule (capped draws repeat 3.0)
+    assert max(episode) == 3.0  # the cap is reached
+    assert episode[0] <= 0.3  # the first delay is drawn from [base, 3 * base]
+    # two clients with different draws do not retry at the same instants; one seed gives the same delays
+    firsts = [next(Backoff(0.1, 3.0, rng=random.Random(s)).delays()) for s in range(20)]
+    assert len(set(firsts)) == 20
+    again = Backoff(0.1, 3.0, rng=7)
+    assert [d for d, _ in zip(again.delays(), range(200))] == episode
+    assert Backoff.of((0.02, 0.1)).cap == 0.1 and Backoff.of(b) is b
+    with pytest.raises(ValueError):
+        Backoff(0.5, 0.1)
+
+
+def test_reconnect_waits_the_backoff_delays():
+    """A reconnect episode sleeps exactly the delays its Backoff draws, one before each attempt."""
+    import random
+
+    from omgs_client.stream import Backoff
+
+    class Recording(Backoff):
+        def delays(self):
+            for d in super().delays():
+                self.drawn.append(d)
+                yield d
+
+    backoff = Recording(0.01, 0.05, rng=random.Random(1))
+    backoff.drawn = []
+    with FakeStreamServer(window=4, delay_s=0.002) as srv:
+        srv.session("s").drop_after_received = {3, 9}
+        with FrameStreamer(srv.url("s"), backoff=backoff) as st:
+            answers = list(st.stream(_frames(15), timeout=20))
+    assert sorted(a.seq for a in answers) == list(range(15))
+    assert st.stats.reconnects == 2 and len(backoff.drawn) >= 2
+    assert all(0.01 <= d <= 0.05 for d in backoff.drawn)

@@ -1,131 +1,27 @@
-"""The frame stream: frames in, one answer per frame out, over the session's WebSocket (msgpack, wire contract v1).
-
-    async with AsyncFrameStreamer(ws_url, api_key="k") as st:
-        for f in source:
-            await st.send(f.image, f.timestamp)        # waits while `window` frames are unanswered (flow control)
-        done = await st.end()                          # every frame answered, then the server's `done`
-    # or, without asyncio, FrameStreamer(...): the same methods, blocking, plus `stream(frames)` -> answers
-
-Answers (:class:`Pose`, :class:`Skipped`, :class:`FrameError`) come through ``async for a in st`` (``for a in
-st.answers()`` on the sync streamer) and / or an ``on_answer`` callback, each frame's exactly once.
+"""The asynchronous frame streamer: flow control, answers, and recovery from a dropped connection.
 
 Delivery. A frame stays *pending* from its send until its answer arrives. When the connection drops, the streamer
-reconnects (exponential backoff), reads the server's hello, resends every pending frame in seq order, and goes on.
-The server answers a re-sent seq it has already answered with the stored answer (protocol.py, "Seq rules"), so an
-answer lost with the connection comes back; an answer for a seq that is no longer pending is dropped, so none is
-delivered twice. A re-sent frame the server still holds from the dead connection (answered ``non_monotonic_seq``) is
-sent again after a short wait instead of being taken as its answer.
+reconnects (exponential backoff with jitter), reads the server's hello, resends every pending frame in seq order,
+and goes on. The server answers a re-sent seq it has already answered with the stored answer (protocol.py, "Seq
+rules"), so an answer lost with the connection comes back; an answer for a seq that is no longer pending is dropped,
+so none is delivered twice (see :mod:`.pending`).
 """
 
 from __future__ import annotations
 
 import asyncio
-import queue as _queue
-import threading
 import time
-from collections.abc import AsyncIterator, Callable, Iterable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import AsyncIterator, Callable
 from typing import Any, Literal
-from urllib.parse import urlsplit, urlunsplit
 
 import numpy as np
 
-from . import protocol as wire
-from .encoding import encode_frame
-from .errors import ConnectionFailed, OmgsError, SessionBusy, StreamError, error_class, make_error, parse_error_body
-
-
-@dataclass(frozen=True)
-class Pose:
-    """The tracker's answer for a frame. ``T_wc`` is the [4, 4] camera-to-world pose, ``None`` while initialising."""
-
-    seq: int
-    timestamp: float
-    T_wc: np.ndarray | None
-    status: str  # initializing | tracking | lost | relocalized
-    keyframe: bool
-
-    kind = "pose"
-
-
-@dataclass(frozen=True)
-class Skipped:
-    """The server skipped the frame (live mode): ``reason`` is ``stale`` or ``rate_limit``."""
-
-    seq: int
-    reason: str
-
-    kind = "skipped"
-
-
-@dataclass(frozen=True)
-class FrameError:
-    """The server rejected the frame (corrupt image, bad intrinsics, ...); the session goes on."""
-
-    seq: int
-    code: str
-    message: str
-
-    kind = "error"
-
-    def to_exception(self) -> OmgsError:
-        return make_error(self.code, self.message)
-
-
-Answer = Pose | Skipped | FrameError
-
-
-@dataclass
-class StreamStats:
-    sent: int = 0  # distinct frames handed to the stream
-    answered: int = 0  # distinct frames answered
-    poses: int = 0
-    skipped: int = 0
-    errors: int = 0
-    keyframes: int = 0
-    last_status: str | None = None
-    resent: int = 0  # frame transmissions repeated after a reconnect
-    duplicates_dropped: int = 0  # answers for seqs no longer pending
-    reconnects: int = 0
-    started_at: float = field(default_factory=time.monotonic)
-
-    @property
-    def pending(self) -> int:
-        return self.sent - self.answered
-
-    def rate(self) -> float:
-        """Answered frames per second since the stream started."""
-        dt = time.monotonic() - self.started_at
-        return self.answered / dt if dt > 0 else 0.0
-
-
-def to_answer(msg: wire.PoseAnswer | wire.SkippedAnswer | wire.ErrorAnswer) -> Answer:
-    if isinstance(msg, wire.PoseAnswer):
-        T = None if msg.T_wc is None else np.asarray(msg.T_wc, dtype=np.float64).reshape(4, 4)
-        return Pose(msg.seq, msg.timestamp, T, msg.status, msg.keyframe)
-    if isinstance(msg, wire.SkippedAnswer):
-        return Skipped(msg.seq, msg.reason)
-    return FrameError(int(msg.seq), msg.code, msg.message)
-
-
-def stream_url(server: str, session_id: str) -> str:
-    """``ws(s)://host/v1/sessions/{id}/stream`` for an ``http(s)://host[/prefix]`` server URL."""
-    parts = urlsplit(server if "://" in server else f"http://{server}")
-    scheme = {"http": "ws", "https": "wss", "ws": "ws", "wss": "wss"}.get(parts.scheme)
-    if scheme is None:
-        raise ValueError(f"server URL must be http(s):// or ws(s)://, got {server!r}")
-    path = parts.path.rstrip("/") + f"/v1/sessions/{session_id}/stream"
-    return urlunsplit((scheme, parts.netloc, path, "", ""))
-
-
-# WebSocket close codes after which reconnecting is pointless: (error code, HTTP-like status).
-_FATAL_CLOSE = {1002: ("protocol_error", None), 1003: ("bad_message", None), 1007: ("bad_message", None),
-                1008: ("unauthorized", 401), 1009: ("message_too_large", 413),
-                4400: ("invalid_request", 400), 4401: ("unauthorized", 401), 4403: ("unauthorized", 403),
-                4404: ("session_not_found", 404), 4413: ("message_too_large", 413), 4422: ("invalid_request", 422)}
-
-_RESEND_WAIT_S = 0.25  # before re-sending a frame the server still held from a dead connection
-_RESEND_MAX = 120  # ~30 s of such retries, then the server's error stands as the frame's answer
+from .. import protocol as wire
+from ..encoding import encode_frame
+from ..errors import ConnectionFailed, OmgsError, SessionBusy, StreamError
+from .answers import Answer, StreamStats, to_answer
+from .connection import FATAL_CLOSE, Backoff, close_error, open_connection
+from .pending import RESEND_MAX, RESEND_WAIT_S, PendingFrames
 
 
 class AsyncFrameStreamer:
@@ -137,12 +33,14 @@ class AsyncFrameStreamer:
     first seq :meth:`send` uses; ``None`` takes the hello's ``next_seq`` (0 for a new session, the next one to send
     when resuming). :meth:`connect` retries for ``busy_timeout`` seconds while the server still holds an earlier
     connection of the session (``session_busy``); a reconnect retries ``max_retries`` times with exponential
-    ``backoff`` (first, largest delay in seconds) before the stream fails with :class:`StreamError`.
+    ``backoff`` before the stream fails with :class:`StreamError`: a ``(base, cap)`` pair in seconds or a
+    :class:`~omgs_client.stream.connection.Backoff` (decorrelated jitter; pass one with a seeded ``rng`` for
+    reproducible delays).
     """
 
     def __init__(self, url: str, *, api_key: str | None = None, window: int = 32,
                  image_format: Literal["jpeg", "png"] = "jpeg", jpeg_quality: int = 90, start_seq: int | None = None,
-                 reconnect: bool = True, max_retries: int = 12, backoff: tuple[float, float] = (0.1, 3.0),
+                 reconnect: bool = True, max_retries: int = 12, backoff: Backoff | tuple[float, float] = (0.1, 3.0),
                  open_timeout: float = 10.0, hello_timeout: float = 10.0, ping_interval: float | None = 20.0,
                  ping_timeout: float | None = 60.0, busy_timeout: float = 10.0,
                  on_answer: Callable[[Answer], Any] | None = None,
@@ -161,7 +59,7 @@ class AsyncFrameStreamer:
         self.next_seq: int | None = None if start_seq is None else int(start_seq)
         self.reconnect = reconnect
         self.max_retries = max_retries
-        self.backoff = backoff
+        self.backoff = Backoff.of(backoff)
         self.open_timeout = open_timeout
         self.hello_timeout = hello_timeout
         self.busy_timeout = busy_timeout
@@ -175,9 +73,7 @@ class AsyncFrameStreamer:
         self.done: wire.DoneMessage | None = None
         self.stream_errors: list[wire.ErrorAnswer] = []  # errors without a seq (a message the server could not read)
 
-        self._pending: dict[int, bytes] = {}  # seq -> packed frame message, in seq order
-        self._resend_tries: dict[int, int] = {}
-        self._last_seq: int | None = None
+        self._pending = PendingFrames()
         self._ws = None
         self._gen = 0  # bumped when a connection is adopted and when it is lost
         self._recv_task: asyncio.Task | None = None
@@ -260,7 +156,7 @@ class AsyncFrameStreamer:
 
     @property
     def pending_seqs(self) -> list[int]:
-        return list(self._pending)
+        return self._pending.seqs()
 
     @property
     def fatal_error(self) -> BaseException | None:
@@ -290,8 +186,7 @@ class AsyncFrameStreamer:
                                       or self._closing)
             self._check_usable()
             seq = (self.next_seq or 0) if seq is None else int(seq)
-            if self._last_seq is not None and seq <= self._last_seq:
-                raise ValueError(f"seq {seq} is not above the last seq sent ({self._last_seq})")
+            self._pending.check_next(seq)
             msg = wire.FrameMessage(seq=seq, timestamp=float(time.time() if timestamp is None else timestamp),
                                     image=data, intrinsics=None if intrinsics is None else
                                     [float(v) for v in intrinsics])
@@ -300,8 +195,7 @@ class AsyncFrameStreamer:
             if limit and len(packed) > limit:
                 raise ValueError(f"frame {seq} is {len(packed)} bytes, over the server's limit of {limit} "
                                  f"(lower the JPEG quality or the resolution)")
-            self._pending[seq] = packed
-            self._last_seq = seq
+            self._pending.add(seq, packed)
             self.next_seq = seq + 1
             self.stats.sent += 1
         await self._transmit(packed)
@@ -453,7 +347,7 @@ class AsyncFrameStreamer:
             self.done = msg
             assert self._done_fut is not None
             if self._pending:
-                missing = sorted(self._pending)
+                missing = self._pending.seqs()
                 self._set_fatal(StreamError(f"the server said done with {len(missing)} frames unanswered "
                                             f"(first seqs {missing[:5]})", code="frames_unanswered"))
             elif not self._done_fut.done():
@@ -463,37 +357,25 @@ class AsyncFrameStreamer:
     async def _on_answer(self, gen: int, msg) -> None:
         assert self._cond is not None and self._answers is not None
         seq = int(msg.seq)
-        if (isinstance(msg, wire.ErrorAnswer) and msg.code == "non_monotonic_seq" and seq in self._pending
-                and self._resend_tries.get(seq, 0) < _RESEND_MAX):
+        if (isinstance(msg, wire.ErrorAnswer) and msg.code == "non_monotonic_seq"
+                and self._pending.try_resend(seq, RESEND_MAX)):
             # we never send a seq twice on one connection nor out of order, so the server still holds this frame
             # from an earlier (dead) connection: ask again shortly
-            self._resend_tries[seq] = self._resend_tries.get(seq, 0) + 1
             self._spawn(self._resend_later(gen, seq))
             return
         answer = to_answer(msg)
         async with self._cond:
-            if seq not in self._pending:
+            if not self._pending.answer(seq):
                 self.stats.duplicates_dropped += 1  # answered before (a re-sent frame), or never ours
                 return
-            del self._pending[seq]
-            self._resend_tries.pop(seq, None)
-            s = self.stats
-            s.answered += 1
-            if isinstance(answer, Pose):
-                s.poses += 1
-                s.last_status = answer.status
-                s.keyframes += int(answer.keyframe)
-            elif isinstance(answer, Skipped):
-                s.skipped += 1
-            else:
-                s.errors += 1
+            self.stats.count(answer)
             self._cond.notify_all()
         self._answers.put_nowait(answer)
         for fn in self._callbacks:
             fn(answer)
 
     async def _resend_later(self, gen: int, seq: int) -> None:
-        await asyncio.sleep(_RESEND_WAIT_S)
+        await asyncio.sleep(RESEND_WAIT_S)
         assert self._send_lock is not None
         async with self._send_lock:
             packed = self._pending.get(seq)
@@ -513,59 +395,10 @@ class AsyncFrameStreamer:
     # ------------------------------------------------------------------------------------------------ connection
 
     async def _open(self):
-        """Connect and read the hello: ``(ws, HelloMessage | None)``; typed errors on refusal."""
-        from websockets.asyncio.client import connect
-        from websockets.exceptions import InvalidHandshake, InvalidStatus
-
-        headers = {"Authorization": f"Bearer {self.api_key}"} if self.api_key else None
-        try:
-            ws = await connect(self.url, additional_headers=headers, open_timeout=self.open_timeout,
-                               ping_interval=self.ping_interval, ping_timeout=self.ping_timeout,
-                               max_size=None, compression=None, proxy=None)
-        except InvalidStatus as e:
-            status = e.response.status_code
-            try:
-                import json
-
-                code, message = parse_error_body(json.loads(e.response.body or b"{}"), status)
-            except Exception:
-                code, message = f"http_{status}", ""
-            raise make_error(code, message or f"the server refused the WebSocket (HTTP {status})", status) from None
-        except InvalidHandshake as e:
-            raise StreamError(f"WebSocket handshake with {self.url} failed: {e}", code="handshake_failed") from None
-        except (OSError, asyncio.TimeoutError) as e:
-            raise ConnectionFailed(f"cannot connect to {self.url}: {e or type(e).__name__}",
-                                   code="connection_failed") from None
-        try:
-            raw = await asyncio.wait_for(ws.recv(), self.hello_timeout)
-        except Exception as e:
-            code, reason = ws.close_code, ws.close_reason
-            await ws.close()
-            if code in _FATAL_CLOSE:
-                raise self._close_error(code, reason) from None
-            if code == 4409:
-                raise SessionBusy(reason or "another stream is connected to this session", code="session_busy",
-                                  status=409) from None
-            raise ConnectionFailed(f"no hello from {self.url}: {e or type(e).__name__}",
-                                   code="connection_failed") from None
-        try:
-            hello = wire.parse_server_message(wire.decode(raw))
-        except Exception:
-            await ws.close()
-            raise StreamError("the server's first message is not a v1 hello", code="bad_message") from None
-        if isinstance(hello, wire.ErrorAnswer):
-            await ws.close()
-            raise make_error(hello.code, hello.message)
-        if not isinstance(hello, wire.HelloMessage):
-            await ws.close()
-            raise StreamError(f"expected a hello, got {hello.type!r}", code="bad_message")
-        return ws, hello
-
-    @staticmethod
-    def _close_error(code: int, reason: str | None) -> OmgsError:
-        name, status = _FATAL_CLOSE[code]
-        return error_class(name, status)(reason or f"the server closed the stream (WebSocket code {code})",
-                                         code=name, status=status)
+        """Connect and read the hello: ``(ws, HelloMessage)``; typed errors on refusal."""
+        return await open_connection(self.url, api_key=self.api_key, open_timeout=self.open_timeout,
+                                     hello_timeout=self.hello_timeout, ping_interval=self.ping_interval,
+                                     ping_timeout=self.ping_timeout)
 
     async def _adopt(self, ws, hello: wire.HelloMessage) -> bool:
         """Make ``ws`` the current connection: start its reader, resend the pending frames (and ``end``), open the
@@ -580,7 +413,7 @@ class AsyncFrameStreamer:
             self._ws = ws
             self._recv_task = asyncio.ensure_future(self._reader(gen, ws))
             try:
-                for packed in list(self._pending.values()):
+                for packed in self._pending.packed():
                     await ws.send(packed)
                     self.stats.resent += 1
                 if self._ended and self._done_fut is not None and not self._done_fut.done():
@@ -620,8 +453,8 @@ class AsyncFrameStreamer:
         self._connected.clear()
         if self._done_fut.done():
             return  # the stream is complete; nothing to recover
-        if close_code in _FATAL_CLOSE:
-            self._set_fatal(self._close_error(close_code, close_reason))
+        if close_code in FATAL_CLOSE:
+            self._set_fatal(close_error(close_code, close_reason))
             return
         if not self.reconnect:
             why = exc or f"closed by the server, code {close_code}"
@@ -631,11 +464,10 @@ class AsyncFrameStreamer:
             self._reconnect_task = asyncio.ensure_future(self._reconnect_loop())
 
     async def _reconnect_loop(self) -> None:
-        delay, max_delay = self.backoff
+        delays = self.backoff.delays()
         last: BaseException | None = None
         for _ in range(self.max_retries):
-            await asyncio.sleep(delay)
-            delay = min(max_delay, delay * 2)
+            await asyncio.sleep(next(delays))
             try:
                 ws, hello = await self._open()
             except (ConnectionFailed, StreamError, SessionBusy) as e:
@@ -681,166 +513,3 @@ class AsyncFrameStreamer:
         """Drop the TCP connection abruptly (no close handshake), as a network failure would. For tests."""
         if self._ws is not None:
             self._ws.transport.abort()
-
-
-class FrameStreamer:
-    """Blocking version of :class:`AsyncFrameStreamer` (same arguments), for scripts and notebooks.
-
-    The WebSocket runs on an event loop in a background thread. :meth:`send` encodes in the calling thread and
-    blocks while the window is full; answers come through :meth:`answers` (an iterator), :meth:`stream` (send an
-    iterable, get the answers) and / or ``on_answer`` (called on the background thread: keep it short).
-    """
-
-    def __init__(self, url: str, **kwargs):
-        self._queue: _queue.Queue = _queue.Queue()
-        user_cb = kwargs.pop("on_answer", None)
-        self._loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(target=self._loop.run_forever, name="omgs-stream", daemon=True)
-        self._thread.start()
-        self._async = AsyncFrameStreamer(url, **kwargs)
-        self._async.add_callback(self._queue.put)
-        if user_cb is not None:
-            self._async.add_callback(user_cb)
-        self._async.add_finish_hook(lambda: self._queue.put(None))
-        self._closed = False
-
-    def _run(self, coro, timeout: float | None = None):
-        fut = asyncio.run_coroutine_threadsafe(coro, self._loop)
-        try:
-            return fut.result(timeout)
-        except BaseException:
-            fut.cancel()
-            raise
-
-    @property
-    def stats(self) -> StreamStats:
-        return self._async.stats
-
-    @property
-    def hello(self) -> wire.HelloMessage | None:
-        return self._async.hello
-
-    @property
-    def next_seq(self) -> int | None:
-        return self._async.next_seq
-
-    @property
-    def pending_seqs(self) -> list[int]:
-        return self._async.pending_seqs
-
-    @property
-    def done(self) -> wire.DoneMessage | None:
-        return self._async.done
-
-    def __enter__(self) -> FrameStreamer:
-        self.connect()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def connect(self, timeout: float | None = None) -> None:
-        try:
-            self._run(self._async.connect(), timeout)
-        except BaseException:
-            self.close()
-            raise
-
-    def send(self, image: np.ndarray | bytes, timestamp: float | None = None, *, seq: int | None = None,
-             intrinsics: tuple[float, float, float, float] | None = None, timeout: float | None = None) -> int:
-        data = self._async.encode(image)
-        return self._run(self._async.send_encoded(data, timestamp, seq=seq, intrinsics=intrinsics), timeout)
-
-    def end(self, timeout: float | None = None) -> wire.DoneMessage:
-        return self._run(self._async.end(timeout))
-
-    def send_end(self, timeout: float | None = None) -> None:
-        """Send ``end``; the answers still to come and ``done`` arrive through :meth:`answers`."""
-        self._run(self._async.send_end(), timeout)
-
-    def wait_answered(self, timeout: float | None = None) -> None:
-        self._run(self._async.wait_answered(timeout))
-
-    def answers(self, timeout: float | None = None) -> Iterator[Answer]:
-        """Answers in arrival order until the stream is over (done; failed: raised; or closed); ``timeout`` bounds
-        each wait."""
-        while True:
-            try:
-                item = self._queue.get(timeout=timeout)
-            except _queue.Empty:
-                raise StreamError(f"no answer within {timeout} s", code="timeout") from None
-            if item is None:
-                self._queue.put(None)
-                if self._async.fatal_error is not None:
-                    raise self._async.fatal_error
-                return
-            yield item
-
-    def poll_answers(self) -> list[Answer]:
-        """The answers that arrived since the last call, without waiting."""
-        out = []
-        while True:
-            try:
-                item = self._queue.get_nowait()
-            except _queue.Empty:
-                return out
-            if item is None:
-                self._queue.put(None)
-                return out
-            out.append(item)
-
-    def stream(self, frames: Iterable, timeout: float | None = None) -> Iterator[Answer]:
-        """Send ``frames`` from a background thread and yield the answers as they come; the stream is ended after
-        the last frame and the iteration stops after the server's ``done`` (then in :attr:`done`). A frame is an
-        RGB array, JPEG/PNG bytes, an ``(image, timestamp)`` pair or anything with ``.image`` and ``.timestamp``
-        (a :class:`~omgs_client.sources.SourceFrame`)."""
-        failure: list[BaseException] = []
-        stop = threading.Event()
-
-        def _send_all():
-            try:
-                for f in frames:
-                    if stop.is_set():  # the consumer stopped iterating
-                        return
-                    if hasattr(f, "image"):
-                        self.send(f.image, getattr(f, "timestamp", None))
-                    elif isinstance(f, tuple):
-                        self.send(f[0], f[1])
-                    else:
-                        self.send(f)
-                self.send_end()
-            except BaseException as e:  # surfaced in the consuming thread
-                failure.append(e)
-                self._queue.put(None)
-
-        t = threading.Thread(target=_send_all, name="omgs-send", daemon=True)
-        t.start()
-        try:
-            for a in self.answers(timeout):
-                if failure:
-                    break
-                yield a
-        finally:
-            stop.set()
-        t.join()
-        if failure:
-            raise failure[0]
-
-    def abort_connection(self) -> None:
-        """Drop the TCP connection abruptly, as a network failure would (tests and demos of the reconnect)."""
-        self._loop.call_soon_threadsafe(self._async._abort_connection)
-
-    def close(self) -> None:
-        """Close the connection without ending the stream (see :meth:`AsyncFrameStreamer.close`)."""
-        if self._closed:
-            return
-        self._closed = True
-        try:
-            self._run(self._async.close(), 10.0)
-        except Exception:
-            pass
-        finally:
-            self._loop.call_soon_threadsafe(self._loop.stop)
-            self._thread.join(5.0)
-            if not self._thread.is_alive():
-                self._loop.close()
