@@ -31,10 +31,32 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip)
 
 
+def in_ci() -> bool:
+    """True under CI (``CI`` set to true / 1 / yes, as CI services and ``.ci/run`` do)."""
+    return os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")
+
+
+def require_shared_data(path: Path = SHARED_DATA, what: str = "the shared data") -> Path:
+    """``path`` under ``../shared/data``, or the test stops: it FAILS under CI (where the data is provided, so its
+    absence is a broken setup, not a reason to pass), and skips elsewhere. Every test that reads the shared data
+    goes through this (directly or through the fixtures below)."""
+    if not path.exists():
+        msg = f"{what} not found at {path} (set OMGS_SHARED_DATA to the folder holding tum_fr1_rpy_200)"
+        if in_ci():
+            pytest.fail(f"CI: {msg}", pytrace=False)
+        pytest.skip(msg)
+    return path
+
+
+@pytest.fixture
+def shared_data() -> Path:
+    """The shared data folder (``../shared/data``, or ``$OMGS_SHARED_DATA``); see :func:`require_shared_data`."""
+    return require_shared_data()
+
+
 @pytest.fixture
 def tum_rpy_path() -> Path:
-    if not (TUM_RPY / "rgb.txt").is_file():
-        pytest.skip(f"shared TUM sequence not found at {TUM_RPY}")
+    require_shared_data(TUM_RPY / "rgb.txt", "the shared TUM sequence")
     return TUM_RPY
 
 
