@@ -92,3 +92,4 @@ def test_bench_runs_on_gt_masks(capsys):
     row, summary = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
     assert summary["segmenter"] == "gt_masks" and summary["graph_colour"] is None  # the GT masks use no colour
     assert 0.0 <= row["miou"] <= 1.0 and row["memory_entries"] > 0
+    assert row["miou"] >= 0.55 and row["acc"] >= 0.80  # reached 0.74 / 0.94 on 2026-12-19 (deterministic)

@@ -86,6 +86,10 @@ def test_bench_command_prints_one_json_object_per_setting(capsys):
     for r in rows:
         assert {"setting", "miou", "fwiou", "acc", "psnr"} <= set(r)
         assert 0.0 <= r["miou"] <= 1.0 and 0.0 <= r["acc"] <= 1.0 and np.isfinite(r["psnr"])
+    # floors on this fixed scene (deterministic; on 2026-12-19 the six rows reached mIoU 0.33-0.56, accuracy
+    # 0.79-0.92, the same with 1 or 2 threads): a readout that stopped learning the classes falls below them
+    for r in rows:
+        assert r["miou"] >= 0.25 and r["acc"] >= 0.70, (r["seed"], r["setting"], r["miou"], r["acc"])
     assert rows[1]["memory_entries"] == 0 and rows[0]["memory_entries"] > 0
     for r in rows:  # feature cosines within / across GT instances, of F and (with gates) through each level's gate
         assert len(r["feat_sim_levels"]) == (0 if r["setting"] == "no_scale_gate" else 4)
@@ -126,6 +130,7 @@ def test_bench_runs_the_depth_aware_segmenter_and_caches_by_image_and_depth(caps
     assert summary["segmenter"] == "graph_depth" and summary["graph_colour"] == "chromaticity"
     assert summary["scene"]["n_stacked"] == 1
     assert 0.0 <= row["miou"] <= 1.0
+    assert row["miou"] >= 0.40 and row["acc"] >= 0.80  # reached 0.53 / 0.91 on 2026-12-19 (deterministic)
     seq = render_sequence(0, frames=3, width=40, height=30, n_objects=2)
     seg = CachedSegmenter(DepthGraphSegmenter(min_area=0.01))
     assert seg.uses_depth
