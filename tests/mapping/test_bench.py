@@ -17,11 +17,18 @@ def test_random_scene_is_in_front_of_the_camera():
     assert float(u.min()) >= 0 and float(u.max()) <= 64
 
 
-def test_run_one_reports_the_required_fields():
+def test_run_one_reports_the_configuration_it_timed():
     row = run_one(300, 32, 24, 4, 1, "torch", threads=1)
-    for k in ("gaussians", "width", "height", "forward_ms", "backward_ms", "peak_rss_mb", "forward_cpu_ms"):
-        assert k in row
-    assert row["gaussians"] == 300 and row["forward_ms"] > 0 and row["peak_rss_mb"] > 0
+    assert {k: row[k] for k in ("gaussians", "width", "height", "feature_dim", "backend", "device", "threads",
+                                "repeats")} == {"gaussians": 300, "width": 32, "height": 24, "feature_dim": 4,
+                                                "backend": "torch", "device": "cpu", "threads": 1, "repeats": 1}
+    # every Gaussian of the random scene has its centre inside the image, so the timed render drew all of them
+    assert row["visible"] == 300
+    # one timed repeat: the total is that repeat's forward + backward (each rounded to 0.01 ms)
+    assert row["total_ms"] == pytest.approx(row["forward_ms"] + row["backward_ms"], abs=0.02)
+    for k in ("forward_ms", "backward_ms", "forward_cpu_ms", "backward_cpu_ms"):
+        assert 0 < row[k] < 60_000, (k, row[k])
+    assert row["peak_rss_mb"] > 50  # the process's peak (torch alone is well above this), in MB not kB
 
 
 def test_cli_prints_json_lines():

@@ -37,6 +37,12 @@ def test_run_reports_train_and_held_out_psnr_and_saves_error_images(tmp_path):
     cfg = MappingConfig(map_resolution=48, iterations_per_keyframe=2, final_iterations=2, renderer="torch")
     out = run("synthetic:0", (48, 36), 4, 3, 0, cfg, threads=1, save_dir=str(tmp_path))
     assert out["keyframes"] == 2 and out["held_out"] == 2 and [v["frame"] for v in out["per_view"]] == [1, 2]
-    assert out["psnr"] > 15 and out["psnr_train"] > 15  # GT depth and poses: the first renders already match
+    # GT depth and poses: the initial map already renders the views; floors from what this fixed run reaches
+    # (2026-12-19: held-out 19.87 dB, training views 20.73 dB, the same with 1 or 2 threads)
+    assert out["psnr"] >= 18.5 and out["psnr_train"] >= 19.5
+    # and the optimisation improves on the initial map (0 iterations: training views 19.59 dB)
+    untrained = run("synthetic:0", (48, 36), 4, 3, 0, MappingConfig(map_resolution=48, iterations_per_keyframe=0,
+                                                                     final_iterations=0, renderer="torch"), threads=1)
+    assert out["psnr_train"] > untrained["psnr_train"] + 0.5 and out["ssim"] > untrained["ssim"]
     names = {p.name for p in tmp_path.iterdir()}
     assert {"0001_render.png", "0001_gt.png", "0001_err.png", "train_0000_err.png", "train_0003_render.png"} <= names

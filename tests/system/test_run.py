@@ -43,6 +43,9 @@ def test_run_writes_labels_that_omgs_eval_scores_alike(tmp_path, make_tiny_clip)
         pred = read_label_png(out / "labels" / name)
         assert pred.shape == (120, 160) and set(np.unique(pred)) <= set(seen) | {-1}
     assert 0.0 <= seg["miou"] <= 1.0 and seg["labelled_pixels"] == len(files) * 160 * 120
+    # a floor on the held-out renders of this fixed run (2026-12-19: 22.26 dB with 1 thread, 22.27 with 2). The
+    # mIoU gets none: with a random CLIP it is chance-level (0.008) and a floor on it would test nothing
+    assert metrics["psnr"] >= 20.0
     # omgs eval --labels / --renders read the maps and the renders back to the same numbers
     again = label_metrics(ds, out / "labels")
     assert again["miou"] == pytest.approx(seg["miou"]) and again["n_label_maps"] == len(files)
