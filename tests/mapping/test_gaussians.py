@@ -124,14 +124,41 @@ def test_snapshot_is_detached_copy():
     assert not s.means.requires_grad and float((g.means.detach() - s.means).abs().min()) == pytest.approx(1.0)
 
 
-def test_render_pose_gradient_through_T_wc():
+def test_render_pose_gradient_through_T_wc_matches_finite_differences():
+    """The pose gradient (what tracking descends) against central differences: torch.autograd.gradcheck in float64
+    on a 16-Gaussian map at 16 x 12, for a colour + depth loss, with respect to the 16 entries of T_wc and to an
+    se(3) twist applied to it (eps 1e-6, atol 1e-5, rtol 1e-4); the float32 map gives the same gradient to 1e-3."""
+    from omgs_engine.lie import se3_exp_t
+    from omgs_engine.mapping.gaussians import PARAM_NAMES
+
     g = GaussianMap(feature_dim=0)
-    g.add_from_pointmap(grid_points(8, spacing=0.05), np.random.default_rng(1).random((64, 3)), np.ones(64), 0,
-                        cam_center=np.zeros(3), focal=40.0)
-    T = torch.eye(4, dtype=torch.float32, requires_grad=True)
-    out = g.render(T, Intrinsics(40.0, 40.0, 15.5, 11.5, 32, 24), features=False)
-    out.color.sum().backward()
-    assert T.grad is not None and float(T.grad.abs().sum()) > 0
+    g.add_from_pointmap(grid_points(4, spacing=0.1) - [0.15, 0.15, 0.0], np.random.default_rng(1).random((16, 3)),
+                        np.ones(16), 0, cam_center=np.zeros(3), focal=20.0)
+    g32 = g.snapshot()
+    for name in PARAM_NAMES:
+        getattr(g, name).data = getattr(g, name).data.double()
+    intr = Intrinsics(20.0, 20.0, 7.5, 5.5, 16, 12)
+    T0 = torch.as_tensor(make_pose(so3_exp(np.array([0.02, -0.03, 0.01])), np.array([0.01, 0.02, -0.05])),
+                         dtype=torch.float64)
+    gen = torch.Generator().manual_seed(0)
+    w_rgb = torch.rand(12, 16, 3, generator=gen, dtype=torch.float64)
+    w_d = torch.rand(12, 16, generator=gen, dtype=torch.float64)
+
+    def loss(T, m=g):
+        out = m.render(T, intr, features=False)
+        assert int((out.radii > 0).sum()) == 16  # every Gaussian on screen: the gradient sees all of them
+        return (out.color * w_rgb.to(out.color)).sum() + (out.depth * w_d.to(out.depth)).sum()
+
+    T = T0.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(loss, (T,), eps=1e-6, atol=1e-5, rtol=1e-4)
+    xi = torch.zeros(6, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x: loss(se3_exp_t(x) @ T0), (xi,), eps=1e-6, atol=1e-5, rtol=1e-4)
+
+    (grad64,) = torch.autograd.grad(loss(T), T)
+    T32 = T0.float().requires_grad_(True)
+    (grad32,) = torch.autograd.grad(loss(T32, g32), T32)
+    assert float(grad64.abs().max()) > 1.0  # a gradient worth checking
+    assert torch.allclose(grad32.double(), grad64, rtol=1e-3, atol=1e-3 * float(grad64.abs().max()))
 
 
 def test_density_control_clones_small_splits_large_prunes_transparent():
