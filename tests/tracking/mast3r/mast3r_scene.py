@@ -194,3 +194,28 @@ def deterministic_state(shapes: dict) -> dict:
 def reference_inputs() -> tuple[torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(1234)
     return torch.rand(1, 3, 32, 48, generator=g) * 2 - 1, torch.rand(1, 3, 32, 48, generator=g) * 2 - 1
+
+
+class GtGeometry:
+    """A loaded network (a :class:`Mast3rInference`) whose pointmaps are replaced by the ground truth of ``frames``
+    (their depth and relative poses, as :class:`PointmapOracle` computes them); its confidences and descriptors are
+    the network's. The frontend then has to recover the true motion through the network's other outputs."""
+
+    def __init__(self, inference, frames):
+        self.net, self.oracle, self.device = inference, PointmapOracle(frames), inference.device
+        self._gt = {}  # id(encoding the frontend holds) -> the oracle's encoding of the same image
+
+    def encode(self, img):
+        e = self.net.encode(img)
+        self._gt[id(e)] = self.oracle.encode(img)
+        return e
+
+    def decode(self, e1, e2):
+        import dataclasses
+
+        n1, n2 = self.net.decode(e1, e2)
+        g1, g2 = self.oracle.decode(self._gt[id(e1)], self._gt[id(e2)])
+        return dataclasses.replace(n1, pts3d=g1.pts3d), dataclasses.replace(n2, pts3d=g2.pts3d)
+
+    def mono(self, e):
+        return self.decode(e, e)[0]

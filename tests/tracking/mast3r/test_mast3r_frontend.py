@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from mast3r_scene import tiny_net
@@ -61,13 +63,17 @@ def test_selected_by_config_and_clear_errors(tmp_path, frames, plane_ckpt):
 
 
 def test_plane_model_tracks_end_to_end(frames, plane_ckpt):
+    """The plane model predicts the same plane whatever it sees, which is right only for a camera that does not
+    move: it is fed one view five times (the motion is the identity). Motion: the test after this one."""
+    still = [dataclasses.replace(frames[0], index=i, timestamp=frames[0].timestamp + 0.1 * i) for i in range(5)]
+    frames = still
     fe = make_frontend(_cfg(plane_ckpt), frames[0].intrinsics)
     results = [fe.track(f) for f in frames]
     assert results[0].status == TrackStatus.INITIALIZING and results[0].is_keyframe
     assert all(r.status == TrackStatus.TRACKING for r in results[1:])
     for r in results:
         assert r.T_wc is not None and is_valid_pose(r.T_wc)
-        # both views predict the same fronto-parallel plane: the relative motion is the identity
+        # both views predict the same fronto-parallel plane, and the camera is still: the motion is the identity
         assert np.allclose(r.T_wc, np.eye(4), atol=1e-3)
         assert r.info.get("valid_fraction", 1.0) > 0.5
     kf = results[0].new_keyframe
@@ -83,6 +89,35 @@ def test_plane_model_tracks_end_to_end(frames, plane_ckpt):
     traj = fe.trajectory()
     assert [t[0] for t in traj] == [f.index for f in frames]
     assert len(fe.keyframes()) == 1
+
+
+def test_official_format_model_follows_a_known_motion(frames, plane_ckpt):
+    """The tiny official-format network loaded from its checkpoint, its pointmaps replaced by the scene's true depth
+    and the true relative poses (mast3r_scene.GtGeometry; confidences and descriptors stay the network's), on a
+    moving camera: every estimated pose follows the true one. A frontend that never moves is 13 cm and 4 degrees off
+    by the last frame. At 64 x 48 a pixel is ~4 cm at the scene's depth: the first frame, 2 cm from the keyframe,
+    has sub-pixel motion and gets the looser bound."""
+    from mast3r_scene import GtGeometry
+
+    from omgs_engine.lie import inv_pose, so3_log
+    from omgs_engine.tracking.mast3r.inference import Mast3rInference
+    from omgs_engine.tracking.mast3r.model import load_mast3r
+
+    seq = list(render_sequence(seed=2, frames=8, width=64, height=48))
+    cfg = _cfg(plane_ckpt, keyframe_threshold=0.0).tracking.mast3r  # one keyframe: frame-to-keyframe tracking
+    fe = Mast3rFrontend.from_inference(cfg, seq[0].intrinsics, GtGeometry(Mast3rInference(load_mast3r(plane_ckpt)),
+                                                                           seq))
+    res = [fe.track(f) for f in seq]
+    assert all(r.status == TrackStatus.TRACKING for r in res[1:]) and len(fe.keyframes()) == 1
+    errs = []
+    for r, f in zip(res, seq, strict=True):
+        gt = inv_pose(seq[0].gt_T_wc) @ f.gt_T_wc  # world = the first camera
+        errs.append((float(np.linalg.norm(r.T_wc[:3, 3] - gt[:3, 3])),
+                     float(np.degrees(np.linalg.norm(so3_log(r.T_wc[:3, :3] @ gt[:3, :3].T)))),
+                     float(np.linalg.norm(gt[:3, 3]))))
+    assert errs[-1][2] > 0.1  # the camera moved
+    assert all(t < 0.04 and a < 1.5 for t, a, _ in errs), errs
+    assert all(t < 0.02 and a < 0.5 for t, a, _ in errs[2:]), errs  # measured 2026-12-19: <= 1.1 cm, <= 0.21 deg
 
 
 def test_keyframes_backend_and_state_roundtrip(tmp_path, frames, plane_ckpt):
