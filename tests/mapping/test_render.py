@@ -231,17 +231,58 @@ def test_means2d_gradient_is_retained_for_density_control():
     assert float(out.means2d.grad[~vis].abs().sum()) == 0
 
 
+def _cosine(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float(torch.nn.functional.cosine_similarity(a.flatten().double(), b.flatten().double(), dim=0))
+
+
 @pytest.mark.cuda
 def test_gsplat_parity():
+    """The torch backend against gsplat on one scene (2,000 Gaussians, 64 x 48): images, depth, projected centres,
+    radii, and the gradients of a loss on colour, feature and depth for every input and for means2d. Tolerances
+    (stated here, not yet measured on a GPU): gsplat composites inside whole tiles past the 3-sigma ellipse and runs
+    its own float32 arithmetic, so images agree to a fraction of 1/255 on average, depth to the same fraction of
+    the scene depth, centres to 1e-3 px, radii to 1 px on 99% of the Gaussians, and gradients in direction (cosine
+    >= 0.98) and size (norms within 10%)."""
     pytest.importorskip("gsplat")
     scene = [t.cuda() if t is not None else None for t in random_scene(2000, seed=10)]
     vm, K = camera(64, 48)
     vm, K = vm.cuda(), K.cuda()
-    a = render(*scene, vm, K, 64, 48, backend="torch")
-    b = render(*scene, vm, K, 64, 48, backend="gsplat")
-    # gsplat composites inside whole tiles past the 3-sigma ellipse; the difference is a fraction of 1/255 per pixel
+    g = torch.Generator().manual_seed(11)
+    w_rgb, w_f, w_d = (torch.randn(48, 64, c, generator=g).cuda() for c in (3, 4, 1))
+    outs, grads = [], []
+    for backend in ("torch", "gsplat"):
+        params = [t.clone().requires_grad_(True) for t in scene]
+        out = render(*params, vm, K, 64, 48, backend=backend)
+        out.means2d.retain_grad()
+        loss = (out.color * w_rgb).sum() + (out.feature * w_f).sum() + (out.depth * w_d[..., 0]).sum()
+        loss.backward()
+        outs.append(RenderOutput(*(t.detach() for t in (out.color, out.feature, out.depth, out.alpha, out.means2d,
+                                                         out.radii))))
+        grads.append([p.grad for p in params] + [out.means2d.grad.reshape(-1, 2)])
+    a, b = outs
+    # images (colour, alpha, feature) and depth (alpha-weighted z)
     assert (a.color - b.color).abs().mean() < 2e-3 and (a.alpha - b.alpha).abs().mean() < 2e-3
     assert (a.feature - b.feature).abs().mean() < 5e-3
+    z = float(a.mean_depth()[a.alpha > 0.5].mean())
+    assert (a.depth - b.depth).abs().mean() < 2e-3 * z
+    both = (a.alpha > 0.5) & (b.alpha > 0.5)
+    assert float(both.float().mean()) > 0.3
+    assert float(((a.mean_depth() - b.mean_depth()).abs()[both] / z).median()) < 1e-3
+    # projection: the same Gaussians on screen, the same centres, the same footprints
+    ra, rb = a.radii.reshape(-1), b.radii.reshape(-1)
+    vis_a, vis_b = ra > 0, rb > 0
+    assert int(vis_a.sum()) > 1000 and float((vis_a != vis_b).float().mean()) < 0.01
+    vis = vis_a & vis_b
+    assert float((a.means2d.reshape(-1, 2) - b.means2d.reshape(-1, 2))[vis].abs().max()) < 1e-3
+    assert float(((ra - rb).abs() <= 1)[vis].float().mean()) > 0.99
+    # gradients: means, quats, scales, opacities, colours, features, then means2d (what density control reads)
+    names = ["means", "quats", "scales", "opacities", "colors", "features", "means2d"]
+    for name, ga, gb in zip(names, *grads, strict=True):
+        if name == "means2d":
+            ga, gb = ga[vis], gb[vis]
+        assert ga is not None and gb is not None and float(ga.norm()) > 0, name
+        assert _cosine(ga, gb) >= 0.98, (name, _cosine(ga, gb))
+        assert abs(float(ga.norm()) / float(gb.norm()) - 1.0) < 0.10, (name, float(ga.norm()), float(gb.norm()))
 
 
 def test_renders_without_gradients_go_in_bands_with_the_same_image(monkeypatch):
