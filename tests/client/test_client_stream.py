@@ -209,3 +209,19 @@ def test_reconnect_waits_the_backoff_delays():
     assert sorted(a.seq for a in answers) == list(range(15))
     assert st.stats.reconnects == 2 and len(backoff.drawn) >= 2
     assert all(0.01 <= d <= 0.05 for d in backoff.drawn)
+
+
+def test_pending_frames_bookkeeping():
+    from omgs_client.stream import PendingFrames
+
+    p = PendingFrames()
+    for seq in (3, 4, 7):
+        p.add(seq, b"f%d" % seq)
+    assert p.seqs() == [3, 4, 7] and list(p.packed()) == [b"f3", b"f4", b"f7"] and len(p) == 3
+    with pytest.raises(ValueError, match="not above"):
+        p.add(7, b"again")  # a seq is sent once, in increasing order
+    assert p.answer(4) and not p.answer(4)  # the second answer for a seq is a duplicate
+    assert 4 not in p and p.seqs() == [3, 7] and p.get(4) is None
+    assert p.try_resend(3, max_tries=2) and p.try_resend(3, max_tries=2) and not p.try_resend(3, max_tries=2)
+    assert not p.try_resend(4)  # no longer pending
+    assert p.answer(3) and p.answer(7) and len(p) == 0 and p.last_seq == 7
