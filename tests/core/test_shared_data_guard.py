@@ -2,8 +2,16 @@
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import pytest
-from conftest import in_ci, require_shared_data
+
+# tests/conftest.py by path ("conftest" names a module in every test folder)
+_spec = importlib.util.spec_from_file_location("omgs_tests_root_conftest", Path(__file__).parents[1] / "conftest.py")
+_root = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_root)
+in_ci, require_shared_data = _root.in_ci, _root.require_shared_data
 
 
 def test_present_data_is_returned(tmp_path):
@@ -31,7 +39,6 @@ def test_a_fixture_user_fails_under_ci_when_the_data_is_missing(tmp_path):
     import shutil
     import subprocess
     import sys
-    from pathlib import Path
 
     shutil.copy(Path(__file__).parents[1] / "conftest.py", tmp_path / "conftest.py")
     (tmp_path / "test_reads.py").write_text("def test_reads(tum_rpy_path):\n    assert tum_rpy_path.is_dir()\n")

@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 from websockets.sync.client import connect
 
+from omgs_engine.lie import pose_from_tum, so3_log
+
 from .live_server import ServerProcess
 
 KEY = "integration-key"
@@ -36,6 +38,16 @@ def frames():
         out.append((f.timestamp, buf.tobytes()))
     K = f.intrinsics
     return out, {"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy, "width": K.width, "height": K.height}
+
+
+def _tum_poses(text: str) -> dict[float, np.ndarray]:
+    """A TUM trajectory's lines (t tx ty tz qx qy qz qw) as {timestamp: [4, 4] T_wc}."""
+    out = {}
+    for line in text.strip().splitlines():
+        if line.strip() and not line.startswith("#"):
+            v = [float(x) for x in line.split()]
+            out[v[0]] = pose_from_tum(np.array(v[1:4]), np.array(v[4:8]))
+    return out
 
 
 def _msg(seq: int, ts: float, image: bytes, **extra) -> bytes:
@@ -244,6 +256,22 @@ def test_kill9_restart_reconnect_nothing_acknowledged_is_lost(tmp_path, frames):
             time.sleep(0.1)
         m = re.search(r"restored: checkpoint at frame (\d+), (\d+) frames replayed", srv.log())
         assert m and int(m.group(1)) >= 8 and int(m.group(1)) + int(m.group(2)) >= 18, srv.log()[-3000:]
+        # the restored session holds the poses it acknowledged: frames up to the checkpoint come back from it, the
+        # replayed ones are tracked again from the same state
+        restored = _tum_poses(httpx.get(f"{srv.url}/v1/sessions/{sid}/trajectory", headers=srv.headers).text)
+        errs = []
+        for a in acked:
+            if a["type"] == "pose" and a["T_wc"] is not None:
+                T_ack = np.asarray(a["T_wc"], dtype=np.float64).reshape(4, 4)
+                ts = min(restored, key=lambda t: abs(t - a["timestamp"]))
+                assert abs(ts - a["timestamp"]) < 1e-4, (a["seq"], a["timestamp"])
+                T = restored[ts]
+                errs.append((a["seq"], float(np.linalg.norm(T[:3, 3] - T_ack[:3, 3])),
+                             float(np.degrees(np.linalg.norm(so3_log(T[:3, :3] @ T_ack[:3, :3].T))))))
+        start = int(m.group(1))  # frames before it come from the checkpoint, the others were replayed
+        assert len(errs) >= 8, errs  # the frames after initialisation
+        for seq, dt, da in errs:  # measured 2026-12-19: 1e-10 from the checkpoint, up to 2.3 mm / 0.09 deg replayed
+            assert (dt < 1e-6 and da < 1e-4) if seq < start else (dt < 0.01 and da < 0.5), (seq, start, dt, da)
         resume = 18  # the client goes on from its own next unacknowledged seq; the server may have answered more
         hello, answers, done = _stream(srv, sid, msgs[resume:])
         assert hello["next_seq"] == info["next_seq"]
