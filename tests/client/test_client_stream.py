@@ -174,10 +174,11 @@ def test_backoff_delays_are_jittered_bounded_and_reproducible():
 
     b = Backoff(0.1, 3.0, rng=random.Random(7))
     episode = [d for d, _ in zip(b.delays(), range(200))]
-    assert all(0.1 <= d <= 3.0 for d in episode)  # never below the base (no hammering), never above the cap
-    assert len(set(episode)) > 50  # jittered: not one fixed schedule (capped draws repeat 3.0)
-    assert max(episode) == 3.0  # the cap is reached
-    assert episode[0] <= 0.3  # the first delay is drawn from [base, 3 * base]
+    assert all(0.05 <= d <= 3.0 for d in episode)  # within [base / 2, cap]
+    steps = [min(3.0, 0.1 * 2**n) for n in range(200)]
+    assert all(s / 2 <= d <= s for d, s in zip(episode, steps))  # each in [step / 2, step]: growth kept
+    assert len(set(episode)) == 200  # jittered: no two delays alike, capped ones included
+    assert sum(episode[:12]) >= sum(steps[:12]) / 2  # 12 attempts keep at least half the unjittered window
     # two clients with different draws do not retry at the same instants; one seed gives the same delays
     firsts = [next(Backoff(0.1, 3.0, rng=random.Random(s)).delays()) for s in range(20)]
     assert len(set(firsts)) == 20
@@ -208,7 +209,7 @@ def test_reconnect_waits_the_backoff_delays():
             answers = list(st.stream(_frames(15), timeout=20))
     assert sorted(a.seq for a in answers) == list(range(15))
     assert st.stats.reconnects == 2 and len(backoff.drawn) >= 2
-    assert all(0.01 <= d <= 0.05 for d in backoff.drawn)
+    assert all(0.005 <= d <= 0.05 for d in backoff.drawn)
 
 
 def test_pending_frames_bookkeeping():

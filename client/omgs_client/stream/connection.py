@@ -38,12 +38,15 @@ def close_error(code: int, reason: str | None) -> OmgsError:
 
 
 class Backoff:
-    """Delays between reconnect attempts: exponential backoff with decorrelated jitter.
+    """Delays between reconnect attempts: exponential backoff with jitter.
 
-    Each delay is drawn uniformly from ``[base, 3 * previous]`` (the first from ``[base, 3 * base]``) and capped
-    at ``cap``, so every delay lies in ``[base, cap]``, the delays grow roughly geometrically, and clients that
-    lost the same server at the same moment do not all come back at the same instants. ``rng`` (a
-    :class:`random.Random`, or a seed) makes the delays reproducible, for tests.
+    The n-th delay of an episode is drawn uniformly from ``[d_n / 2, d_n]`` where ``d_n = min(cap, base * 2**n)``
+    (jitter on half of each step, "equal jitter"), so every delay lies in ``[base / 2, cap]`` and clients that lost
+    the same server at the same moment do not come back at the same instants. Half of each step stays fixed so
+    that the retry window keeps at least half its unjittered length: with the defaults (0.1 s, 3 s, 12 attempts)
+    it is 12-24 s, where full jitter (``[0, d_n]``) leaves under 7 s for 1% of clients and decorrelated jitter
+    under 3.2 s (a server restart can take longer). ``rng`` (a :class:`random.Random`, or a seed) makes the delays
+    reproducible, for tests.
     """
 
     def __init__(self, base: float, cap: float, rng: random.Random | int | None = None):
@@ -60,10 +63,10 @@ class Backoff:
 
     def delays(self) -> Iterator[float]:
         """The delays of one reconnect episode (endless: the caller bounds the attempts)."""
-        delay = self.base
+        step = self.base
         while True:
-            delay = min(self.cap, self.rng.uniform(self.base, 3.0 * delay))
-            yield delay
+            yield self.rng.uniform(step / 2, step)
+            step = min(self.cap, step * 2)
 
     def __repr__(self) -> str:
         return f"Backoff(base={self.base}, cap={self.cap})"

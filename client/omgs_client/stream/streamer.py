@@ -34,8 +34,8 @@ class AsyncFrameStreamer:
     when resuming). :meth:`connect` retries for ``busy_timeout`` seconds while the server still holds an earlier
     connection of the session (``session_busy``); a reconnect retries ``max_retries`` times with exponential
     ``backoff`` before the stream fails with :class:`StreamError`: a ``(base, cap)`` pair in seconds or a
-    :class:`~omgs_client.stream.connection.Backoff` (decorrelated jitter; pass one with a seeded ``rng`` for
-    reproducible delays).
+    :class:`~omgs_client.stream.connection.Backoff` (jittered; pass one with a seeded ``rng`` for reproducible
+    delays).
     """
 
     def __init__(self, url: str, *, api_key: str | None = None, window: int = 32,
