@@ -165,3 +165,64 @@ def test_async_stream_iterates_answers_until_done():
     got, done = asyncio.run(main())
     assert [a.seq for a in got] == list(range(12)) and done.next_seq == 12
     assert got[5].timestamp == pytest.approx(0.5)
+
+
+def test_backoff_delays_are_jittered_bounded_and_reproducible():
+    import random
+
+    from omgs_client.stream import Backoff
+
+    b = Backoff(0.1, 3.0, rng=random.Random(7))
+    episode = [d for d, _ in zip(b.delays(), range(200))]
+    assert all(0.05 <= d <= 3.0 for d in episode)  # within [base / 2, cap]
+    steps = [min(3.0, 0.1 * 2**n) for n in range(200)]
+    assert all(s / 2 <= d <= s for d, s in zip(episode, steps))  # each in [step / 2, step]: growth kept
+    assert len(set(episode)) == 200  # jittered: no two delays alike, capped ones included
+    assert sum(episode[:12]) >= sum(steps[:12]) / 2  # 12 attempts keep at least half the unjittered window
+    # two clients with different draws do not retry at the same instants; one seed gives the same delays
+    firsts = [next(Backoff(0.1, 3.0, rng=random.Random(s)).delays()) for s in range(20)]
+    assert len(set(firsts)) == 20
+    again = Backoff(0.1, 3.0, rng=7)
+    assert [d for d, _ in zip(again.delays(), range(200))] == episode
+    assert Backoff.of((0.02, 0.1)).cap == 0.1 and Backoff.of(b) is b
+    with pytest.raises(ValueError):
+        Backoff(0.5, 0.1)
+
+
+def test_reconnect_waits_the_backoff_delays():
+    """A reconnect episode sleeps exactly the delays its Backoff draws, one before each attempt."""
+    import random
+
+    from omgs_client.stream import Backoff
+
+    class Recording(Backoff):
+        def delays(self):
+            for d in super().delays():
+                self.drawn.append(d)
+                yield d
+
+    backoff = Recording(0.01, 0.05, rng=random.Random(1))
+    backoff.drawn = []
+    with FakeStreamServer(window=4, delay_s=0.002) as srv:
+        srv.session("s").drop_after_received = {3, 9}
+        with FrameStreamer(srv.url("s"), backoff=backoff) as st:
+            answers = list(st.stream(_frames(15), timeout=20))
+    assert sorted(a.seq for a in answers) == list(range(15))
+    assert st.stats.reconnects == 2 and len(backoff.drawn) >= 2
+    assert all(0.005 <= d <= 0.05 for d in backoff.drawn)
+
+
+def test_pending_frames_bookkeeping():
+    from omgs_client.stream import PendingFrames
+
+    p = PendingFrames()
+    for seq in (3, 4, 7):
+        p.add(seq, b"f%d" % seq)
+    assert p.seqs() == [3, 4, 7] and list(p.packed()) == [b"f3", b"f4", b"f7"] and len(p) == 3
+    with pytest.raises(ValueError, match="not above"):
+        p.add(7, b"again")  # a seq is sent once, in increasing order
+    assert p.answer(4) and not p.answer(4)  # the second answer for a seq is a duplicate
+    assert 4 not in p and p.seqs() == [3, 7] and p.get(4) is None
+    assert p.try_resend(3, max_tries=2) and p.try_resend(3, max_tries=2) and not p.try_resend(3, max_tries=2)
+    assert not p.try_resend(4)  # no longer pending
+    assert p.answer(3) and p.answer(7) and len(p) == 0 and p.last_seq == 7
