@@ -5,6 +5,7 @@ K concurrent sessions stream 320x240 JPEGs at a fixed frame rate for T seconds o
 
     .venv/bin/python scripts/load_test.py --sessions 1 --seconds 20 --fps 30 --mode live
     .venv/bin/python scripts/load_test.py --url http://127.0.0.1:8000 --key KEY --sessions 4
+    .venv/bin/python scripts/load_test.py --json      # the results also as one JSON object, the last line
 
 Without ``--url`` it starts its own ``omgs-server`` (CPU) on a free loopback port with a temporary data directory
 and stops it at the end. Frames come from the synthetic scene (``omgs_engine.datasets.synthetic``), played forward
@@ -161,6 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--unique-frames", type=int, default=90, help="synthetic frames rendered (played ping-pong)")
     p.add_argument("--config", default=None, help="engine config overrides for each session, JSON")
     p.add_argument("--keep", action="store_true", help="do not delete the sessions at the end")
+    p.add_argument("--json", action="store_true", help="also print the results as one JSON object (the last line)")
     args = p.parse_args(argv)
 
     print(f"rendering {args.unique_frames} synthetic {args.width}x{args.height} frames ...", flush=True)
@@ -233,7 +235,29 @@ def main(argv: list[str] | None = None) -> int:
         print("server RSS: unknown (server not started by this script)")
     for d in stats["done"]:
         print(f"done: tracked {d['frames_tracked']}  keyframes {d['keyframes']}  gaussians {d['gaussians']}")
+    if args.json:
+        print(json.dumps(_summary(args, stats, lat)))
     return 0
+
+
+def _summary(args, stats: dict, lat: np.ndarray) -> dict:
+    """The printed results as one JSON object (latencies in ms; None where nothing was measured)."""
+    pct = (lambda q: round(float(np.percentile(lat, q)), 1)) if len(lat) else (lambda q: None)
+    out = {"sessions": args.sessions, "seconds": args.seconds, "fps": args.fps, "mode": args.mode,
+           "width": args.width, "height": args.height, "sent": stats["sent"], "pose": stats["pose"],
+           "skipped": stats["skipped"], "error": stats["error"], "error_codes": sorted(set(stats["error_codes"])),
+           "latency_ms": {"p50": pct(50), "p90": pct(90), "p99": pct(99),
+                          "max": round(float(lat.max()), 1) if len(lat) else None, "n": int(len(lat))},
+           "server_latency_mean_ms": None, "server_push_mean_ms": None, "server_share_mean_ms": None,
+           "server_rss_peak_mib": round(max(stats["rss_mb"])) if stats["rss_mb"] else None}
+    n = stats.get("omgs_pose_latency_seconds_count")
+    if n:
+        lat_mean = 1000 * stats["omgs_pose_latency_seconds_sum"] / n
+        push_mean = 1000 * stats.get("omgs_engine_push_seconds_sum", 0.0) / max(1.0, stats.get(
+            "omgs_engine_push_seconds_count", 1.0))
+        out.update(server_latency_mean_ms=round(lat_mean, 1), server_push_mean_ms=round(push_mean, 1),
+                   server_share_mean_ms=round(lat_mean - push_mean, 1))
+    return out
 
 
 if __name__ == "__main__":
