@@ -247,7 +247,7 @@ def _summary(args, stats: dict, lat: np.ndarray) -> dict:
            "width": args.width, "height": args.height, "sent": stats["sent"], "pose": stats["pose"],
            "skipped": stats["skipped"], "error": stats["error"], "error_codes": sorted(set(stats["error_codes"])),
            "latency_ms": {"p50": pct(50), "p90": pct(90), "p99": pct(99),
-                          "max": round(float(lat.max()), 1) if len(lat) else None, "n": int(len(lat))},
+                          "max": round(float(lat.max()), 1) if len(lat) else None, "n": len(lat)},
            "server_latency_mean_ms": None, "server_push_mean_ms": None, "server_share_mean_ms": None,
            "server_rss_peak_mib": round(max(stats["rss_mb"])) if stats["rss_mb"] else None}
     n = stats.get("omgs_pose_latency_seconds_count")
