@@ -15,8 +15,10 @@ measured, where and when, and nothing typed by hand; a benchmark without a file 
 yet run" (or "never run" where it needs a CUDA GPU). Rendering does not depend on the checkout, so
 ``--render-only`` reproduces the committed page from the committed JSON (``tests/docs/test_docs_current.py``).
 
-To add a benchmark: append one ``Bench`` to ``BENCHES`` (a new ``table`` name makes a new table; benchmarks that share
-a table share its columns), run ``python scripts/benchmarks.py --only NAME`` and commit the JSON with the page.
+To add a benchmark: append one ``Bench`` to ``BENCHES`` (benchmarks that share a ``table`` share its columns; a new
+``table`` name makes a new table, titled by its ``TABLES`` entry if it has one, else by the name), run ``python
+scripts/benchmarks.py --only NAME`` and commit the JSON with the page. ``Headline`` entries of a record put its
+figures in the README's status table.
 """
 
 from __future__ import annotations
@@ -400,7 +402,9 @@ def _cell(row: dict, cols: list[Col]) -> str:
 
 def render_page(results: dict[str, dict]) -> str:
     lines = ["# Benchmarks", "", PAGE_INTRO, ""]
-    for key, table in TABLES.items():
+    keys = list(TABLES) + [b.table for b in BENCHES if b.table not in TABLES]
+    for key in dict.fromkeys(keys):  # a table not in TABLES is titled by its key, with no introduction
+        table = TABLES.get(key, Table(key, ""))
         benches = [b for b in BENCHES if b.table == key]
         if not benches:
             continue
@@ -409,7 +413,7 @@ def render_page(results: dict[str, dict]) -> str:
             if [c.header for c in b.columns] != [c.header for c in cols]:
                 raise ValueError(f"benchmarks in table {key!r} must share its columns ({b.name})")
         groups = _merge_headers(cols)
-        lines += [f"## {table.title}", "", table.intro, "",
+        lines += [f"## {table.title}", "", *([table.intro, ""] if table.intro else []),
                   "| benchmark | " + " | ".join(h for h, _ in groups) + " |",
                   "|---|" + "---|" * len(groups)]
         notes = []

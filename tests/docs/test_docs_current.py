@@ -69,3 +69,20 @@ def test_a_missing_result_renders_as_not_run():
     for b in bench.BENCHES:
         assert f"`{b.command}`" in page
     assert page.count("**never run**") == sum(b.needs == "cuda" for b in bench.BENCHES)
+
+
+def test_one_record_adds_a_benchmark(monkeypatch):
+    """A new benchmark is one Bench record: its table, rows and status line render from its JSON alone."""
+    bench = _load("benchmarks")
+    rec = bench.Bench("toy", "a new table", "toy run", "python -c 'print(1)'",
+                      (bench.Col("n", "n"), bench.Col("ms", "t", ".1f")), output="lines",
+                      headlines=(bench.Headline("toy time", "t", ".2f", unit=" ms", where={"n": 2}),))
+    monkeypatch.setattr(bench, "BENCHES", [*bench.BENCHES, rec])
+    result = {"name": "toy", "date": "2026-12-19T00:00:00+00:00", "commit": "0" * 40, "dirty": False,
+              "machine": {"cpu": "x", "cores": 2, "ram_gib": 1.0, "python": "3", "torch": None,
+                          "load_average": [0.5, 0, 0]},
+              "command": rec.command, "wall_seconds": 1.0, "result": [{"n": 1, "t": 3.0}, {"n": 2, "t": 4.25}]}
+    page = bench.render_page({"toy": result})
+    assert "## a new table" in page
+    assert "| toy run | 1 | 3.0 |" in page and "| toy run | 2 | 4.2 |" in page
+    assert "| toy time | 4.25 ms | - | 2026-12-19, `0000000`, load 0.5 |" in bench.render_status({"toy": result})
