@@ -180,6 +180,13 @@ class MappingConfig(_Cfg):
     window_keyframes: int = Field(8, ge=1, description="recent keyframes in each mapping window")
     random_past_keyframes: int = Field(2, ge=0)
     final_iterations: int = Field(300, ge=0, description="final refinement over all keyframes (paper: 30k on a GPU)")
+    final_seconds: float | None = Field(60.0, gt=0, description="time budget of the final refinement in seconds: "
+                                        "it stops after final_iterations or this, whichever comes first (None: "
+                                        "iterations alone). 60 s bounds the wait after a short clip's stream to "
+                                        "about a minute: on a shared 2-core CPU the 300 iterations of a 60-frame "
+                                        "320x240 clip took 4 min 42 s (about 1 s each), on a GPU they take seconds "
+                                        "and the budget does not bind. Benchmarks that compare maps across machines "
+                                        "set it to null so the iteration count alone decides")
     ssim_lambda: float = Field(0.2, ge=0, le=1, description="L_rgb = (1-l) L1 + l (1 - SSIM); 0 (plain L1) was "
                                "measured 0.1-0.2 dB lower on held-out synthetic views")
     isotropic_weight: float = Field(10.0, ge=0, description="isotropic-scale regulariser weight (0 disables)")

@@ -194,6 +194,8 @@ class SlamSystem:
         self._last_status: TrackStatus | None = None
         self._frames_since_map = 0
         self._state = "initializing"
+        #: progress of the final refinement (iterations done / planned, seconds left), None before finish()
+        self.final_refinement: dict[str, Any] | None = None
         self._threads: list[threading.Thread] = []
         if not self.cfg.system.synchronous:
             self._threads = [threading.Thread(target=self._mapping_loop, name="omgs-mapping", daemon=True)]
@@ -497,6 +499,7 @@ class SlamSystem:
             "backends": self.backends(),
             "text_queries": {"available": reason is None, "reason": reason},
             "semantics": None if self._semantics is None else self._semantics.status(),
+            "final_refinement": self.final_refinement,
         }
 
     def render(self, T_wc: np.ndarray, intrinsics: Intrinsics, output: RenderKind = "rgb",
@@ -613,8 +616,21 @@ class SlamSystem:
                 self._cv.notify_all()
         self.wait_idle()
         self._raise_worker_errors()
+        budget = self.cfg.mapping.final_seconds
+        t0 = time.monotonic()
+
+        def progress(done: int, planned: int) -> None:  # read by status() while the refinement runs
+            elapsed = time.monotonic() - t0
+            left = (planned - done) * elapsed / max(done, 1)
+            self.final_refinement = {"iterations_done": done, "iterations_planned": planned,
+                                     "seconds_elapsed": round(elapsed, 3), "seconds_budget": budget,
+                                     "seconds_left": round(left if budget is None else min(left, max(
+                                         0.0, budget - elapsed)), 3), "done": False}
+
+        progress(0, self.cfg.mapping.final_iterations if iterations is None else int(iterations))
         with self._map_lock, self.timings.time("final_refine"):
-            stats = self._mapper.final_refine(iterations)
+            stats = self._mapper.final_refine(iterations, seconds=budget, progress=progress)
+        self.final_refinement = {**self.final_refinement, "seconds_left": 0.0, "done": True}
         self._state = "ready"
         return stats or {}
 

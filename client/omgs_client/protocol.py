@@ -163,6 +163,19 @@ class StageTiming(BaseModel):
     p95: float | None = None
 
 
+class FinalRefinement(BaseModel):
+    """Progress of the final map refinement (``finalize``): it stops after ``iterations_planned`` iterations
+    (``mapping.final_iterations``) or ``seconds_budget`` seconds (``mapping.final_seconds``), whichever comes first."""
+
+    iterations_done: int
+    iterations_planned: int
+    seconds_elapsed: float
+    seconds_budget: float | None = Field(None, description="None: no time limit")
+    seconds_left: float = Field(description="estimate: the smaller of the budget left and the iterations left at "
+                                "the rate so far")
+    done: bool = False
+
+
 class SessionInfo(BaseModel):
     """A session's description and status (``POST``/``GET /v1/sessions/{id}``, ``finalize``)."""
 
@@ -186,6 +199,10 @@ class SessionInfo(BaseModel):
     backends: dict[str, str] = Field(default_factory=dict)
     text_queries: dict[str, Any] = Field(default_factory=dict)
     error: str | None = Field(None, description="why the session failed (state 'failed')")
+    scale_levels: int | None = Field(None, description="S, the scale levels of point queries: 0 (finest, the "
+                                     "smallest masks) .. S - 1 (coarsest, the largest)")
+    final_refinement: FinalRefinement | None = Field(None, description="progress of the final refinement, once "
+                                                     "finalize has started it")
 
 
 class SessionList(BaseModel):
@@ -411,6 +428,7 @@ __all__ = [
     "ServerMessage",
     "SessionCreate",
     "SessionInfo",
+    "FinalRefinement",
     "SessionList",
     "SessionState",
     "SkippedAnswer",

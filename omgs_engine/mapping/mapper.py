@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import random
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Literal, Protocol, runtime_checkable
 
@@ -235,15 +235,22 @@ class Mapper:
             self.density.accumulate(out, view.intrinsics.width, view.intrinsics.height)
         return float(loss.detach()), psnr(out.color.detach(), view.image)
 
-    def _run(self, views: list[MapView], iterations: int, final: bool = False) -> dict:
+    def _run(self, views: list[MapView], iterations: int, final: bool = False, seconds: float | None = None,
+             progress: Callable[[int, int], None] | None = None) -> dict:
+        """``iterations`` steps, or fewer when ``seconds`` (a time budget) runs out first; ``progress(done,
+        planned)`` after each step."""
         t0 = time.perf_counter()
         if not views or len(self.gmap) == 0 or iterations <= 0:
             return {"iterations": 0, "gaussians": len(self.gmap), "seconds": 0.0}
         losses, psnrs = [], []
         dens = {"cloned": 0, "split": 0, "pruned": 0}
         pruned = 0
-        for _ in range(iterations):
+        for i in range(iterations):
+            if seconds is not None and i > 0 and time.perf_counter() - t0 >= seconds:
+                break
             l, p = self._step(views[self.rng.randrange(len(views))])
+            if progress is not None:
+                progress(i + 1, iterations)
             losses.append(l)
             psnrs.append(p)
             # schedules count the mapper's iterations over all calls (the system calls optimize(1) repeatedly)
@@ -255,7 +262,7 @@ class Mapper:
         if final:
             pruned += self.prune()
         tail = max(1, len(losses) // 5)
-        return {"iterations": iterations, "loss": float(np.mean(losses[-tail:])), "psnr": float(np.mean(psnrs[-tail:])),
+        return {"iterations": len(losses), "planned_iterations": iterations, "loss": float(np.mean(losses[-tail:])), "psnr": float(np.mean(psnrs[-tail:])),
                 "gaussians": len(self.gmap), "pruned": pruned, "densify": dens,
                 "seconds": round(time.perf_counter() - t0, 3)}
 
@@ -275,10 +282,12 @@ class Mapper:
         n = self.cfg.iterations_per_keyframe if iterations is None else int(iterations)
         return self._run(self._window(), n)
 
-    def final_refine(self, iterations: int | None = None) -> dict:
-        """Refine over every keyframe and mapping frame (``final_iterations`` unless told otherwise)."""
+    def final_refine(self, iterations: int | None = None, seconds: float | None = None,
+                     progress: Callable[[int, int], None] | None = None) -> dict:
+        """Refine over every keyframe and mapping frame: ``final_iterations`` unless told otherwise, stopped early
+        once ``seconds`` have passed (None: no time limit; SlamSystem.finish passes ``final_seconds``)."""
         n = self.cfg.final_iterations if iterations is None else int(iterations)
-        return self._run(list(self.views.values()), n, final=True)
+        return self._run(list(self.views.values()), n, final=True, seconds=seconds, progress=progress)
 
     # ---------------------------------------------------------------------------------------------------------------
     # checkpoints

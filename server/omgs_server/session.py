@@ -342,7 +342,8 @@ class Session:
             keyframes=int(st.get("keyframes", 0)), gaussians=int(st.get("gaussians", 0)), timings_ms=timings,
             queue_depths={k: int(v) for k, v in st.get("queue_depths", {}).items()},
             worker_errors=list(st.get("worker_errors", [])), backends=dict(st.get("backends", {})),
-            text_queries=dict(st.get("text_queries", {})), error=self.error)
+            text_queries=dict(st.get("text_queries", {})), error=self.error,
+            final_refinement=st.get("final_refinement"), scale_levels=self.cfg.semantics.scale_levels)
 
     def done_message(self) -> P.DoneMessage:
         i = self.info()
