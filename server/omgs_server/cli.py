@@ -1,17 +1,42 @@
-"""``omgs-server --host H --port P --device cpu|cuda --data-dir DIR``: serve the mapping API with uvicorn.
+"""omgs-server --host H --port P --device cpu|cuda --data-dir DIR: serve the mapping API with uvicorn.
 
-Every other knob comes from ``OMGS_*`` environment variables (:class:`omgs_server.settings.ServerSettings`).
+Every other knob comes from OMGS_* environment variables (omgs_server.settings.ServerSettings; the table is in
+server/omgs_server/README.md). Exit status 2: a setting, the engine config, the API keys, the device or the port
+is unusable (said in one line, before anything starts).
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
+import socket
 import sys
 
 
+def port_problem(host: str, port: int) -> str | None:
+    """Why ``host:port`` cannot be listened on (taken, not an address of this machine...), or None when it can.
+    Bound and released at once with SO_REUSEADDR, as uvicorn binds it (a port in TIME_WAIT is usable)."""
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as exc:
+        return f"cannot resolve --host {host!r}: {exc.strerror}"
+    family, kind, proto, _, addr = infos[0]
+    with socket.socket(family, kind, proto) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(addr)
+            s.listen(1)
+        except OSError as exc:
+            why = exc.strerror or str(exc)
+            hint = " (another omgs-server or program is using it: stop it, or choose another --port / OMGS_PORT)" \
+                if exc.errno == errno.EADDRINUSE else ""
+            return f"cannot listen on {host}:{port}: {why}{hint}"
+    return None
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="omgs-server", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="omgs-server", description=__doc__.split("\n\n")[0])
     p.add_argument("--host", default=None, help="bind address (default OMGS_HOST or 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="port (default OMGS_PORT or 8000)")
     p.add_argument("--device", choices=["cpu", "cuda", "auto"], default=None, help="engine device (default cpu)")
@@ -39,6 +64,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValidationError as exc:
         print(f"omgs-server: invalid setting ({validation_problems(exc)}); see the OMGS_* table in "
               "server/omgs_server/README.md", file=sys.stderr)
+        return 2
+    problem = port_problem(settings.host, settings.port) if settings.port else None  # port 0: any free one
+    if problem is not None:
+        print(f"omgs-server: {problem}", file=sys.stderr)
         return 2
     if settings.engine_config is not None:  # the base every session starts from: checked before binding
         try:

@@ -85,6 +85,14 @@ def _check_text(request: Request, text: str | None) -> str | None:
     return text
 
 
+#: where the image-text model is configured: the server's, not a session's, since it names files on the server
+TEXT_QUERY_SETUP = ("The image-text model is a server setting, the same for every session (a session cannot set "
+                    "it): fetch the weights on the server with 'omgs weights fetch clip-vit-b16', then start "
+                    "omgs-server with --engine-config FILE (or OMGS_ENGINE_CONFIG=FILE), FILE holding "
+                    "'semantics: {encoder: clip, encoder_path: clip-vit-base-patch16}' (a path relative to the "
+                    "weights folder: OMGS_WEIGHTS_DIR, default ~/.cache/omgs/weights); new sessions then answer text queries")
+
+
 async def _engine_call(fn, *args):
     """Run a blocking engine reader in a thread; map the engine's errors to API errors."""
     from omgs_engine.system import TextQueryUnavailable
@@ -92,7 +100,7 @@ async def _engine_call(fn, *args):
     try:
         return await asyncio.to_thread(fn, *args)
     except TextQueryUnavailable as exc:
-        raise ApiError(409, "text_queries_unavailable", str(exc)) from None
+        raise ApiError(409, "text_queries_unavailable", f"{exc}. {TEXT_QUERY_SETUP}") from None
     except ValueError as exc:
         raise ApiError(422, "invalid_request", str(exc)) from None
 
