@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     log = open(out / "server.log", "wb")
     print(f"demo: starting omgs-server (CPU, embedded default) on {url}, data in {data_dir}", flush=True)
     server = subprocess.Popen([*_exe("omgs-server"), "--host", "127.0.0.1", "--port", str(port), "--device", "cpu",
-                               "--data-dir", str(data_dir), "--log-level", "warning"],
+                               "--data-dir", str(data_dir), "--log-level", "info"],  # requests, sessions, timings
                               stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "OMGS_API_KEYS": key})
     try:
         deadline = time.monotonic() + 120

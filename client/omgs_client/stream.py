@@ -213,7 +213,10 @@ class AsyncFrameStreamer:
     async def connect(self) -> None:
         """Open the WebSocket and read the hello. Raises the typed error when the server refuses (bad key:
         :class:`AuthError`, unknown session: :class:`NotFound`, ...) or cannot be reached
-        (:class:`ConnectionFailed`)."""
+        (:class:`ConnectionFailed`). Connected already (``OmgsClient.stream`` connects, then ``with`` enters): a
+        no-op, not a second connection that the server would refuse as ``session_busy``."""
+        if self._ws is not None and not self._closing and self._connected is not None and self._connected.is_set():
+            return
         if self._cond is None:
             self._cond = asyncio.Condition()
             self._send_lock = asyncio.Lock()
