@@ -183,10 +183,11 @@ class MappingConfig(_Cfg):
     final_seconds: float | None = Field(60.0, gt=0, description="time budget of the final refinement in seconds: "
                                         "it stops after final_iterations or this, whichever comes first (None: "
                                         "iterations alone). 60 s bounds the wait after a short clip's stream to "
-                                        "about a minute: on a shared 2-core CPU the 300 iterations of a 60-frame "
-                                        "320x240 clip took 4 min 42 s (about 1 s each), on a GPU they take seconds "
-                                        "and the budget does not bind. Benchmarks that compare maps across machines "
-                                        "set it to null so the iteration count alone decides")
+                                        "about a minute: on a shared 2-core CPU an iteration over a 50k-Gaussian "
+                                        "map took 1-1.5 s (measured on a 24-frame synthetic clip), so the 300 "
+                                        "iterations kept a 60-frame clip waiting almost 5 minutes; on a GPU they "
+                                        "take seconds and the budget does not bind. Runs that compare maps across "
+                                        "machines set it to null so the iteration count alone decides")
     ssim_lambda: float = Field(0.2, ge=0, le=1, description="L_rgb = (1-l) L1 + l (1 - SSIM); 0 (plain L1) was "
                                "measured 0.1-0.2 dB lower on held-out synthetic views")
     isotropic_weight: float = Field(10.0, ge=0, description="isotropic-scale regulariser weight (0 disables)")

@@ -833,7 +833,6 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", help="write the mask on the view to this PNG (8-bit, 255 = selected)")
     q.add_argument("--overlay", metavar="PNG", help="write the mask tinted over an RGB render of the view, at the "
                    "view's size (the clicked point marked)")
-    q.add_argument("--no-progress", action="store_true", help=argparse.SUPPRESS)
     view_args(q)
 
     r = sub.add_parser("render", parents=[common], help="render a view of the map to a PNG")
