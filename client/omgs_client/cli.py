@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from .camera import CameraIntrinsics
 from .client import OmgsClient, QueryResult, make_view
 from .errors import ConnectionFailed, OmgsError, StreamError
 from .sources import VideoSource, open_source
@@ -262,17 +263,17 @@ def read_timestamps(path: str | Path) -> np.ndarray:
     return a
 
 
-def _describe_intrinsics(src) -> None:
+def _describe_intrinsics(src, intrinsics_file: str | None) -> None:
     k = src.intrinsics
     if k.guessed:
         _log(f"intrinsics: GUESSED ({k.describe()}); give --intrinsics FILE for a calibrated camera")
         return
     _log(f"intrinsics: {k.describe()}")
-    native = getattr(src, "native_intrinsics", None)
+    native = CameraIntrinsics.from_yaml(intrinsics_file) if intrinsics_file else None
     if native is not None and native.has_distortion:
         _log(f"distortion: [{', '.join(f'{d:g}' for d in native.distortion)}] (OpenCV k1 k2 p1 p2 k3): frames are "
-             "undistorted here before sending, cropped to the pixels the calibration covers; the server gets "
-             "pinhole frames and the intrinsics above")
+             "undistorted here before sending (same fx fy cx cy, black where no source pixel maps); the server "
+             "gets pinhole frames and the intrinsics above")
 
 
 def _session_config(args) -> dict | None:
@@ -298,7 +299,7 @@ def cmd_upload(args, argv: Sequence[str]) -> int:
                        "frames (one timestamp per frame of the source, before --fps subsampling)")
     k = src.intrinsics
     _log(f"source: {src.describe()}")
-    _describe_intrinsics(src)
+    _describe_intrinsics(src, args.intrinsics)
     if stamps is not None:
         _log(f"timestamps: from {args.timestamps} ({len(stamps)}, {stamps[0]:.6f} .. {stamps[-1]:.6f})")
     elif isinstance(src, VideoSource):
@@ -374,6 +375,8 @@ def cmd_upload(args, argv: Sequence[str]) -> int:
             _log(f"stream done: {done.frames_received} frames answered ({done.frames_tracked} tracked, "
                  f"{done.frames_skipped} skipped, {done.frames_rejected} rejected), {done.keyframes} keyframes, "
                  f"{elapsed:.1f} s")
+            if status_hist:  # 'initializing' frames: before the two-view initialisation found enough parallax
+                _log("tracking status: " + ", ".join(f"{k} {v}" for k, v in sorted(status_hist.items())))
             if src.unreadable:
                 _log(f"{len(src.unreadable)} file(s) could not be read and were not sent, first: "
                      f"{src.unreadable[0][1]}")

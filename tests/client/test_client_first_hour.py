@@ -119,6 +119,7 @@ def _sid(uploaded) -> str:
 def test_upload_shows_refinement_progress_and_keeps_to_the_budget(uploaded):
     summary, _, err, _, _ = uploaded
     assert "answered" in err and "refining" in err  # the stream's bar, then the refinement's
+    assert "tracking status: " in err and "tracking " in err.split("tracking status: ")[1]
     assert "s left" in err
     fr = summary["final_refinement"]
     assert fr["done"] and fr["seconds_budget"] == 8.0 and fr["iterations_planned"] == 1_000_000
@@ -370,3 +371,27 @@ def test_status_shows_the_refinement_and_the_scale_levels(server, uploaded):
     assert proc.returncode == 0
     assert f"final refinement: {fr['iterations_done']} of 1000000 iterations" in proc.stdout
     assert "(budget 8 s)" in proc.stdout and "scale levels: 0 (finest) .. 3 (coarsest)" in proc.stdout
+
+
+def test_the_distortion_line_is_used_and_said(video, tmp_path):
+    """A YAML with ``distortion``: the CLI says the frames are undistorted before sending (checked up to the point
+    where it would reach a server: here none listens)."""
+    from client_live_server import free_port
+
+    path, yaml = video
+    distorted = tmp_path / "cam.yaml"
+    distorted.write_text(yaml.read_text() + "distortion: [0.2624, -0.9531, -0.0054, 0.0026, 1.1633]\n")
+    proc = subprocess.run([_exe("omgs-client"), "upload", str(path), "--intrinsics", str(distorted),
+                           "--server", f"http://127.0.0.1:{free_port()}", "--api-key", "k"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and "cannot reach" in proc.stderr
+    assert "distortion: [0.2624, -0.9531, -0.0054, 0.0026, 1.1633]" in proc.stderr
+    assert "undistorted here before sending" in proc.stderr
+    plain = subprocess.run([_exe("omgs-client"), "upload", str(path), "--intrinsics", str(yaml),
+                            "--server", f"http://127.0.0.1:{free_port()}", "--api-key", "k"],
+                           capture_output=True, text=True, timeout=120)
+    assert "distortion" not in plain.stderr
+    # the frames sent are the undistorted ones
+    raw = next(iter(open_source(path, intrinsics=yaml))).image
+    sent = next(iter(open_source(path, intrinsics=distorted))).image
+    assert raw.shape == sent.shape and np.abs(raw.astype(int) - sent.astype(int)).mean() > 5
