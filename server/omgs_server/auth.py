@@ -71,7 +71,8 @@ def require_owner(request: Request, creds: HTTPAuthorizationCredentials | None =
     ring: KeyRing = request.app.state.keys
     owner = ring.owner(creds.credentials if creds is not None else None)
     if owner is None:
-        raise ApiError(401, "unauthorized", "missing or unknown API key: send 'Authorization: Bearer <key>'",
+        raise ApiError(401, "unauthorized", "missing or unknown API key: send 'Authorization: Bearer <key>' "
+                       "(omgs-client: --api-key KEY or OMGS_API_KEY)",
                        headers={"WWW-Authenticate": "Bearer"})
     return owner
 

@@ -44,7 +44,7 @@ async def stream_endpoint(ws: WebSocket, session_id: str) -> None:
     owner = websocket_owner(ws)
     if owner is None:
         return await _deny(ws, 401, "unauthorized", "missing or unknown API key: send 'Authorization: Bearer <key>' "
-                           "or '?token=<key>'")
+                           "or '?token=<key>' (omgs-client: --api-key KEY or OMGS_API_KEY)")
     sess = app.state.manager.lookup(owner, session_id)
     if sess is None:
         return await _deny(ws, 404, "session_not_found", "no such session")
