@@ -77,7 +77,8 @@ def run_variant(video: Path, data: Path, variant: str, tmp: Path, stamps: np.nda
         est_t = np.array([stamps[i] for i, _, _ in traj])
         est_T = np.array([T for _, _, T in traj]).reshape(-1, 4, 4)
         ate_m = round(float(ate(est_t, est_T, gt_t, gt_T, align="sim3").ate_rmse_m), 4)
-    return {"ate_rmse_m": ate_m, "variant": variant, "fx": round(K.fx, 2), "fy": round(K.fy, 2), "cx": round(K.cx, 2), "cy": round(K.cy, 2),
+    return {"ate_rmse_m": ate_m, "variant": variant, "fx": round(K.fx, 2), "fy": round(K.fy, 2),
+            "cx": round(K.cx, 2), "cy": round(K.cy, 2),
             "status": status, "frames_tracked": int(st.get("frames_tracked", 0)), "first_tracked": first_tracked,
             "keyframes": int(st.get("keyframes", 0)), "seconds": round(time.monotonic() - t0, 1)}
 

@@ -262,7 +262,8 @@ class Mapper:
         if final:
             pruned += self.prune()
         tail = max(1, len(losses) // 5)
-        return {"iterations": len(losses), "planned_iterations": iterations, "loss": float(np.mean(losses[-tail:])), "psnr": float(np.mean(psnrs[-tail:])),
+        return {"iterations": len(losses), "planned_iterations": iterations, "loss": float(np.mean(losses[-tail:])),
+                "psnr": float(np.mean(psnrs[-tail:])),
                 "gaussians": len(self.gmap), "pruned": pruned, "densify": dens,
                 "seconds": round(time.perf_counter() - t0, 3)}
 

@@ -90,7 +90,8 @@ TEXT_QUERY_SETUP = ("The image-text model is a server setting, the same for ever
                     "it): fetch the weights on the server with 'omgs weights fetch clip-vit-b16', then start "
                     "omgs-server with --engine-config FILE (or OMGS_ENGINE_CONFIG=FILE), FILE holding "
                     "'semantics: {encoder: clip, encoder_path: clip-vit-base-patch16}' (a path relative to the "
-                    "weights folder: OMGS_WEIGHTS_DIR, default ~/.cache/omgs/weights); new sessions then answer text queries")
+                    "weights folder: OMGS_WEIGHTS_DIR, default ~/.cache/omgs/weights); new sessions then answer "
+                    "text queries")
 
 
 async def _engine_call(fn, *args):
