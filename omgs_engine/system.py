@@ -621,11 +621,12 @@ class SlamSystem:
 
         def progress(done: int, planned: int) -> None:  # read by status() while the refinement runs
             elapsed = time.monotonic() - t0
-            left = (planned - done) * elapsed / max(done, 1)
+            left = (planned - done) * elapsed / done if done else float("inf")  # no rate yet
+            left = left if budget is None or left < budget - elapsed else max(0.0, budget - elapsed)
             self.final_refinement = {"iterations_done": done, "iterations_planned": planned,
                                      "seconds_elapsed": round(elapsed, 3), "seconds_budget": budget,
-                                     "seconds_left": round(left if budget is None else min(left, max(
-                                         0.0, budget - elapsed)), 3), "done": False}
+                                     "seconds_left": round(left, 3) if left != float("inf") else None,
+                                     "done": False}
 
         progress(0, self.cfg.mapping.final_iterations if iterations is None else int(iterations))
         with self._map_lock, self.timings.time("final_refine"):

@@ -471,7 +471,8 @@ def finalize_with_progress(args, c: OmgsClient, sid: str):
                 bar.total = fr.iterations_planned
                 bar.n = fr.iterations_done
                 budget = "" if fr.seconds_budget is None else f" (budget {fr.seconds_budget:g} s)"
-                bar.set_postfix_str(f"~{fr.seconds_left:.0f} s left{budget}", refresh=False)
+                left = "" if fr.seconds_left is None else f"~{fr.seconds_left:.0f} s left"
+                bar.set_postfix_str(left + budget, refresh=False)
                 bar.refresh()
     finally:
         if bar is not None:
@@ -528,7 +529,7 @@ def cmd_status(args) -> int:
     if fr is not None:
         budget = "no time limit" if fr.seconds_budget is None else f"budget {fr.seconds_budget:g} s"
         lines.append(f"  final refinement: {fr.iterations_done} of {fr.iterations_planned} iterations, "
-                     f"{fr.seconds_elapsed:.1f} s ({budget})" + ("" if fr.done else f", ~{fr.seconds_left:.0f} s left"))
+                     f"{fr.seconds_elapsed:.1f} s ({budget})" + ("" if fr.done or fr.seconds_left is None else f", ~{fr.seconds_left:.0f} s left"))
     if s.backends:
         lines.append("  backends: " + ", ".join(f"{k}={v}" for k, v in s.backends.items()))
     if s.error:

@@ -171,8 +171,8 @@ class FinalRefinement(BaseModel):
     iterations_planned: int
     seconds_elapsed: float
     seconds_budget: float | None = Field(None, description="None: no time limit")
-    seconds_left: float = Field(description="estimate: the smaller of the budget left and the iterations left at "
-                                "the rate so far")
+    seconds_left: float | None = Field(None, description="estimate: the smaller of the budget left and the "
+                                       "iterations left at the rate so far (None: no budget and no iteration yet)")
     done: bool = False
 
 
