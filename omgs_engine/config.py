@@ -180,6 +180,10 @@ class MappingConfig(_Cfg):
     window_keyframes: int = Field(8, ge=1, description="recent keyframes in each mapping window")
     random_past_keyframes: int = Field(2, ge=0)
     final_iterations: int = Field(300, ge=0, description="final refinement over all keyframes (paper: 30k on a GPU)")
+    final_seconds: float | None = Field(60.0, gt=0, description="time budget of the final refinement in seconds: "
+                                        "it stops after final_iterations or this, whichever comes first (None: "
+                                        "iterations alone); bounds the wait after a short clip's stream on a CPU. "
+                                        "Runs that compare maps across machines set it to null")
     ssim_lambda: float = Field(0.2, ge=0, le=1, description="l in L_rgb = (1-l) L1 + l (1 - SSIM), in [0, 1]")
     isotropic_weight: float = Field(10.0, ge=0, description="isotropic-scale regulariser weight (0 disables)")
     exposure_compensation: bool = Field(True, description="learn exp(a) c + b per training view; the first "

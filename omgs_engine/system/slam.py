@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import collections
 import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -68,6 +69,8 @@ class SlamSystem(Workers, Readers, Checkpoints):
         self._last_status: TrackStatus | None = None
         self._frames_since_map = 0
         self._state = "initializing"
+        #: progress of the final refinement (iterations done / planned, seconds left), None before finish()
+        self.final_refinement: dict[str, Any] | None = None
         self._threads: list[threading.Thread] = []
         if not self.cfg.system.synchronous:
             self._threads = [threading.Thread(target=self._mapping_loop, name="omgs-mapping", daemon=True)]
@@ -227,6 +230,7 @@ class SlamSystem(Workers, Readers, Checkpoints):
             "backends": self.backends(),
             "text_queries": {"available": reason is None, "reason": reason},
             "semantics": None if self._semantics is None else self._semantics.status(),
+            "final_refinement": self.final_refinement,
         }
 
     def trajectory(self) -> list[tuple[int, float, np.ndarray]]:
@@ -250,8 +254,22 @@ class SlamSystem(Workers, Readers, Checkpoints):
                 self._cv.notify_all()
         self.wait_idle()
         self._raise_worker_errors()
+        budget = self.cfg.mapping.final_seconds
+        t0 = time.monotonic()
+
+        def progress(done: int, planned: int) -> None:  # read by status() while the refinement runs
+            elapsed = time.monotonic() - t0
+            left = (planned - done) * elapsed / done if done else float("inf")  # no rate yet
+            left = left if budget is None or left < budget - elapsed else max(0.0, budget - elapsed)
+            self.final_refinement = {"iterations_done": done, "iterations_planned": planned,
+                                     "seconds_elapsed": round(elapsed, 3), "seconds_budget": budget,
+                                     "seconds_left": round(left, 3) if left != float("inf") else None,
+                                     "done": False}
+
+        progress(0, self.cfg.mapping.final_iterations if iterations is None else int(iterations))
         with self._map_lock, self.timings.time("final_refine"):
-            stats = self._mapper.final_refine(iterations)
+            stats = self._mapper.final_refine(iterations, seconds=budget, progress=progress)
+        self.final_refinement = {**self.final_refinement, "seconds_left": 0.0, "done": True}
         self._state = "ready"
         return stats or {}
 
