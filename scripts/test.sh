@@ -3,4 +3,5 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/bootstrap.sh server,dev
+bash scripts/ensure_chromium.sh  # the viewer tests run in a real headless browser
 exec .venv/bin/python -m pytest "$@"

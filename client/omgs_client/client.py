@@ -374,6 +374,12 @@ class OmgsClient(_Api):
         st.connect()
         return st
 
+    def events(self, session_id: str, read_timeout: float | None = 60.0):
+        """The session's live events (pose, keyframe, status) as an iterator: see :mod:`omgs_client.events`."""
+        from .events import iter_events
+
+        return iter_events(self._http, _sid(session_id), read_timeout=read_timeout)
+
 
 class AsyncOmgsClient(_Api):
     """Asyncio client of an omgs server: the methods of :class:`OmgsClient`, awaitable."""
@@ -487,6 +493,12 @@ class AsyncOmgsClient(_Api):
         st = AsyncFrameStreamer(self.stream_url(session_id), api_key=self.api_key, **kwargs)
         await st.connect()
         return st
+
+    def events(self, session_id: str, read_timeout: float | None = 60.0):
+        """The session's live events as an async iterator (``async for ev in client.events(sid)``)."""
+        from .events import aiter_events
+
+        return aiter_events(self._http, _sid(session_id), read_timeout=read_timeout)
 
 
 def _atomic_write(path: Path, data: bytes) -> None:

@@ -3,16 +3,21 @@ built from a bare app."""
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
+from fastapi_offline import FastAPIOffline
 from omgs_client import protocol as P
 
 from .auth import KeyRing, load_or_generate_key
 from .errors import BodyLimit, install_error_handlers
+from .events import EventHub, end_streams_on_exit_signals
 from .metrics import Metrics
 from .routes import router, v1
+from .routes_live import VIEWER_DIR, live, pages
 from .settings import ServerSettings, is_loopback
 from .stream import stream_endpoint
 
@@ -50,7 +55,10 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
             print(f"omgs-server: no OMGS_API_KEYS set; API key (kept in {settings.data_dir}/api_key): {generated}",
                   flush=True)
         app.state.keys = ring
+        app.state.events.bind(asyncio.get_running_loop())
+        end_streams_on_exit_signals(app.state.events)
         manager = SessionManager(settings)
+        manager.on_answer = app.state.events.answer
         manager.open()
         app.state.manager = manager
         app.state.metrics.watch(manager)
@@ -59,15 +67,20 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
         finally:
             manager.close()
 
-    app = FastAPI(title="omgs mapping server", version=f"{P.PROTOCOL_VERSION}",
+    # FastAPIOffline: /docs and /redoc load Swagger UI and ReDoc from files packaged with fastapi-offline, not a CDN
+    app = FastAPIOffline(static_url="/docs-assets", title="omgs mapping server", version=f"{P.PROTOCOL_VERSION}",
                   description="Open-vocabulary monocular Gaussian-splatting SLAM as a service (OpenMonoGS-SLAM). "
                   "Wire contract v1; the frame stream is the WebSocket `/v1/sessions/{session_id}/stream` (msgpack, "
                   "see omgs_client.protocol).", lifespan=lifespan)
     app.state.settings = settings
     app.state.metrics = Metrics()
+    app.state.events = EventHub()
     install_error_handlers(app)
     app.include_router(router)
     app.include_router(v1)
+    app.include_router(live)
+    app.include_router(pages)
+    app.mount("/viewer/", StaticFiles(directory=VIEWER_DIR, html=True), name="viewer")
     app.add_api_websocket_route("/v1/sessions/{session_id}/stream", stream_endpoint)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     return app

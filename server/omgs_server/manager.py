@@ -28,6 +28,7 @@ class SessionManager:
         self.base_cfg = load_config(settings.engine_config) if settings.engine_config else OmgsConfig()
         self._sessions: dict[str, Session] = {}
         self._lock = threading.Lock()
+        self.on_answer = None  # called on a session's worker thread with (session id, Answer) after each pose
 
     # ------------------------------------------------------------------------------------------------ life
 
@@ -44,7 +45,8 @@ class SessionManager:
                     store.remove()
                     continue
                 cfg = session_config(self.base_cfg, meta.get("mode", "upload"), meta.get("config") or {})
-                sess = Session(d.name, meta["owner"], store, self.settings, cfg, self.settings.device, meta)
+                sess = Session(d.name, meta["owner"], store, self.settings, cfg, self.settings.device, meta,
+                               on_answer=self.on_answer)
                 self._sessions[d.name] = sess
                 sess.start(restore=True)
                 log.info("session %s found: restoring (%d answers stored)", d.name, sum(sess.counts.values()))
@@ -112,7 +114,8 @@ class SessionManager:
                     "config": body.config or {}, "state": "active"}
             store.set_meta(**meta)
             store.set_meta(owner=owner)  # last: a folder without an owner is an unfinished creation
-            sess = Session(sid, owner, store, self.settings, cfg, self.settings.device, meta)
+            sess = Session(sid, owner, store, self.settings, cfg, self.settings.device, meta,
+                           on_answer=self.on_answer)
             sess.start(restore=False).result()
         except BaseException:
             with self._lock:

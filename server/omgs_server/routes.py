@@ -145,6 +145,7 @@ async def delete_session(request: Request, sess: Session = Depends(_session)) ->
     """Stop the session's engine and remove everything it stored."""
     ws = getattr(sess, "websocket", None)
     sess.deleted = True
+    request.app.state.events.forget(sess.id)  # ends its /events streams
     if ws is not None:
         try:
             await ws.close(code=1001, reason="session deleted")

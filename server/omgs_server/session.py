@@ -129,6 +129,7 @@ class Session:
         self._count_lock = threading.Lock()
         self.deleted = False
         self.websocket = None  # the connected stream, if any
+        self.latest_frame: tuple[int, float, bytes, list[float] | None] | None = None  # seq, timestamp, image, T_wc
 
     # ------------------------------------------------------------------------------------------------ worker
 
@@ -232,6 +233,9 @@ class Session:
             self.store.record(seq, "pose", ans.data, frame_index=self.frames_pushed, message=raw)
             self.frames_pushed += 1
             self._answered(seq, "pose")
+            self.latest_frame = (seq, msg.timestamp, msg.image, T)  # for the viewer: the image as sent
+            if self._on_answer is not None:
+                self._on_answer(self.id, ans)
             if (self.frames_pushed - self._checkpointed >= self.settings.checkpoint_every
                     and self.frames_pushed >= self._next_ckpt_try and not self._ckpt_queued):
                 self._ckpt_queued = True
