@@ -5,6 +5,12 @@ K concurrent sessions stream 320x240 JPEGs at a fixed frame rate for T seconds o
 
     .venv/bin/python scripts/load_test.py --sessions 1 --seconds 20 --fps 30 --mode live
     .venv/bin/python scripts/load_test.py --url http://127.0.0.1:8000 --key KEY --sessions 4
+    .venv/bin/python scripts/load_test.py --viewers 4 --repeat 2 --json benchmarks/results/viewer_latency.json
+
+``--viewers N`` measures what watching costs: each run is done without viewers and then with N subscribers of each
+session's ``/events`` stream that read slowly (``--viewer-read-bytes`` every ``--viewer-read-interval`` seconds,
+a browser tab on a bad link), on the same server, ``--repeat`` times in turn. ``--json`` writes every run's
+figures with the date, commit, machine and command.
 
 Without ``--url`` it starts its own ``omgs-server`` (CPU) on a free loopback port with a temporary data directory
 and stops it at the end. Frames come from the synthetic scene (``omgs_engine.datasets.synthetic``), played forward
@@ -59,7 +65,33 @@ def _frames(n: int, width: int, height: int, quality: int) -> tuple[list[bytes],
     return jpgs, [K.fx, K.fy, K.cx, K.cy]
 
 
-async def _session(url: str, key: str, args, jpgs: list[bytes], K: list[float], stats: dict) -> None:
+async def _slow_viewer(url: str, key: str, sid: str, args, stats: dict) -> None:
+    """An /events subscriber that reads ``viewer_read_bytes`` every ``viewer_read_interval`` s (a slow browser)."""
+    host, port = url.split("://", 1)[1].split(":")
+    sock = socket.socket()
+    # a small receive buffer, so the kernel does not soak up what this reader does not read (a loopback socket's
+    # default buffer would hold minutes of events and hide the server's coalescing)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    sock.connect((host, int(port)))
+    sock.setblocking(False)
+    reader, writer = await asyncio.open_connection(sock=sock, limit=args.viewer_read_bytes)
+    writer.write((f"GET /v1/sessions/{sid}/events HTTP/1.1\r\nHost: {host}:{port}\r\nAuthorization: Bearer {key}"
+                  "\r\nAccept: text/event-stream\r\n\r\n").encode())
+    await writer.drain()
+    try:
+        while True:
+            data = await reader.read(args.viewer_read_bytes)
+            if not data:
+                return
+            stats["viewer_bytes"] += len(data)
+            stats["viewer_events"] += data.count(b"event: ")
+            await asyncio.sleep(args.viewer_read_interval)
+    finally:
+        writer.close()
+
+
+async def _session(url: str, key: str, args, jpgs: list[bytes], K: list[float], stats: dict,
+                   viewers: int = 0) -> None:
     from websockets.asyncio.client import connect
 
     headers = {"Authorization": f"Bearer {key}"}
@@ -70,6 +102,8 @@ async def _session(url: str, key: str, args, jpgs: list[bytes], K: list[float], 
         r = await http.post("/v1/sessions", json=body)
         r.raise_for_status()
         sid = r.json()["session_id"]
+    watchers = [asyncio.create_task(_slow_viewer(url, key, sid, args, stats)) for _ in range(viewers)]
+    await asyncio.sleep(0.2 if viewers else 0)  # subscribed before the first frame
     order = list(range(len(jpgs))) + list(range(len(jpgs) - 2, 0, -1))  # ping-pong
     sent: dict[int, float] = {}
     total = int(args.seconds * args.fps)
@@ -115,14 +149,17 @@ async def _session(url: str, key: str, args, jpgs: list[bytes], K: list[float], 
         await ws.send(msgpack.packb({"type": "end"}))
         await asyncio.wait_for(got_done.wait(), timeout=600)
         await rx
+    for w in watchers:
+        w.cancel()
+    await asyncio.gather(*watchers, return_exceptions=True)
     if not args.keep:
         async with httpx.AsyncClient(base_url=url, headers=headers, timeout=120) as http:
             await http.delete(f"/v1/sessions/{sid}")
 
 
-async def _run(url: str, key: str, args, jpgs, K, pid: int | None) -> dict:
+async def _run(url: str, key: str, args, jpgs, K, pid: int | None, viewers: int = 0) -> dict:
     stats = {"sent": 0, "pose": 0, "skipped": 0, "error": 0, "latency": [], "error_codes": [], "done": [],
-             "send_seconds": [], "rss_mb": []}
+             "send_seconds": [], "rss_mb": [], "viewers": viewers, "viewer_bytes": 0, "viewer_events": 0}
 
     async def sample_rss():
         while True:
@@ -134,17 +171,95 @@ async def _run(url: str, key: str, args, jpgs, K, pid: int | None) -> dict:
 
     sampler = asyncio.create_task(sample_rss())
     try:
-        await asyncio.gather(*[_session(url, key, args, jpgs, K, stats) for _ in range(args.sessions)])
+        await asyncio.gather(*[_session(url, key, args, jpgs, K, stats, viewers) for _ in range(args.sessions)])
     finally:
         sampler.cancel()
-    async with httpx.AsyncClient(base_url=url, headers={"Authorization": f"Bearer {key}"}) as http:
-        text = (await http.get("/metrics")).text
+    return stats
+
+
+def _server_sums(url: str, key: str) -> dict[str, float]:
+    """The server's cumulative latency sums and counts (Prometheus), to take one run's share as a difference."""
+    text = httpx.get(url + "/metrics", headers={"Authorization": f"Bearer {key}"}, timeout=30).text
+    out = {}
     for line in text.splitlines():
         for name in ("omgs_pose_latency_seconds", "omgs_engine_push_seconds"):
             for part in ("sum", "count"):
                 if line.startswith(f"{name}_{part} "):
-                    stats[f"{name}_{part}"] = float(line.split()[1])
-    return stats
+                    out[f"{name}_{part}"] = float(line.split()[1])
+    return out
+
+
+def _summary(stats: dict) -> dict:
+    lat = np.array(stats["latency"]) * 1000.0
+    out = {"viewers_per_session": stats["viewers"], "frames_sent": stats["sent"], "poses": stats["pose"],
+           "skipped": stats["skipped"], "errors": stats["error"]}
+    if len(lat):
+        out.update({f"pose_latency_ms_p{q}": round(float(np.percentile(lat, q)), 2) for q in (50, 90, 99)})
+        out["pose_latency_ms_max"] = round(float(lat.max()), 2)
+    n = stats.get("omgs_pose_latency_seconds_count")
+    if n:
+        out["server_pose_latency_ms_mean"] = round(1000 * stats["omgs_pose_latency_seconds_sum"] / n, 2)
+        m = stats.get("omgs_engine_push_seconds_count") or 1.0
+        out["server_push_ms_mean"] = round(1000 * stats.get("omgs_engine_push_seconds_sum", 0.0) / m, 2)
+    if stats["viewers"]:
+        out["viewer_events_read"] = stats["viewer_events"]
+        out["viewer_bytes_read"] = stats["viewer_bytes"]
+    if stats["rss_mb"]:
+        out["server_rss_mb_peak"] = round(max(stats["rss_mb"]), 1)
+    return out
+
+
+def _write_json(args, runs: list[dict], argv) -> None:
+    import platform
+    from datetime import datetime, timezone
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                                check=True).stdout.strip()
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                                    capture_output=True, text=True).stdout.strip())
+    except (OSError, subprocess.CalledProcessError):
+        commit, dirty = None, None
+    doc = {
+        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "commit": commit, "dirty": dirty,
+        "machine": {"host": platform.node(), "cpu": platform.processor() or platform.machine(),
+                    "cores": os.cpu_count(), "python": platform.python_version(), "note": args.machine_note},
+        "command": "python scripts/load_test.py " + " ".join(sys.argv[1:] if argv is None else argv),
+        "settings": {k: getattr(args, k) for k in ("sessions", "seconds", "fps", "width", "height", "mode",
+                                                   "viewers", "viewer_read_bytes", "viewer_read_interval",
+                                                   "repeat")},
+        "runs": [_summary(r) for r in runs],
+    }
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(doc, indent=2) + "\n")
+    print(f"wrote {args.json}")
+
+
+def _report(args, stats: dict) -> None:
+    lat = np.array(stats["latency"]) * 1000.0
+    print("\n== results ==")
+    print(f"frames sent {stats['sent']}  poses {stats['pose']}  skipped {stats['skipped']}  errors {stats['error']}"
+          + (f" {sorted(set(stats['error_codes']))}" if stats["error_codes"] else ""))
+    if stats["send_seconds"]:
+        print(f"achieved send rate per session: {stats['sent'] / args.sessions / max(stats['send_seconds']):.1f} fps")
+    if len(lat):
+        print(f"pose latency ms: p50 {np.percentile(lat, 50):.1f}  p90 {np.percentile(lat, 90):.1f}  "
+              f"p99 {np.percentile(lat, 99):.1f}  max {lat.max():.1f}  (n={len(lat)})")
+    if stats.get("omgs_pose_latency_seconds_count"):
+        n = stats["omgs_pose_latency_seconds_count"]
+        lat_mean = 1000 * stats["omgs_pose_latency_seconds_sum"] / n
+        push_mean = 1000 * stats.get("omgs_engine_push_seconds_sum", 0.0) / max(1.0, stats.get(
+            "omgs_engine_push_seconds_count", 1.0))
+        print(f"server side (means): frame received -> pose sent {lat_mean:.1f} ms, of which SlamSystem.push "
+              f"{push_mean:.1f} ms, server {lat_mean - push_mean:.1f} ms (queueing, decoding, storage, sending)")
+    if stats["rss_mb"]:
+        print(f"server RSS MiB: peak {max(stats['rss_mb']):.0f}  end {stats['rss_mb'][-1]:.0f}")
+    else:
+        print("server RSS: unknown (server not started by this script)")
+    for d in stats["done"]:
+        print(f"done: tracked {d['frames_tracked']}  keyframes {d['keyframes']}  gaussians {d['gaussians']}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -161,6 +276,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--unique-frames", type=int, default=90, help="synthetic frames rendered (played ping-pong)")
     p.add_argument("--config", default=None, help="engine config overrides for each session, JSON")
     p.add_argument("--keep", action="store_true", help="do not delete the sessions at the end")
+    p.add_argument("--viewers", type=int, default=0, help="also run with N slow /events subscribers per session "
+                   "and compare (see above)")
+    p.add_argument("--viewer-read-bytes", type=int, default=1024)
+    p.add_argument("--viewer-read-interval", type=float, default=0.5)
+    p.add_argument("--repeat", type=int, default=1, help="with --viewers: runs of each kind, alternating")
+    p.add_argument("--json", type=Path, help="write the results (and date, commit, machine, command) here")
+    p.add_argument("--machine-note", default="", help="free text about the machine, kept in the JSON")
     args = p.parse_args(argv)
 
     print(f"rendering {args.unique_frames} synthetic {args.width}x{args.height} frames ...", flush=True)
@@ -196,11 +318,22 @@ def main(argv: list[str] | None = None) -> int:
     try:
         pid = proc.pid if proc is not None else None
         print(f"{args.sessions} session(s), {args.mode}, {args.fps:g} fps for {args.seconds:g} s -> {url}", flush=True)
-        stats = asyncio.run(_run(url, key, args, jpgs, K, pid))
-        if pid is not None:
-            r = _rss_mb(pid)
-            if r is not None:
-                stats["rss_mb"].append(r)
+        plan = [v for _ in range(args.repeat) for v in ((0, args.viewers) if args.viewers else (0,))]
+        runs = []
+        for viewers in plan:
+            if args.viewers:
+                print(f"-- run {len(runs) + 1}/{len(plan)}: {viewers} slow viewer(s) per session", flush=True)
+            before = _server_sums(url, key)
+            stats = asyncio.run(_run(url, key, args, jpgs, K, pid, viewers))
+            after = _server_sums(url, key)
+            for k, v in after.items():
+                stats[k] = v - before.get(k, 0.0)
+            if pid is not None:
+                r = _rss_mb(pid)
+                if r is not None:
+                    stats["rss_mb"].append(r)
+            _report(args, stats)
+            runs.append(stats)
     finally:
         if proc is not None:
             proc.send_signal(signal.SIGTERM)
@@ -211,28 +344,8 @@ def main(argv: list[str] | None = None) -> int:
         if tmp is not None:
             tmp.cleanup()
 
-    lat = np.array(stats["latency"]) * 1000.0
-    print("\n== results ==")
-    print(f"frames sent {stats['sent']}  poses {stats['pose']}  skipped {stats['skipped']}  errors {stats['error']}"
-          + (f" {sorted(set(stats['error_codes']))}" if stats["error_codes"] else ""))
-    if stats["send_seconds"]:
-        print(f"achieved send rate per session: {stats['sent'] / args.sessions / max(stats['send_seconds']):.1f} fps")
-    if len(lat):
-        print(f"pose latency ms: p50 {np.percentile(lat, 50):.1f}  p90 {np.percentile(lat, 90):.1f}  "
-              f"p99 {np.percentile(lat, 99):.1f}  max {lat.max():.1f}  (n={len(lat)})")
-    if stats.get("omgs_pose_latency_seconds_count"):
-        n = stats["omgs_pose_latency_seconds_count"]
-        lat_mean = 1000 * stats["omgs_pose_latency_seconds_sum"] / n
-        push_mean = 1000 * stats.get("omgs_engine_push_seconds_sum", 0.0) / max(1.0, stats.get(
-            "omgs_engine_push_seconds_count", 1.0))
-        print(f"server side (means): frame received -> pose sent {lat_mean:.1f} ms, of which SlamSystem.push "
-              f"{push_mean:.1f} ms, server {lat_mean - push_mean:.1f} ms (queueing, decoding, storage, sending)")
-    if stats["rss_mb"]:
-        print(f"server RSS MiB: peak {max(stats['rss_mb']):.0f}  end {stats['rss_mb'][-1]:.0f}")
-    else:
-        print("server RSS: unknown (server not started by this script)")
-    for d in stats["done"]:
-        print(f"done: tracked {d['frames_tracked']}  keyframes {d['keyframes']}  gaussians {d['gaussians']}")
+    if args.json:
+        _write_json(args, runs, argv)
     return 0
 
 
