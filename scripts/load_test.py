@@ -206,6 +206,8 @@ def _summary(stats: dict) -> dict:
         out["viewer_bytes_read"] = stats["viewer_bytes"]
     if stats["rss_mb"]:
         out["server_rss_mb_peak"] = round(max(stats["rss_mb"]), 1)
+    if "loadavg_1min" in stats:
+        out["host_loadavg_1min_before_after"] = stats["loadavg_1min"]  # other work on the host during the run
     return out
 
 
@@ -323,9 +325,10 @@ def main(argv: list[str] | None = None) -> int:
         for viewers in plan:
             if args.viewers:
                 print(f"-- run {len(runs) + 1}/{len(plan)}: {viewers} slow viewer(s) per session", flush=True)
-            before = _server_sums(url, key)
+            before, load_before = _server_sums(url, key), os.getloadavg()[0]
             stats = asyncio.run(_run(url, key, args, jpgs, K, pid, viewers))
             after = _server_sums(url, key)
+            stats["loadavg_1min"] = [round(load_before, 2), round(os.getloadavg()[0], 2)]
             for k, v in after.items():
                 stats[k] = v - before.get(k, 0.0)
             if pid is not None:

@@ -103,10 +103,13 @@ def _poses(server: ServerProcess, sid: str) -> int:
     return len(r.text.strip().splitlines())
 
 
-def _no_key_in_urls(page) -> None:
+def _no_key_in_urls(page, server: ServerProcess) -> None:
+    """No URL the page requested holds the key, and every one is on this server (or the page's own blob/data)."""
     assert page.urls, "the page requested nothing?"
     leaked = [u for u in page.urls if KEY in u or "token=" in u]
     assert not leaked, leaked
+    elsewhere = [u for u in page.urls if not u.startswith((server.url + "/", "blob:", "data:"))]
+    assert not elsewhere, elsewhere
 
 
 def test_live_view_point_query_and_text_409(page, server, scene):
@@ -197,7 +200,7 @@ def test_live_view_point_query_and_text_409(page, server, scene):
     page.wait_for_function("document.querySelector('#ask-result').dataset.code === 'text_queries_unavailable'",
                            timeout=30_000)
     assert reason in page.inner_text("#ask-result")
-    _no_key_in_urls(page)
+    _no_key_in_urls(page, server)
     assert not page.errors, page.errors
 
 
@@ -230,7 +233,7 @@ def test_text_query_answers_with_a_model(page, server, scene):
     page.select_option("#mode", "relevancy")
     page.wait_for_function("document.querySelector('#view-image').dataset.mode === 'relevancy'", timeout=30_000)
     page.screenshot(path=str(ARTIFACTS / "text-query.png"), full_page=True)
-    _no_key_in_urls(page)
+    _no_key_in_urls(page, server)
     assert not page.errors, page.errors
 
 

@@ -212,11 +212,20 @@ function swapSrc(img, url) {
 
 // ------------------------------------------------------------------------------------------------ look around
 
+let placing = false; // a camera placement is waiting for its orbit distance
 async function gotoLatestPose() {
   const poses = state.traj.concat(state.tail);
-  if (!poses.length || !state.K) return;
-  const T = poses[poses.length - 1].T;
-  state.camera = new OrbitCamera(T, await orbitDistance(T));
+  if (!poses.length || !state.K || placing) return;
+  placing = true;
+  try {
+    const T = poses[poses.length - 1].T;
+    const sid = state.sid;
+    const distance = await orbitDistance(T);
+    if (sid !== state.sid) return;
+    state.camera = new OrbitCamera(T, distance);
+  } finally {
+    placing = false;
+  }
   clearOverlay();
   requestView(false);
 }
