@@ -231,7 +231,7 @@ def _write_json(args, runs: list[dict], argv) -> None:
         "command": "python scripts/load_test.py " + " ".join(sys.argv[1:] if argv is None else argv),
         "settings": {k: getattr(args, k) for k in ("sessions", "seconds", "fps", "width", "height", "mode",
                                                    "viewers", "viewer_read_bytes", "viewer_read_interval",
-                                                   "repeat")},
+                                                   "repeat", "viewers_first")},
         "runs": [_summary(r) for r in runs],
     }
     args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -283,6 +283,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--viewer-read-bytes", type=int, default=1024)
     p.add_argument("--viewer-read-interval", type=float, default=0.5)
     p.add_argument("--repeat", type=int, default=1, help="with --viewers: runs of each kind, alternating")
+    p.add_argument("--viewers-first", action="store_true", help="with --viewers: each pair starts with the viewers "
+                   "(later runs on one server tend to be slower: run both orders)")
     p.add_argument("--json", type=Path, help="write the results (and date, commit, machine, command) here")
     p.add_argument("--machine-note", default="", help="free text about the machine, kept in the JSON")
     args = p.parse_args(argv)
@@ -320,7 +322,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         pid = proc.pid if proc is not None else None
         print(f"{args.sessions} session(s), {args.mode}, {args.fps:g} fps for {args.seconds:g} s -> {url}", flush=True)
-        plan = [v for _ in range(args.repeat) for v in ((0, args.viewers) if args.viewers else (0,))]
+        pair = (args.viewers, 0) if args.viewers_first else (0, args.viewers)
+        plan = [v for _ in range(args.repeat) for v in (pair if args.viewers else (0,))]
         runs = []
         for viewers in plan:
             if args.viewers:

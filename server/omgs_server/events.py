@@ -1,8 +1,8 @@
 """Live session events for ``GET /v1/sessions/{id}/events`` (server-sent events).
 
 The session's worker thread hands every answer to :meth:`EventHub.answer` right after storing it. That call never
-waits: with nobody listening it returns at once, otherwise it schedules the event on the event loop
-(``call_soon_threadsafe``) and returns. On the loop each subscriber keeps a coalescing mailbox: the newest ``pose`` and
+waits: with nobody listening it returns at once, otherwise it passes the answer's bytes to the event loop
+(``call_soon_threadsafe``) and returns; the loop builds the events. On the loop each subscriber keeps a coalescing mailbox: the newest ``pose`` and
 the newest ``status`` replace older ones not yet sent, ``keyframe`` events queue up to :data:`MAX_KEYFRAME_EVENTS`
 and the oldest are dropped beyond that (counted). A subscriber that reads slowly therefore holds a bounded amount of
 memory, skips poses, and never slows the publisher or the other subscribers; its HTTP response waits on its own
@@ -101,12 +101,22 @@ class EventHub:
             listening = bool(feed.subs)
         if not listening or self.loop is None:
             return
+        try:  # the tracking thread only hands the bytes over; the loop builds the events
+            self.loop.call_soon_threadsafe(self._deliver, session_id, ans.data)
+        except RuntimeError:  # the loop is closed (shutdown)
+            pass
+
+    def _deliver(self, session_id: str, data: bytes) -> None:
+        """Event loop: the events of one pose answer, to every subscriber of the session."""
+        feed = self._feeds.get(session_id)
+        if feed is None or not feed.subs:
+            return
         try:
-            msg = msgpack.unpackb(ans.data, raw=False)
+            msg = msgpack.unpackb(data, raw=False)
             pose = PoseEvent(seq=msg["seq"], timestamp=msg["timestamp"], T_wc=msg["T_wc"], status=msg["status"],
                              keyframe=bool(msg.get("keyframe")))
-        except Exception:  # never let a malformed answer reach the tracking thread
-            log.exception("session %s: could not turn answer seq %s into an event", session_id, ans.seq)
+        except Exception:
+            log.exception("session %s: could not turn a pose answer into an event", session_id)
             return
         with self._lock:
             feed.tracking_status, feed.last_seq = pose.status, pose.seq
@@ -115,15 +125,6 @@ class EventHub:
             events.append(("keyframe", KeyframeEvent(seq=pose.seq, timestamp=pose.timestamp,
                                                      T_wc=pose.T_wc).model_dump_json(exclude={"type"})))
         events.append(("pose", pose.model_dump_json(exclude={"type"})))
-        try:
-            self.loop.call_soon_threadsafe(self._deliver, session_id, events)
-        except RuntimeError:  # the loop is closed (shutdown)
-            pass
-
-    def _deliver(self, session_id: str, events: list[tuple[str, str]]) -> None:
-        feed = self._feeds.get(session_id)
-        if feed is None:
-            return
         for sub in list(feed.subs):
             for kind, data in events:
                 sub.offer(kind, data)

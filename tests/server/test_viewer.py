@@ -233,6 +233,14 @@ def test_text_query_answers_with_a_model(page, server, scene):
     page.select_option("#mode", "relevancy")
     page.wait_for_function("document.querySelector('#view-image').dataset.mode === 'relevancy'", timeout=30_000)
     page.screenshot(path=str(ARTIFACTS / "text-query.png"), full_page=True)
+    # the download buttons save the server's files (fetched with the key in a header)
+    with page.expect_download() as dl:
+        page.click("#dl-tum")
+    tum = httpx.get(f"{server.url}/v1/sessions/{sid}/trajectory", headers=server.headers).text
+    assert dl.value.suggested_filename.endswith(".tum") and open(dl.value.path()).read() == tum
+    with page.expect_download() as dl:
+        page.click("#dl-ply")
+    assert dl.value.suggested_filename.endswith(".ply") and open(dl.value.path(), "rb").read(4) == b"ply\n"
     _no_key_in_urls(page, server)
     assert not page.errors, page.errors
 
