@@ -18,7 +18,7 @@ command -v apt-get >/dev/null 2>&1 || fail "chromium is missing and apt-get is n
 [ "$(id -u)" -eq 0 ] || fail "chromium is missing and installing it needs root (apt-get install chromium)"
 echo "ensure_chromium: installing Debian's chromium with apt-get" >&2
 export DEBIAN_FRONTEND=noninteractive
-if ! { apt-get update -q && apt-get install -y -q --no-install-recommends chromium; } >/tmp/ensure_chromium.log 2>&1; then
+if ! { apt-get update -q && apt-get install -y -q chromium; } >/tmp/ensure_chromium.log 2>&1; then
   tail -20 /tmp/ensure_chromium.log >&2
   fail "apt-get install chromium failed"
 fi
