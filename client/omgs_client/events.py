@@ -128,6 +128,14 @@ def _raise_for(resp: httpx.Response, body: bytes) -> None:
     raise error_from_response(resp.status_code, decoded)
 
 
+def _connection_failed(http, exc: httpx.TransportError):
+    from .errors import ConnectionFailed
+
+    if isinstance(exc, httpx.TimeoutException):
+        return ConnectionFailed(f"events: no data from {http.base_url} in time ({exc})", code="timeout")
+    return ConnectionFailed(f"events: cannot reach {http.base_url}: {exc}", code="connection_failed")
+
+
 def iter_events(http: httpx.Client, session_id: str, api_key: str | None = None,
                 read_timeout: float | None = 60.0) -> Iterator[PoseEvent | KeyframeEvent | StatusEvent]:
     """Events of a session until the server ends the stream (e.g. the session is deleted). ``http`` has the base
@@ -135,14 +143,17 @@ def iter_events(http: httpx.Client, session_id: str, api_key: str | None = None,
     sends a comment at least every 15 s, so ``read_timeout`` only fires on a dead link."""
     path, headers = _request(session_id, api_key)
     timeout = httpx.Timeout(30.0, read=read_timeout)
-    with http.stream("GET", path, headers=headers, timeout=timeout) as resp:
-        if resp.status_code != 200:
-            _raise_for(resp, resp.read())
-        parser = _SSEParser()
-        for line in resp.iter_lines():
-            ev = parser.feed(line)
-            if ev is not None:
-                yield ev
+    try:
+        with http.stream("GET", path, headers=headers, timeout=timeout) as resp:
+            if resp.status_code != 200:
+                _raise_for(resp, resp.read())
+            parser = _SSEParser()
+            for line in resp.iter_lines():
+                ev = parser.feed(line)
+                if ev is not None:
+                    yield ev
+    except httpx.TransportError as exc:
+        raise _connection_failed(http, exc) from exc
 
 
 async def aiter_events(http: httpx.AsyncClient, session_id: str, api_key: str | None = None,
@@ -150,14 +161,17 @@ async def aiter_events(http: httpx.AsyncClient, session_id: str, api_key: str | 
     """The asyncio twin of :func:`iter_events`."""
     path, headers = _request(session_id, api_key)
     timeout = httpx.Timeout(30.0, read=read_timeout)
-    async with http.stream("GET", path, headers=headers, timeout=timeout) as resp:
-        if resp.status_code != 200:
-            _raise_for(resp, await resp.aread())
-        parser = _SSEParser()
-        async for line in resp.aiter_lines():
-            ev = parser.feed(line)
-            if ev is not None:
-                yield ev
+    try:
+        async with http.stream("GET", path, headers=headers, timeout=timeout) as resp:
+            if resp.status_code != 200:
+                _raise_for(resp, await resp.aread())
+            parser = _SSEParser()
+            async for line in resp.aiter_lines():
+                ev = parser.feed(line)
+                if ev is not None:
+                    yield ev
+    except httpx.TransportError as exc:
+        raise _connection_failed(http, exc) from exc
 
 
 class KeyframePose(BaseModel):

@@ -198,3 +198,20 @@ def test_the_events_endpoint_is_in_the_openapi_document():
     schemas = op["responses"]["200"]["content"]["text/event-stream"]["schema"]["oneOf"]
     assert {s["title"] for s in schemas} == {"PoseEvent", "KeyframeEvent", "StatusEvent"}
     assert {"/v1/sessions/{session_id}/keyframes", "/v1/sessions/{session_id}/frames/latest"} <= set(doc["paths"])
+
+
+def test_iterators_say_when_the_server_cannot_be_reached():
+    from omgs_client import AsyncOmgsClient, OmgsClient
+    from omgs_client.errors import ConnectionFailed
+
+    url = f"http://127.0.0.1:{_free_port()}"  # nothing listens there
+    with OmgsClient(url, api_key=KEY) as c, pytest.raises(ConnectionFailed, match="cannot reach"):
+        next(iter(c.events("abc")))
+
+    async def first():
+        async with AsyncOmgsClient(url, api_key=KEY) as ac:
+            async for ev in ac.events("abc"):
+                return ev
+
+    with pytest.raises(ConnectionFailed, match="cannot reach"):
+        asyncio.run(first())
