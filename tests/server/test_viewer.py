@@ -177,6 +177,11 @@ def test_live_view_point_query_and_text_409(page, server, scene):
     assert int(page.get_attribute("#view-overlay", "data-mask-pixels")) > 0
     assert "3D box: (" in page.inner_text("#ask-result")
     page.screenshot(path=str(ARTIFACTS / "point-query.png"), full_page=True)
+    # a tap on a touch screen asks the same (pointer events: mouse and touch alike)
+    page.evaluate("document.querySelector('#ask-result').textContent = ''")
+    page.touchscreen.tap(box["x"] + box["width"] / 3, box["y"] + box["height"] / 2)
+    page.wait_for_selector("#ask-count", timeout=30_000)
+    assert "point (53, 60)" in page.inner_text("#ask-result")
 
     # moving the camera: a smaller render first, then full size when still
     page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)

@@ -43,7 +43,7 @@ def launch(user_data_dir: Path):
     try:
         ctx = pw.chromium.launch_persistent_context(str(user_data_dir), executable_path=exe, headless=True,
                                                     args=CHROMIUM_ARGS, viewport={"width": 1280, "height": 1100},
-                                                    device_scale_factor=1)
+                                                    device_scale_factor=1, has_touch=True)
     except BaseException:
         pw.stop()
         raise
