@@ -237,7 +237,7 @@ class SemanticsConfig(_Cfg):
                                  "objects")
     graph_colour: GraphColour = Field("lab", description="colour the graph segmenters work on: Lab, or rg "
                                       "chromaticity (invariant to shading and to a texture's lightness; opt-in, "
-                                      "see semantics/README.md)")
+                                      "see docs/notes/2026-12-19-segmenter-stand-ins.md)")
     sam_path: str | None = Field(None, description="local folder of a transformers SAM model")
     sam_points_per_side: int = Field(32, ge=1)
     sam_pred_iou_thresh: float = 0.88

@@ -15,7 +15,7 @@ in a cone of cosine 0.8 and region noise 0.1 at 10% of the image growing as 1/sq
 (a crop showing a share f of its object pulled toward a fixed other class, fully at f <= 0.05) is available with
 ``--oracle-part-bias 1`` but off by default: with the graph segmenter ~90% of the masks are texture fragments of under
 22% of their object, so one confuser direction per class outvotes every grouping (all settings fall to ~0.18 mIoU; see
-``semantics/README.md``). See :mod:`omgs_engine.eval.oracle`.
+``docs/notes/2026-12-19-semantic-ablations.md``). See :mod:`omgs_engine.eval.oracle`.
 
 Resolution: 128 x 96 with the graph segmenter's smallest mask at 0.2% of the image (two cells of SAM's 32 x 32
 prompt grid). At the earlier 96 x 72 / 0.4%, objects half hidden behind others (seed 1: chair, vase, plant at
@@ -33,7 +33,7 @@ are ``--segmenter graph --graph-colour lab --readout-temperature 1`` (the tables
 (:func:`sweep_keyframe`) instead of the GT depth; the map keeps the GT depth. ``--n-stacked N``: small objects
 standing on others. ``--segmenter gt_masks`` (evaluation only, :mod:`omgs_engine.eval.gt_masks`): SAM-like nested
 masks from the scene's ground truth (faces, objects, an object with what stands on it) instead of a CPU stand-in, to
-measure the pipeline as it would run on SAM's masks. The measured tables are in ``semantics/README.md``.
+measure the pipeline as it would run on SAM's masks. The measured tables are in ``docs/notes/2026-12-19-semantic-ablations.md``.
 """
 
 from __future__ import annotations

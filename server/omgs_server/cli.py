@@ -1,7 +1,7 @@
 """omgs-server --host H --port P --device cpu|cuda --data-dir DIR: serve the mapping API with uvicorn.
 
 Every other knob comes from OMGS_* environment variables (omgs_server.settings.ServerSettings; the table is in
-server/omgs_server/README.md). Exit status 2: a setting, the engine config, the API keys, the device or the port
+docs/operations.md). Exit status 2: a setting, the engine config, the API keys, the device or the port
 is unusable (said in one line, before anything starts).
 """
 
@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         settings = ServerSettings(**overrides)
     except ValidationError as exc:
         print(f"omgs-server: invalid setting ({validation_problems(exc)}); see the OMGS_* table in "
-              "server/omgs_server/README.md", file=sys.stderr)
+              "docs/operations.md", file=sys.stderr)
         return 2
     problem = port_problem(settings.host, settings.port) if settings.port else None  # port 0: any free one
     if problem is not None:
