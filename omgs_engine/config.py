@@ -68,6 +68,11 @@ class ClassicalTrackingConfig(_Cfg):
     hybrid_min_directions: int = Field(30, ge=0, description="tracked rays without a point a hybrid pose needs")
     hybrid_direction_weight: float = Field(0.3, gt=0, description="weight of a ray against a map point")
     reacquire_below: int = Field(80, ge=0, description="search the local map by projection when fewer points are tracked")
+    device_init_baseline_m: float = Field(0.02, gt=0, description="with device poses: initialise as soon as the device "
+                                          "moved this far from the reference frame (metres), with the lower parallax "
+                                          "below and no wait for a second agreeing solution")
+    device_init_min_parallax_deg: float = Field(0.5, gt=0, description="median triangulation angle that suffices "
+                                                "once the device baseline is reached")
     reacquire_keyframes: int = Field(3, ge=1, description="keyframes (closest viewing direction) searched")
     reacquire_radius_px: float = Field(8.0, gt=0, description="a reacquired point must lie this close to its projection")
     keyframe_min_tracked_ratio: float = Field(0.6, gt=0, le=1, description="new keyframe when tracked/ref falls below")
@@ -273,6 +278,22 @@ class SemanticsConfig(_Cfg):
 # --------------------------------------------------------------------------------------------------------------------
 
 
+class DevicePriorConfig(_Cfg):
+    """Device pose priors (a phone's or headset's own tracking, sent with the frames): how they are used."""
+
+    enabled: bool = Field(True, description="use device poses when frames carry them (False: ignore them)")
+    window: int = Field(300, ge=8, description="frame pairs the online Sim(3) is fitted on (the device's drift is "
+                        "followed over this window; a monocular map's scale is a slow quantity, so it is long)")
+    smooth: int = Field(15, ge=1, description="the answered poses take the mean residual of this many nearest frame "
+                        "pairs (the device corrects the frontend's slow drift, the frontend the device's noise)")
+    min_pairs: int = Field(8, ge=3, description="pairs before poses are answered in the device's world")
+    max_scale_rel_std: float = Field(0.05, gt=0, description="relative standard error of the scale under which the "
+                                     "alignment counts as established")
+    max_speed_mps: float = Field(5.0, gt=0, description="a device pose implying a faster move than this from the "
+                                 "previous accepted one is a wild jump (rejected)")
+    max_turn_dps: float = Field(1000.0, gt=0, description="the same for the turn rate, degrees per second")
+
+
 class SystemConfig(_Cfg):
     mapping_queue: int = Field(8, ge=1, description="bounded queue of mapping jobs; see SlamSystem for the policy")
     semantic_queue: int = Field(64, ge=1, description="bounded queue of keyframes awaiting segmentation/encoding")
@@ -286,6 +307,15 @@ class SystemConfig(_Cfg):
     synchronous: bool = Field(False, description="run mapping and semantics inline after each frame instead of in "
                               "background threads (deterministic; for evaluation and tests)")
     heldout_every: int = Field(8, ge=1, description="offline runs: every N-th non-keyframe frame is a held-out view")
+    device_prior: DevicePriorConfig = DevicePriorConfig()
+    provisional_poses: bool = Field(True, description="while the frontend initialises, answer a provisional "
+                                    "rotation-only pose (flagged provisional) instead of none")
+    estimate_focal: bool = Field(False, description="the frames' intrinsics are a guess (an uncalibrated camera): "
+                                 "estimate the focal length from the first focal_frames frames (square pixels, "
+                                 "principal point at the centre) before tracking starts")
+    focal_frames: int = Field(30, ge=5, description="frames buffered for the focal-length estimate")
+    focal_max_rel_std: float = Field(0.1, gt=0, description="an estimate less certain than this (relative standard "
+                                     "error) is not used: the given intrinsics stay (reported as a fallback)")
 
 
 class OmgsConfig(_Cfg):

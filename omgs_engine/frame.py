@@ -10,6 +10,22 @@ from .camera import Intrinsics
 
 
 @dataclass
+class DevicePose:
+    """The device's own pose for a frame (ARKit, ARCore, a headset's tracker): a prior, not ground truth.
+
+    T_wc: [4, 4] camera-to-world in the device's world (metric, gravity-aligned). gravity: [3] the gravity direction in
+    the device's world when the device gives one. weight: in [0, 1], the trust in this pose (1 = normal tracking; a
+    device that reports limited tracking, or a pose the server checked and found suspect, gets less; 0 = not used).
+    reason: why the weight is below 1 (None when it is not).
+    """
+
+    T_wc: np.ndarray
+    gravity: np.ndarray | None = None
+    weight: float = 1.0
+    reason: str | None = None
+
+
+@dataclass
 class Frame:
     """One RGB frame with optional ground truth.
 
@@ -25,6 +41,7 @@ class Frame:
     depth: np.ndarray | None = None
     labels: np.ndarray | None = None
     instances: np.ndarray | None = None
+    device: DevicePose | None = None  # the device's pose prior, when the client sends one
 
     def __post_init__(self) -> None:
         img = self.image

@@ -170,6 +170,7 @@ def _load_config(spec: str | None, sets: Sequence[str] = ()) -> dict | None:
 
 def cmd_upload(args, argv: Sequence[str]) -> int:
     src = open_source(args.path, fps=args.fps, resize=_parse_resize(args.resize), intrinsics=args.intrinsics,
+                      device_poses=args.device_poses,
                       hfov_deg=args.hfov)
     k = src.intrinsics
     _log(f"source: {src.describe()}")
@@ -228,7 +229,7 @@ def cmd_upload(args, argv: Sequence[str]) -> int:
             for f in src:
                 if f.index < start:
                     continue
-                st.send(f.image, f.timestamp)
+                st.send(f.image, f.timestamp, device=f.device)
                 _progress()
             st.send_end()
             for a in st.answers(timeout=args.answer_timeout):
@@ -450,6 +451,8 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--resize", help="longer side in pixels (e.g. 320) or WxH")
     u.add_argument("--intrinsics", help="YAML with fx fy cx cy width height (else guessed from --hfov)")
     u.add_argument("--hfov", type=float, default=60.0, help="horizontal field of view for the guess (degrees)")
+    u.add_argument("--device-poses", metavar="FILE", help="the device's own poses of the frames (ARKit / ARCore): a "
+                   "TUM trajectory or a JSON list, see docs/device-poses.md; sent as priors with the frames")
     u.add_argument("--out", help="folder for trajectory.txt, map.ply, session.json (default omgs_out/SESSION)")
     u.add_argument("--name", help="session name (default: the file name)")
     u.add_argument("--mode", choices=["upload", "live"], default="upload")

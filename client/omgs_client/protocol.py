@@ -110,6 +110,18 @@ ERROR_CODES = {
     "frame_rejected": "the engine rejected the frame (its message says why)",
 }
 
+#: Why a frame's ``device_pose`` was not used or was down-weighted (``PoseAnswer.device_pose_reason`` starts so).
+DEVICE_POSE_VERDICTS = {
+    "used": "the device pose was used as a prior at full weight",
+    "down_weighted": "used with less weight (the device reported limited tracking or a low confidence)",
+    "rejected": "not used for this frame: NaN / infinite, not a rigid transform, a wild jump, or the device "
+                "reported no tracking (the reason says which); the frame itself is tracked as usual",
+    "ignored": "the session's config disables device priors",
+}
+
+DeviceTrackingState = Literal["normal", "limited", "not_available"]
+PoseSource = Literal["tracked", "device", "rotation_only", "motion_model"]
+
 
 class _Wire(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
@@ -185,6 +197,10 @@ class SessionInfo(BaseModel):
     worker_errors: list[str] = Field(default_factory=list)
     backends: dict[str, str] = Field(default_factory=dict)
     text_queries: dict[str, Any] = Field(default_factory=dict)
+    device: dict[str, Any] | None = Field(None, description="device pose priors, when frames carry them: the "
+                                          "session's world (device or frontend), whether the device pose carries a "
+                                          "lost frontend, per-verdict counts, and the alignment (scale, scale_std, "
+                                          "residual_m, rotation_residual_deg, pairs, jumps)")
     error: str | None = Field(None, description="why the session failed (state 'failed')")
 
 
@@ -272,7 +288,14 @@ class Health(BaseModel):
 
 class FrameMessage(_Wire):
     """client -> server. ``image``: JPEG or PNG bytes. ``intrinsics``: ``[fx, fy, cx, cy]`` for this frame's size;
-    without them the session's intrinsics are used (scaled to the image size)."""
+    without them the session's intrinsics are used (scaled to the image size).
+
+    Optional device pose prior (a phone's or headset's own tracking, ARKit / ARCore): ``device_pose`` is the camera's
+    pose in the device's world, 16 floats row-major camera-to-world like ``T_wc`` (metres, gravity-aligned; the
+    camera axes of OpenCV: x right, y down, z forward, see docs/device-poses.md for ARKit's and ARCore's); ``gravity``
+    the gravity direction in that world (3 floats); ``device_confidence`` in [0, 1] and ``device_tracking_state`` the
+    device's own verdict on the pose. A device pose that is not finite, not rigid or jumps wildly is not used for
+    that frame (``PoseAnswer.device_pose`` says so, with the reason); the frame is tracked as usual."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=True, strict=True)
 
@@ -281,6 +304,26 @@ class FrameMessage(_Wire):
     timestamp: float
     image: bytes
     intrinsics: list[float] | None = None
+    device_pose: list[float] | None = None
+    gravity: list[float] | None = None
+    device_confidence: float | None = None
+    device_tracking_state: DeviceTrackingState | None = None
+
+    @field_validator("device_pose", "gravity", "device_confidence", mode="before")
+    @classmethod
+    def _numbers(cls, v: Any, info) -> Any:
+        n = {"device_pose": 16, "gravity": 3}.get(info.field_name)
+        if v is None:
+            return v
+        if n is None:  # device_confidence
+            return float(v) if isinstance(v, int) and not isinstance(v, bool) else v
+        if not isinstance(v, (list, tuple)) or len(v) != n:
+            what = "16 floats (4x4 row-major camera-to-world)" if n == 16 else "3 floats"
+            raise ValueError(f"{info.field_name} must be {what}, got "
+                             f"{len(v) if isinstance(v, (list, tuple)) else type(v).__name__}")
+        if any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in v):
+            raise ValueError(f"{info.field_name} must hold numbers only")
+        return [float(x) for x in v]
 
     @field_validator("timestamp", mode="before")
     @classmethod
@@ -323,12 +366,24 @@ class HelloMessage(BaseModel):
 
 
 class PoseAnswer(BaseModel):
+    """The pose of one frame. ``T_wc`` is in the session's world: the device's (metric, gravity-aligned) once the
+    session has accepted a device pose, else the frontend's. While initialising it is None, or a provisional pose
+    (``provisional: true``, rotation only, from the homography of the tracks) that a later answer or ``GET
+    /trajectory`` refines; with device poses, the device's own pose (``pose_source: "device"``). ``pose_source``:
+    ``tracked`` (the frontend), ``device`` (the device pose carries the frame: before initialisation, while the
+    frontend is lost), ``rotation_only`` (provisional) or ``motion_model`` (lost, no device)."""
+
     type: Literal["pose"] = "pose"
     seq: int
     timestamp: float
     T_wc: list[float] | None = Field(description="16 floats row-major; None only while initializing")
     status: TrackStatusName
     keyframe: bool = False
+    provisional: bool = Field(False, description="the pose is a rotation-only estimate made while initialising")
+    pose_source: PoseSource | None = None
+    device_pose: Literal["used", "down_weighted", "rejected", "ignored"] | None = Field(
+        None, description="what became of the frame's device pose (None: the frame had none)")
+    device_pose_reason: str | None = None
 
 
 class SkippedAnswer(BaseModel):
@@ -388,9 +443,11 @@ def decode(data: bytes) -> Any:
 
 
 __all__ = [
+    "DEVICE_POSE_VERDICTS",
     "ERROR_CODES",
     "PROTOCOL_VERSION",
     "ClientMessage",
+    "DeviceTrackingState",
     "DoneMessage",
     "EndMessage",
     "ErrorAnswer",
@@ -404,6 +461,7 @@ __all__ = [
     "Mode",
     "PointQuery",
     "PoseAnswer",
+    "PoseSource",
     "QueryRequest",
     "QueryResponse",
     "RenderOutput",

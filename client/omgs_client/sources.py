@@ -5,6 +5,11 @@
     for f in src:                             # SourceFrame(index, source_index, timestamp, image [H, W, 3] RGB uint8)
         ...
 
+Device poses (a phone's ARKit / ARCore track, a headset's) go with the frames from a file beside them
+(:func:`read_device_poses`: a TUM trajectory or a JSON list), matched by timestamp, or by frame number in JSON::
+
+    src = open_source("frames/", device_poses="frames/poses.json")   # SourceFrame.device is a DeviceSample or None
+
 ``index`` counts the frames a source emits (0, 1, 2 ... after subsampling); it is the stream's ``seq``, so the same
 source opened with the same options always maps a seq to the same image, which is what resuming an upload relies on.
 """
@@ -28,11 +33,120 @@ Resize = int | tuple[int, int] | None
 
 
 @dataclass(frozen=True)
+class DeviceSample:
+    """A device's own pose of one frame: ``T_wc`` 16 floats row-major camera-to-world (metres, gravity-aligned, OpenCV
+    camera axes), with the optional gravity vector, confidence in [0, 1] and tracking state (normal / limited /
+    not_available), as :class:`~omgs_client.protocol.FrameMessage` carries them."""
+
+    T_wc: tuple[float, ...]
+    gravity: tuple[float, float, float] | None = None
+    confidence: float | None = None
+    tracking_state: str | None = None
+
+    def message_fields(self) -> dict:
+        """The ``FrameMessage`` fields of this sample."""
+        return {"device_pose": [float(v) for v in self.T_wc],
+                "gravity": None if self.gravity is None else [float(v) for v in self.gravity],
+                "device_confidence": self.confidence, "device_tracking_state": self.tracking_state}
+
+
+@dataclass(frozen=True)
 class SourceFrame:
     index: int  # position in the emitted sequence (the stream seq)
     source_index: int  # frame number in the video / position in the folder listing
     timestamp: float  # seconds
     image: np.ndarray  # [H, W, 3] uint8 RGB
+    device: DeviceSample | None = None  # the device's pose of this frame, when a device-pose file was given
+
+
+class DevicePoses:
+    """Device poses read from a file, looked up per frame: by frame number (``frame`` keys in JSON) or by the
+    nearest timestamp within ``max_dt`` seconds."""
+
+    def __init__(self, by_index: dict[int, DeviceSample], stamps: np.ndarray, samples: list[DeviceSample],
+                 path: Path, max_dt: float = 0.02):
+        self.by_index, self.stamps, self.samples, self.path, self.max_dt = by_index, stamps, samples, path, max_dt
+
+    def __len__(self) -> int:
+        return len(self.by_index) + len(self.samples)
+
+    def lookup(self, source_index: int, timestamp: float) -> DeviceSample | None:
+        if source_index in self.by_index:
+            return self.by_index[source_index]
+        if not len(self.stamps):
+            return None
+        j = int(np.argmin(np.abs(self.stamps - timestamp)))
+        return self.samples[j] if abs(self.stamps[j] - timestamp) <= self.max_dt else None
+
+
+def _pose16(T, where: str) -> tuple[float, ...]:
+    a = np.asarray(T, dtype=np.float64)
+    if a.size != 16:
+        raise ValueError(f"{where}: a pose must be 16 numbers (4x4 row-major camera-to-world), got {a.size}")
+    return tuple(float(v) for v in a.reshape(-1))
+
+
+def read_device_poses(path: str | Path, max_dt: float = 0.02) -> DevicePoses:
+    """A device-pose file -> :class:`DevicePoses`.
+
+    - TUM trajectory (``.txt``, ``.tum``): ``timestamp tx ty tz qx qy qz qw`` per line (``#`` comments), matched to the
+      frames by timestamp;
+    - JSON: a list (or ``{"frames": [...]}``) of objects with ``T_wc`` (16 floats row-major, or 4 rows of 4) and
+      ``frame`` (frame number in the video / folder listing) or ``timestamp`` (seconds, the frames' clock), and
+      optionally ``gravity`` [3], ``confidence`` and ``tracking_state``.
+    """
+    import json
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"device-pose file not found: {path}")
+    by_index: dict[int, DeviceSample] = {}
+    stamps: list[float] = []
+    samples: list[DeviceSample] = []
+    if path.suffix.lower() == ".json":
+        data = json.loads(path.read_text())
+        rows = data.get("frames") if isinstance(data, dict) else data
+        if not isinstance(rows, list):
+            raise ValueError(f"{path}: expected a JSON list of poses or {{\"frames\": [...]}}")
+        for n, r in enumerate(rows):
+            where = f"{path} entry {n}"
+            if not isinstance(r, dict) or "T_wc" not in r:
+                raise ValueError(f"{where}: each entry needs T_wc and a frame or timestamp")
+            g = r.get("gravity")
+            sample = DeviceSample(_pose16(r["T_wc"], where), None if g is None else tuple(float(v) for v in g),
+                                  None if r.get("confidence") is None else float(r["confidence"]),
+                                  r.get("tracking_state"))
+            if "frame" in r:
+                by_index[int(r["frame"])] = sample
+            elif "timestamp" in r:
+                stamps.append(float(r["timestamp"]))
+                samples.append(sample)
+            else:
+                raise ValueError(f"{where}: each entry needs a frame number or a timestamp")
+    else:
+        for line_no, line in enumerate(path.read_text().splitlines(), 1):
+            parts = line.split()
+            if not parts or line.lstrip().startswith("#"):
+                continue
+            if len(parts) != 8:
+                raise ValueError(f"{path}:{line_no}: a TUM line is 'timestamp tx ty tz qx qy qz qw', got {len(parts)} "
+                                 "fields")
+            v = [float(x) for x in parts]
+            qx, qy, qz, qw = v[4:]
+            nq = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+            if not nq > 0:
+                raise ValueError(f"{path}:{line_no}: zero quaternion")
+            qx, qy, qz, qw = qx / nq, qy / nq, qz / nq, qw / nq
+            R = [[1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
+                 [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
+                 [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)]]
+            T = [*R[0], v[1], *R[1], v[2], *R[2], v[3], 0.0, 0.0, 0.0, 1.0]
+            stamps.append(v[0])
+            samples.append(DeviceSample(tuple(T)))
+    out = DevicePoses(by_index, np.array(stamps, np.float64), samples, path, max_dt)
+    if not len(out):
+        raise ValueError(f"{path}: no device poses in the file")
+    return out
 
 
 def output_size(width: int, height: int, resize: Resize) -> tuple[int, int]:
@@ -101,9 +215,12 @@ class FrameSource:
     size: tuple[int, int]
     intrinsics: CameraIntrinsics
 
-    def __init__(self, fps: float | None, resize: Resize, intrinsics, hfov_deg: float):
+    def __init__(self, fps: float | None, resize: Resize, intrinsics, hfov_deg: float,
+                 device_poses: str | Path | DevicePoses | None = None):
         self.fps = fps
         self.resize = resize
+        #: device poses attached to the frames (``SourceFrame.device``), when a file was given
+        self.device_poses = read_device_poses(device_poses) if isinstance(device_poses, (str, Path)) else device_poses
         self.size = output_size(*self.native_size, resize)
         native_k = _native_intrinsics(intrinsics, self.native_size, hfov_deg)
         self._undistort_maps = None
@@ -155,7 +272,8 @@ class FrameSource:
             if (rgb.shape[1], rgb.shape[0]) != self.size:
                 shrink = self.size[0] < rgb.shape[1]
                 rgb = cv2.resize(rgb, self.size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-            yield SourceFrame(k, source_index, float(ts), np.ascontiguousarray(rgb))
+            dev = None if self.device_poses is None else self.device_poses.lookup(source_index, float(ts))
+            yield SourceFrame(k, source_index, float(ts), np.ascontiguousarray(rgb), dev)
             k += 1
 
     def estimated_length(self) -> int | None:
@@ -303,12 +421,15 @@ class ImageFolderSource(FrameSource):
 
 def open_source(path: str | Path, fps: float | None = None, resize: Resize = None,
                 intrinsics: CameraIntrinsics | str | Path | None = None,
-                hfov_deg: float = DEFAULT_HFOV_DEG) -> FrameSource:
-    """A :class:`VideoSource` for a file, an :class:`ImageFolderSource` for a folder."""
+                hfov_deg: float = DEFAULT_HFOV_DEG, device_poses: str | Path | None = None) -> FrameSource:
+    """A :class:`VideoSource` for a file, an :class:`ImageFolderSource` for a folder; ``device_poses`` a file of
+    device poses (:func:`read_device_poses`) attached to the frames."""
     p = Path(path)
-    if p.is_dir():
-        return ImageFolderSource(p, fps=fps, resize=resize, intrinsics=intrinsics, hfov_deg=hfov_deg)
-    return VideoSource(p, fps=fps, resize=resize, intrinsics=intrinsics, hfov_deg=hfov_deg)
+    src = ImageFolderSource(p, fps=fps, resize=resize, intrinsics=intrinsics, hfov_deg=hfov_deg) if p.is_dir() \
+        else VideoSource(p, fps=fps, resize=resize, intrinsics=intrinsics, hfov_deg=hfov_deg)
+    if device_poses is not None:
+        src.device_poses = read_device_poses(device_poses)
+    return src
 
 
 def write_video(path: str | Path, frames: Sequence[np.ndarray], fps: float = 30.0) -> Path:

@@ -44,6 +44,10 @@ class Pose:
     T_wc: np.ndarray | None
     status: str  # initializing | tracking | lost | relocalized
     keyframe: bool
+    provisional: bool = False  # a rotation-only pose made while initialising (refined later in /trajectory)
+    pose_source: str | None = None  # tracked | device | rotation_only | motion_model
+    device_pose: str | None = None  # used | down_weighted | rejected | ignored (None: the frame sent none)
+    device_pose_reason: str | None = None
 
     kind = "pose"
 
@@ -102,7 +106,8 @@ class StreamStats:
 def to_answer(msg: wire.PoseAnswer | wire.SkippedAnswer | wire.ErrorAnswer) -> Answer:
     if isinstance(msg, wire.PoseAnswer):
         T = None if msg.T_wc is None else np.asarray(msg.T_wc, dtype=np.float64).reshape(4, 4)
-        return Pose(msg.seq, msg.timestamp, T, msg.status, msg.keyframe)
+        return Pose(msg.seq, msg.timestamp, T, msg.status, msg.keyframe, msg.provisional, msg.pose_source,
+                    msg.device_pose, msg.device_pose_reason)
     if isinstance(msg, wire.SkippedAnswer):
         return Skipped(msg.seq, msg.reason)
     return FrameError(int(msg.seq), msg.code, msg.message)
@@ -271,15 +276,22 @@ class AsyncFrameStreamer:
         return encode_frame(image, self.image_format, self.jpeg_quality)
 
     async def send(self, image: np.ndarray | bytes, timestamp: float | None = None, *, seq: int | None = None,
-                   intrinsics: tuple[float, float, float, float] | None = None) -> int:
+                   intrinsics: tuple[float, float, float, float] | None = None, device=None) -> int:
         """Send one frame (an RGB [H, W, 3] uint8 array, encoded off the event loop, or JPEG/PNG bytes); returns
-        its seq. Waits while the window is full. ``timestamp`` defaults to the wall clock."""
+        its seq. Waits while the window is full. ``timestamp`` defaults to the wall clock. ``device``: the device's
+        pose of the frame, a :class:`~omgs_client.sources.DeviceSample` or a [4, 4] / 16-float camera-to-world."""
         data = await asyncio.to_thread(self.encode, image) if isinstance(image, np.ndarray) else self.encode(image)
-        return await self.send_encoded(data, timestamp, seq=seq, intrinsics=intrinsics)
+        return await self.send_encoded(data, timestamp, seq=seq, intrinsics=intrinsics, device=device)
 
     async def send_encoded(self, data: bytes, timestamp: float | None = None, *, seq: int | None = None,
-                           intrinsics: tuple[float, float, float, float] | None = None) -> int:
+                           intrinsics: tuple[float, float, float, float] | None = None, device=None) -> int:
         """:meth:`send` for bytes that are already JPEG/PNG."""
+        if device is None:
+            dev_fields: dict = {}
+        elif hasattr(device, "message_fields"):
+            dev_fields = device.message_fields()
+        else:
+            dev_fields = {"device_pose": [float(v) for v in np.asarray(device, np.float64).reshape(-1)]}
         self._check_usable()
         if self._ended:
             raise StreamError("the stream was ended; no more frames can be sent", code="stream_ended")
@@ -294,7 +306,7 @@ class AsyncFrameStreamer:
                 raise ValueError(f"seq {seq} is not above the last seq sent ({self._last_seq})")
             msg = wire.FrameMessage(seq=seq, timestamp=float(time.time() if timestamp is None else timestamp),
                                     image=data, intrinsics=None if intrinsics is None else
-                                    [float(v) for v in intrinsics])
+                                    [float(v) for v in intrinsics], **dev_fields)
             packed = wire.encode(msg)
             limit = self.hello.max_message_bytes if self.hello is not None else None
             if limit and len(packed) > limit:
@@ -392,7 +404,7 @@ class AsyncFrameStreamer:
 
         async def _send_one(f):
             if hasattr(f, "image"):
-                await self.send(f.image, getattr(f, "timestamp", None))
+                await self.send(f.image, getattr(f, "timestamp", None), device=getattr(f, "device", None))
             elif isinstance(f, tuple):
                 await self.send(f[0], f[1])
             else:
@@ -747,9 +759,11 @@ class FrameStreamer:
             raise
 
     def send(self, image: np.ndarray | bytes, timestamp: float | None = None, *, seq: int | None = None,
-             intrinsics: tuple[float, float, float, float] | None = None, timeout: float | None = None) -> int:
+             intrinsics: tuple[float, float, float, float] | None = None, timeout: float | None = None,
+             device=None) -> int:
         data = self._async.encode(image)
-        return self._run(self._async.send_encoded(data, timestamp, seq=seq, intrinsics=intrinsics), timeout)
+        return self._run(self._async.send_encoded(data, timestamp, seq=seq, intrinsics=intrinsics, device=device),
+                         timeout)
 
     def end(self, timeout: float | None = None) -> wire.DoneMessage:
         return self._run(self._async.end(timeout))

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from . import bench_render, bench_semantics, bench_track, config, eval, run, synth, weights
+from . import bench_device, bench_render, bench_semantics, bench_track, config, eval, run, synth, weights
 from .bench_semantics import BENCH_SEGMENTERS
 
 __all__ = ["BENCH_SEGMENTERS", "build_parser", "main"]
@@ -22,7 +22,7 @@ def build_parser() -> argparse.ArgumentParser:
         command.add_parser(sub)
     bench = sub.add_parser("bench", help="benchmarks (print numbers, assert nothing)")
     bsub = bench.add_subparsers(dest="bench_command", required=True)
-    for command in (bench_render, bench_track, bench_semantics):
+    for command in (bench_render, bench_track, bench_semantics, bench_device):
         command.add_parser(bsub)
     return parser
 

@@ -84,15 +84,16 @@ class Readers:
             except RuntimeError as exc:
                 raise TextQueryUnavailable(str(exc)) from None
 
-    @staticmethod
-    def _checked_pose(T_wc) -> np.ndarray:
-        """A view pose as float64 [4, 4]; ValueError unless it is a finite rigid (or similarity) transform."""
+    def _checked_pose(self, T_wc) -> np.ndarray:
+        """A view pose as float64 [4, 4] in the map's frame; ValueError unless it is a finite rigid (or similarity)
+        transform. A session answered in a device's world takes views in that world (mapped here)."""
         from ..lie import is_valid_pose
 
         T_wc = np.asarray(T_wc, dtype=np.float64)
         if not is_valid_pose(T_wc):
             raise ValueError("T_wc must be a finite 4x4 rigid (or similarity) transform")
-        return T_wc
+        answers = getattr(self, "_answers", None)
+        return T_wc if answers is None else answers.from_world(T_wc)
 
     def _require_text(self) -> None:
         reason = self.text_query_unavailable_reason
@@ -109,7 +110,7 @@ class Readers:
         gmap, sem = self.snapshot()
         with torch.no_grad(), self.timings.time("query_text"):
             try:
-                sel = sem.query_text(gmap, text, T_wc, intrinsics)
+                sel = sem.query_text(gmap, text, None if T_wc is None else self._checked_pose(T_wc), intrinsics)
             except RuntimeError as exc:
                 raise TextQueryUnavailable(str(exc)) from None
         return self._result(sel)
@@ -138,7 +139,7 @@ class Readers:
             raise ValueError("semantics are disabled in this session's config")
         gmap, sem = self.snapshot()
         with torch.no_grad(), self.timings.time("query_point"):
-            return self._result(sem.query_point(gmap, np.asarray(T_wc, np.float64), intrinsics, x, y, scale))
+            return self._result(sem.query_point(gmap, self._checked_pose(T_wc), intrinsics, x, y, scale))
 
     @staticmethod
     def _result(sel) -> QueryResult:

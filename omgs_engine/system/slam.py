@@ -18,6 +18,7 @@ from ..frame import Frame
 from ..tracking import make_frontend
 from ..tracking.base import Frontend, Keyframe, TrackResult, TrackStatus
 from .checkpoint import Checkpoints
+from .device import FocalBuffer, PoseAnswerer
 from .preload import preload
 from .queries import Readers
 from .timing import StageTimer
@@ -68,6 +69,9 @@ class SlamSystem(Workers, Readers, Checkpoints):
         self._last_status: TrackStatus | None = None
         self._frames_since_map = 0
         self._state = "initializing"
+        self._answers = PoseAnswerer(self.cfg.system.device_prior, provisional=self.cfg.system.provisional_poses)
+        self._focal = FocalBuffer(self.cfg.system.focal_frames, self.cfg.system.focal_max_rel_std) \
+            if self.cfg.system.estimate_focal else None
         self._threads: list[threading.Thread] = []
         if not self.cfg.system.synchronous:
             self._threads = [threading.Thread(target=self._mapping_loop, name="omgs-mapping", daemon=True)]
@@ -145,10 +149,14 @@ class SlamSystem(Workers, Readers, Checkpoints):
         assert tK is not None
         if (tK.width, tK.height) == (frame.intrinsics.width, frame.intrinsics.height):
             return frame
-        return Frame(frame.index, frame.timestamp, resize_image(frame.image, tK.width, tK.height), tK)
+        return Frame(frame.index, frame.timestamp, resize_image(frame.image, tK.width, tK.height), tK,
+                     device=frame.device)
 
     def push(self, frame: Frame) -> TrackResult:
-        """Track one frame (in the caller's thread) and queue mapping work. Raises ValueError for a bad frame."""
+        """Track one frame (in the caller's thread) and queue mapping work. Raises ValueError for a bad frame.
+
+        The answer's pose is in the session's world (the device's, once device poses are aligned; see
+        :mod:`.device`), with ``info["pose_source"]`` and ``info["provisional"]``."""
         with self._cv:
             self.counters["frames_received"] += 1
         try:
@@ -157,15 +165,31 @@ class SlamSystem(Workers, Readers, Checkpoints):
             with self._cv:
                 self.counters["frames_rejected"] += 1
             raise
+        if self._focal is not None:  # intrinsics being estimated: frames held back, then tracked with the estimate
+            ready = self._focal.add(f)
+            if not ready:
+                return TrackResult(f.index, float(f.timestamp), None, TrackStatus.INITIALIZING,
+                                   info={"intrinsics": "estimating", "pose_source": None, "provisional": False})
+            for held in ready[:-1]:
+                self._track_one(held)
+            f = ready[-1]
+        return self._track_one(f)
+
+    def _track_one(self, f: Frame) -> TrackResult:
         if self._frontend is None:
             self._frontend = make_frontend(self.cfg, f.intrinsics, device=self.device)
+        f, verdict = self._answers.screen(f)
         with self.timings.time("tracking"):
             result = self._frontend.track(f)
         self._after_track(f, result)
         if self.cfg.system.synchronous:
             self._run_pending_semantics()
             self._run_pending_mapping()
-        return result
+        # bundle adjustment moved keyframes: the alignment's frame pairs take the refined poses (not in a keyframe's
+        # own call, where reading the trajectory would wait for that keyframe's background adjustment)
+        estimates = {i: T for i, _, T in self._frontend.trajectory()} \
+            if self._answers.device_world and result.moved_keyframes and result.new_keyframe is None else None
+        return self._answers.answer(f, result, verdict, estimates)
 
     def _after_track(self, f: Frame, result: TrackResult) -> None:
         self._last_status = result.status
@@ -227,12 +251,15 @@ class SlamSystem(Workers, Readers, Checkpoints):
             "backends": self.backends(),
             "text_queries": {"available": reason is None, "reason": reason},
             "semantics": None if self._semantics is None else self._semantics.status(),
+            "device": self._answers.status(),
+            "intrinsics_estimate": None if self._focal is None else dict(self._focal.info),
         }
 
     def trajectory(self) -> list[tuple[int, float, np.ndarray]]:
+        """(frame index, timestamp, T_wc) of every frame the frontend posed, in the session's world."""
         if self._frontend is None:
             return []
-        return self._frontend.trajectory()
+        return self._answers.world_trajectory(self._frontend.trajectory())
 
     def keyframes(self) -> list[Keyframe]:
         return [] if self._frontend is None else self._frontend.keyframes()

@@ -199,7 +199,9 @@ class Session:
             raise FrameError("resolution_changed", f"image is {w}x{h} but this session's frames are "
                              f"{self.first_size[0]}x{self.first_size[1]}")
         K = frame_intrinsics(msg.intrinsics, w, h, self.intrinsics)
-        return Frame(index=index, timestamp=msg.timestamp, image=image, intrinsics=K)
+        from .stream import device_prior
+
+        return Frame(index=index, timestamp=msg.timestamp, image=image, intrinsics=K, device=device_prior(msg))
 
     def process(self, seq: int, raw: bytes, received: float, msg: P.FrameMessage) -> Answer:
         """Worker thread: validate, decode, track, store durably; the answer to send (always one)."""
@@ -217,8 +219,10 @@ class Session:
                 raise FrameError("frame_rejected", str(exc)) from None
             t_push = time.perf_counter() - t_push
             T = None if result.T_wc is None else [float(v) for v in np.asarray(result.T_wc, np.float64).reshape(-1)]
+            extra = {k: result.info.get(k) for k in ("pose_source", "device_pose", "device_pose_reason")}
             ans = Answer(seq, "pose", pack(P.PoseAnswer(seq=seq, timestamp=msg.timestamp, T_wc=T,
-                                                        status=result.status.value, keyframe=result.is_keyframe)),
+                                                        status=result.status.value, keyframe=result.is_keyframe,
+                                                        provisional=bool(result.info.get("provisional")), **extra)),
                          received, t_push)
             if self.first_size is None:
                 self.first_size = (frame.intrinsics.width, frame.intrinsics.height)
@@ -342,7 +346,7 @@ class Session:
             keyframes=int(st.get("keyframes", 0)), gaussians=int(st.get("gaussians", 0)), timings_ms=timings,
             queue_depths={k: int(v) for k, v in st.get("queue_depths", {}).items()},
             worker_errors=list(st.get("worker_errors", [])), backends=dict(st.get("backends", {})),
-            text_queries=dict(st.get("text_queries", {})), error=self.error)
+            text_queries=dict(st.get("text_queries", {})), device=st.get("device"), error=self.error)
 
     def done_message(self) -> P.DoneMessage:
         i = self.info()

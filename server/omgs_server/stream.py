@@ -18,9 +18,12 @@ import time
 from typing import Any
 
 import msgpack
+import numpy as np
 from fastapi import WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse
 from omgs_client import protocol as P
+
+from omgs_engine.frame import DevicePose
 
 from .auth import websocket_owner
 from .errors import error_body
@@ -29,6 +32,57 @@ from .session import Answer, Session, error_answer, pack, parse_frame
 log = logging.getLogger("omgs.server.stream")
 
 _RATE_BURST = 3.0  # live mode token bucket: frames allowed back to back
+_LIMITED_WEIGHT = 0.3  # weight of a device pose while the device reports limited tracking
+_ORTHO_TOL = 1e-2  # |R^T R - I| above this: not a rotation; below, float rounding (brought to SO(3))
+
+
+def device_prior(msg: P.FrameMessage) -> DevicePose | None:
+    """The frame's device pose prior as the engine takes it (None when the frame has none). A pose that fails the
+    per-frame checks (NaN or infinite, not rigid, out of range, the device reporting no tracking) comes with weight 0
+    and the reason, so the frame is still tracked and its answer says why its device pose was not used."""
+    if msg.device_pose is None:
+        return None
+    T = np.asarray(msg.device_pose, np.float64).reshape(4, 4)
+    reasons: list[str] = []
+    weight = 1.0
+    if not np.all(np.isfinite(T)):
+        return DevicePose(np.eye(4), None, 0.0, "device_pose has NaN or infinite values")
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-4):
+        return DevicePose(np.eye(4), None, 0.0, f"device_pose is not a rigid transform: its last row is "
+                          f"{[round(float(v), 4) for v in T[3]]}, not [0, 0, 0, 1]")
+    R = T[:3, :3]
+    det = float(np.linalg.det(R))
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if det <= 0 or err > _ORTHO_TOL:
+        return DevicePose(np.eye(4), None, 0.0, f"device_pose is not rigid: its rotation block is not a rotation "
+                          f"(det {det:.4g}, max |R^T R - I| {err:.3g}; scaled, sheared or mirrored)")
+    U, _, Vt = np.linalg.svd(R)
+    T[:3, :3] = U @ Vt  # float32 rounding from the device: the nearest rotation
+    if float(np.linalg.norm(T[:3, 3])) > 1e4:
+        return DevicePose(np.eye(4), None, 0.0, f"device_pose translation {float(np.linalg.norm(T[:3, 3])):.3g} m "
+                          "is out of range (metres expected)")
+    if msg.device_tracking_state == "not_available":
+        return DevicePose(T, None, 0.0, "the device reports no tracking (device_tracking_state=not_available)")
+    if msg.device_tracking_state == "limited":
+        weight *= _LIMITED_WEIGHT
+        reasons.append("the device reports limited tracking")
+    c = msg.device_confidence
+    if c is not None:
+        if not (np.isfinite(c) and 0.0 <= c <= 1.0):
+            return DevicePose(T, None, 0.0, f"device_confidence must be in [0, 1], got {c}")
+        if c < 1.0:
+            weight *= c
+            reasons.append(f"device_confidence {c:.2f}")
+    gravity = None
+    if msg.gravity is not None:
+        g = np.asarray(msg.gravity, np.float64)
+        if np.all(np.isfinite(g)) and np.linalg.norm(g) > 1e-6:
+            gravity = g / np.linalg.norm(g)
+        else:
+            reasons.append("gravity ignored (not finite or zero)")
+    if weight <= 0:
+        return DevicePose(T, gravity, 0.0, "; ".join(reasons) or "device pose has weight 0")
+    return DevicePose(T, gravity, weight, "; ".join(reasons) or None)
 
 
 async def _deny(ws: WebSocket, status: int, code: str, message: str) -> None:

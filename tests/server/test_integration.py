@@ -111,7 +111,7 @@ def test_stream_render_query_export_finalize(server, frames):
     assert hello["next_seq"] == 0
     assert [a["seq"] for a in answers] == list(range(N)), "exactly one answer per seq, in order"
     assert all(a["type"] == "pose" for a in answers), [a for a in answers if a["type"] != "pose"][:3]
-    posed = [a for a in answers if a["T_wc"] is not None]
+    posed = [a for a in answers if a["T_wc"] is not None and not a.get("provisional")]  # tracked, not provisional
     assert len(posed) >= N // 2, "the CPU frontend tracks the synthetic sequence"
     for a in posed:
         T = np.array(a["T_wc"]).reshape(4, 4)

@@ -45,7 +45,7 @@ def test_every_frame_answered_and_readers_work(seq):
         st = system.status()
         assert st["frames_received"] == len(seq)
         assert st["keyframes"] >= 2 and st["gaussians"] > 0
-        assert st["frames_tracked"] == sum(r.T_wc is not None for r in results)
+        assert st["frames_tracked"] == sum(r.T_wc is not None and not r.info.get("provisional") for r in results)
         assert st["backends"]["image_text"].startswith("none")
         assert st["text_queries"]["available"] is False and "image-text" in st["text_queries"]["reason"]
         system.finish()

@@ -25,20 +25,33 @@ class Initialiser:
         self._klt_step(pyr)
         if self.buffer:
             self._reject_by_epipolar(self.buffer[-1])
+            self.provisional_R_wc = self.provisional_R_wc @ self._rotation_only(self.buffer[-1]).T
+        else:
+            self.provisional_R_wc = np.eye(3)
         self._top_up(gray)
+        device = None if frame.device is None else np.asarray(frame.device.T_wc, np.float64)
         self.buffer.append({"index": frame.index, "timestamp": float(frame.timestamp), "image": image,
-                            "gray": gray, "ids": self.trk_id.copy(), "uv": self.trk_uv.copy()})
+                            "gray": gray, "ids": self.trk_id.copy(), "uv": self.trk_uv.copy(), "device": device})
         ref = self.buffer[self.ref_buffer_pos]
         common_ref, common_cur = common_ids(ref["ids"], self.trk_id)
-        info: dict[str, Any] = {"init_candidates": len(common_ref)}
+        info: dict[str, Any] = {"init_candidates": len(common_ref), "provisional_R_wc": self.provisional_R_wc.copy()}
+        # with device poses the pair is taken as soon as the device moved far enough (no wait for a second solution)
+        device_baseline = None if device is None or ref.get("device") is None else \
+            float(np.linalg.norm(device[:3, 3] - ref["device"][:3, 3]))
+        by_device = device_baseline is not None and device_baseline >= self.cfg.device_init_baseline_m
         if len(self.buffer) - 1 > self.ref_buffer_pos and len(common_ref) >= self.cfg.init_min_inliers:
             tv = two_view_init(ref["uv"][common_ref].astype(np.float64), self.trk_uv[common_cur].astype(np.float64),
-                               self.K, self.cfg.init_min_inliers, self.cfg.init_min_parallax_deg,
+                               self.K, self.cfg.init_min_inliers,
+                               self.cfg.device_init_min_parallax_deg if by_device else self.cfg.init_min_parallax_deg,
                                ransac_px=self.cfg.init_ransac_px)
             if tv is not None:
                 info["init_parallax_deg"] = tv.median_parallax_deg
-                if self._consistent_candidate(tv):
-                    return self._initialize(frame, tv, common_ref, common_cur)
+                if by_device or self._consistent_candidate(tv):
+                    if by_device:
+                        info["init_by_device_baseline_m"] = device_baseline
+                    res = self._initialize(frame, tv, common_ref, common_cur)
+                    res.info.update({k: v for k, v in info.items() if k.startswith("init_by")})
+                    return res
                 self.init_candidate = (self.ref_buffer_pos, tv.T21)
             else:
                 self.init_candidate = None
@@ -46,6 +59,25 @@ class Initialiser:
             self.ref_buffer_pos = len(self.buffer) - 1  # the reference lost too many tracks: start the pair again
             info["init_reference_reset"] = True
         return TrackResult(frame.index, float(frame.timestamp), None, TrackStatus.INITIALIZING, info=info)
+
+    def _rotation_only(self, prev: dict[str, Any]) -> np.ndarray:
+        """The rotation R [3, 3] from the previous frame's camera to this one's under the pure-rotation model: the
+        homography of the shared tracks (RANSAC), ``K^-1 H K`` brought to SO(3). Identity when too few tracks or no
+        homography (a provisional pose, not a tracked one)."""
+        import cv2
+
+        a, b = common_ids(prev["ids"], self.trk_id)
+        if len(a) < 8:
+            return np.eye(3)
+        H, _ = cv2.findHomography(prev["uv"][a], self.trk_uv[b], cv2.RANSAC, 2.0)
+        if H is None:
+            return np.eye(3)
+        M = np.linalg.inv(self.K) @ H @ self.K
+        det = np.linalg.det(M)
+        if not np.isfinite(det) or abs(det) < 1e-12:
+            return np.eye(3)
+        U, _, Vt = np.linalg.svd(M / np.cbrt(det))
+        return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
 
     def _consistent_candidate(self, tv) -> bool:
         """A two-view solution is accepted only when the previous frame's solution against the same reference points

@@ -38,6 +38,7 @@ class FrontendState:
         self.prev2_ts: float | None = None
         self.buffer: list[dict[str, Any]] = []  # pre-initialisation frames: index, timestamp, image, ids, uv
         self.ref_buffer_pos = 0
+        self.provisional_R_wc = np.eye(3)  # rotation-only pose of the last initialising frame (first frame = I)
         self.init_candidate: tuple[int, np.ndarray] | None = None
         self.lost_since = -1
         self.map = SparseMap()

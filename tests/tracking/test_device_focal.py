@@ -1,0 +1,83 @@
+"""Focal length from the first frames (intrinsics withheld): the per-model costs, the estimate on a rotating camera
+(projected points, and frames of the synthetic scene rendered by the ray caster), and too little motion."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from omgs_engine.lie import so3_exp
+from omgs_engine.tracking.focal import (essential_cost, estimate_focal, estimate_focal_from_pairs, homography_cost,
+                                        pair_models)
+
+F_TRUE, W, H = 140.0, 160, 120
+CX, CY = (W - 1) / 2, (H - 1) / 2
+
+
+def _K(f=F_TRUE):
+    return np.array([[f, 0, CX], [0, f, CY], [0, 0, 1.0]])
+
+
+def _project(X, R, t=np.zeros(3)):
+    Y = X @ R.T + t
+    return Y[:, :2] / Y[:, 2:] * F_TRUE + [CX, CY], Y[:, 2]
+
+
+def _pairs(rotating: bool, n: int = 6, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    X = np.c_[rng.uniform(-4, 4, (800, 2)), rng.uniform(3, 8, 800)]
+    out = []
+    for i in range(n):
+        R1 = so3_exp(np.array([0.03 * i, 0.05 * i, 0.01 * i]))
+        R2 = R1 @ so3_exp(np.array([0.05, 0.25, 0.03]))
+        t = np.zeros(3) if rotating else np.array([0.6, 0.1, 0.2])
+        a, za = _project(X, R1)
+        b, zb = _project(X, R2, t)
+        ok = (za > 0) & (zb > 0) & np.all((a > 0) & (a < [W, H]) & (b > 0) & (b < [W, H]), axis=1)
+        out.append((a[ok] + 0.3 * rng.normal(size=a[ok].shape), b[ok] + 0.3 * rng.normal(size=b[ok].shape)))
+    return out
+
+
+def test_costs_are_smallest_at_the_true_focal_length():
+    (a, b), = _pairs(True, 1)
+    Hm, _, _, mask = pair_models(a, b)
+    assert mask.mean() > 0.9
+    costs = {f: homography_cost(Hm, f, CX, CY) for f in (0.7 * F_TRUE, F_TRUE, 1.4 * F_TRUE)}
+    assert min(costs, key=costs.get) == F_TRUE
+    # the essential-matrix test on the exact fundamental matrix of a translating camera: zero only at the true focal
+    R, t = so3_exp(np.array([0.05, 0.25, 0.03])), np.array([0.6, 0.1, 0.2])
+    E = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ R
+    Fm = np.linalg.inv(_K()).T @ E @ np.linalg.inv(_K())
+    assert essential_cost(Fm, F_TRUE, CX, CY) < 1e-9
+    assert essential_cost(Fm, 0.7 * F_TRUE, CX, CY) > 0.01 and essential_cost(Fm, 1.4 * F_TRUE, CX, CY) > 0.01
+
+
+@pytest.mark.parametrize("rotating", [True, False])
+def test_focal_from_point_pairs(rotating):
+    est = estimate_focal_from_pairs(_pairs(rotating), W, H)
+    assert est is not None and est.pairs >= 3
+    # the rotation model (with the joint refinement) is the accurate one; the essential test is weaker (per-pair
+    # fundamental matrices from RANSAC, no refinement)
+    assert est.f == pytest.approx(F_TRUE, rel=0.03 if rotating else 0.08)
+    assert est.models["rotation" if rotating else "essential"] >= 3
+    assert 0 < est.std < 0.08 * est.f
+    assert est.to_dict()["rel_std"] == pytest.approx(est.std / est.f)
+
+
+def test_focal_of_a_camera_turning_in_the_synthetic_scene():
+    from omgs_engine.datasets.synthetic import camera_path, make_scene, render_view, synthetic_intrinsics
+
+    scene = make_scene(3, 6)
+    K = synthetic_intrinsics(W, H)
+    T0 = camera_path(3, 1, scene)[0]
+    images = []
+    for i in range(24):
+        a = i / 30.0
+        T = T0.copy()
+        T[:3, :3] = T0[:3, :3] @ so3_exp(np.array([0.15 * np.sin(2 * a), 0.6 * a, 0.05 * np.sin(3 * a)]))
+        images.append(render_view(scene, T, K).image)
+    est = estimate_focal(images)
+    assert est is not None
+    assert est.f == pytest.approx(K.fx, rel=0.05)
+    # a camera that does not move gives no estimate rather than a guess
+    assert estimate_focal([images[0]] * 10) is None

@@ -1,0 +1,183 @@
+"""Device pose priors: the robust Sim(3), the online alignment (jumps, single bad poses), the per-frame motion check,
+and the session's answers (device pose before initialisation, carrying a lost frontend, provisional poses)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from omgs_engine.camera import Intrinsics
+from omgs_engine.config import DevicePriorConfig
+from omgs_engine.frame import DevicePose, Frame
+from omgs_engine.lie import so3_exp, so3_log
+from omgs_engine.system.device import PoseAnswerer
+from omgs_engine.tracking.base import TrackResult, TrackStatus
+from omgs_engine.tracking.prior import DeviceAlignment, check_device_motion, robust_sim3
+
+A_S, A_R, A_T = 2.5, so3_exp(np.array([0.3, -0.8, 0.5])), np.array([1.0, -2.0, 0.5])
+
+
+def _walk(n: int, seed: int = 0) -> np.ndarray:
+    """A hand-held camera path in the device's world, metres: [n, 4, 4]."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / 30.0
+    out = np.tile(np.eye(4), (n, 1, 1))
+    for i in range(n):
+        out[i, :3, :3] = so3_exp(np.array([0.3 * np.sin(t[i]), 0.5 * t[i], 0.1 * np.cos(2 * t[i])]))
+        out[i, :3, 3] = [0.3 * np.sin(0.7 * t[i]), 0.1 * t[i], 0.05 * np.cos(1.3 * t[i])]
+    out[:, :3, 3] += 0.001 * rng.normal(size=(n, 3))
+    return out
+
+
+def _to_est(T_dev: np.ndarray) -> np.ndarray:
+    """The same cameras in a frontend's world: T_dev = A T_est with A = (A_S, A_R, A_T)."""
+    out = np.array(T_dev)
+    out[:, :3, :3] = np.einsum("ij,njk->nik", A_R.T, T_dev[:, :3, :3])
+    out[:, :3, 3] = (T_dev[:, :3, 3] - A_T) @ A_R / A_S
+    return out
+
+
+def _noisy(T: np.ndarray, seed: int, noise_m: float = 0.01, noise_deg: float = 0.5) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    out = np.array(T)
+    for i in range(len(T)):
+        out[i, :3, :3] = out[i, :3, :3] @ so3_exp(np.radians(noise_deg) / np.sqrt(3) * rng.normal(size=3))
+        out[i, :3, 3] += noise_m / np.sqrt(3) * rng.normal(size=3)
+    return out
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.linalg.norm(so3_log(R))))
+
+
+def test_robust_sim3_recovers_a_known_similarity_despite_noise_and_outliers():
+    dev = _walk(150)
+    est = _to_est(dev)
+    noisy = _noisy(dev, 1)
+    noisy[40:46, :3, 3] += 0.5  # gross outliers
+    fit = robust_sim3(est, noisy)
+    assert fit.s == pytest.approx(A_S, rel=0.02)
+    assert _angle_deg(fit.R.T @ A_R) < 0.3
+    assert np.linalg.norm(fit.t - A_T) < 0.02
+    assert not fit.inlier[40:46].any() and fit.inlier.sum() >= 140
+    assert fit.residual_m < 0.02 and fit.scale_std < 0.02 * A_S
+    # the mapping and its inverse
+    T = fit.apply(est[10])
+    assert np.linalg.norm(T[:3, 3] - dev[10, :3, 3]) < 0.02
+    assert np.allclose(fit.inverse_apply(T), est[10], atol=1e-9)
+    with pytest.raises(ValueError, match="3 pose pairs"):
+        robust_sim3(est[:2], noisy[:2])
+
+
+def test_alignment_absorbs_a_jump_of_the_device_world_and_flags_a_single_bad_pose():
+    n = 160
+    dev = _walk(n, 2)
+    est = _to_est(dev)
+    raw = _noisy(dev, 3)
+    jump = np.array([0.03, -0.04, 0.02])  # 5.4 cm, from frame 90 on
+    raw[90:, :3, 3] += jump
+    raw[120, :3, 3] += [0.0, 0.0, 0.3]  # one wild pose
+    al = DeviceAlignment(min_pairs=8)
+    found = []
+    for i in range(n):
+        j = al.add_pair(i, est[i], raw[i], 1.0)
+        if j is not None:
+            found.append(j)
+    assert [j["frame"] for j in found] == [90]
+    assert np.linalg.norm(al.offset - jump) < 0.01  # refined on the pairs around the jump
+    assert al.outliers == [120]
+    assert al.aligned
+    st = al.status()
+    assert st["scale"] == pytest.approx(A_S, rel=0.02) and st["jumps"][0]["frame"] == 90
+    # the answered poses stay in the world before the jump
+    T = al.to_device(est[150])
+    assert np.linalg.norm(T[:3, 3] - dev[150, :3, 3]) < 0.015
+    world = al.world_poses({i: est[i] for i in range(n)})
+    err = [np.linalg.norm(world[i][:3, 3] - dev[i, :3, 3]) for i in range(n)]
+    assert np.sqrt(np.mean(np.square(err))) < 0.01
+
+
+def test_wild_motion_is_named():
+    a = np.eye(4)
+    b = np.eye(4)
+    b[:3, 3] = [1.0, 0.0, 0.0]
+    assert "m/s" in check_device_motion(a, 1 / 30, b, 5.0, 1000.0)
+    assert check_device_motion(a, 1.0, b, 5.0, 1000.0) is None
+    c = np.eye(4)
+    c[:3, :3] = so3_exp(np.array([0.0, 1.5, 0.0]))
+    assert "deg/s" in check_device_motion(a, 1 / 30, c, 5.0, 1000.0)
+    assert check_device_motion(None, 1 / 30, c, 5.0, 1000.0) is None
+
+
+K = Intrinsics(100.0, 100.0, 31.5, 23.5, 64, 48)
+
+
+def _frame(i: int, T: np.ndarray | None, weight: float = 1.0, reason: str | None = None) -> Frame:
+    dev = None if T is None else DevicePose(T, None, weight, reason)
+    return Frame(i, i / 30.0, np.zeros((48, 64, 3), np.uint8), K, device=dev)
+
+
+def test_answers_with_device_poses_pose_every_frame_and_carry_a_lost_frontend():
+    n = 60
+    dev = _walk(n, 4)
+    est = _to_est(dev)
+    pa = PoseAnswerer(DevicePriorConfig(min_pairs=8))
+    out = []
+    for i in range(n):
+        f, verdict = pa.screen(_frame(i, dev[i]))
+        assert verdict == {"device_pose": "used"}
+        if i < 3:
+            r = TrackResult(i, i / 30.0, None, TrackStatus.INITIALIZING)
+        elif 40 <= i < 45:
+            r = TrackResult(i, i / 30.0, est[i] + 0.5, TrackStatus.LOST)  # a motion-model guess, off
+        else:
+            r = TrackResult(i, i / 30.0, est[i], TrackStatus.TRACKING)
+        out.append(pa.answer(f, r, verdict))
+        if 40 <= i < 45:
+            assert pa.status()["carrying"]
+    assert all(a.T_wc is not None for a in out)
+    assert [a.info["pose_source"] for a in out[:3]] == ["device"] * 3
+    assert all(a.info["pose_source"] == "device" for a in out[40:45])
+    assert pa.counts["device_carried"] == 5
+    assert all(a.info["pose_source"] == "tracked" for a in out[50:])
+    assert all(a.info["world"] == "device" for a in out)
+    err = max(np.linalg.norm(a.T_wc[:3, 3] - dev[a.index, :3, 3]) for a in out)
+    assert err < 0.01
+    st = pa.status()
+    assert not st["carrying"] and st["alignment"]["aligned"]
+    assert st["alignment"]["scale"] == pytest.approx(A_S, rel=0.02)
+    # a view sent in the device's world comes back to the frontend's
+    assert np.allclose(pa.from_world(out[55].T_wc), est[55], atol=0.01)
+
+
+def test_bad_device_poses_are_rejected_per_frame_with_the_reason():
+    pa = PoseAnswerer(DevicePriorConfig())
+    T = np.eye(4)
+    f, v = pa.screen(_frame(0, T))
+    assert v["device_pose"] == "used" and f.device is not None
+    far = np.eye(4)
+    far[:3, 3] = [3.0, 0.0, 0.0]
+    f, v = pa.screen(_frame(1, far))  # 3 m in 1/30 s
+    assert v["device_pose"] == "rejected" and "m/s" in v["device_pose_reason"] and f.device is None
+    f, v = pa.screen(_frame(2, T, 0.0, "device_pose has NaN or infinite values"))
+    assert v == {"device_pose": "rejected", "device_pose_reason": "device_pose has NaN or infinite values"}
+    f, v = pa.screen(_frame(3, T, 0.3, "the device reports limited tracking"))
+    assert v["device_pose"] == "down_weighted" and f.device.weight == 0.3
+    assert pa.counts["device_rejected"] == 2 and pa.counts["device_down_weighted"] == 1
+    off = PoseAnswerer(DevicePriorConfig(enabled=False))
+    f, v = off.screen(_frame(0, T))
+    assert v["device_pose"] == "ignored" and f.device is None
+
+
+def test_provisional_pose_while_initialising_without_a_device():
+    pa = PoseAnswerer(DevicePriorConfig())
+    R = so3_exp(np.array([0.0, 0.1, 0.0]))
+    r = TrackResult(3, 0.1, None, TrackStatus.INITIALIZING, info={"provisional_R_wc": R})
+    a = pa.answer(_frame(3, None), r, {})
+    assert a.info["provisional"] and a.info["pose_source"] == "rotation_only" and a.status == TrackStatus.INITIALIZING
+    assert np.allclose(a.T_wc[:3, :3], R) and np.allclose(a.T_wc[:3, 3], 0)
+    assert "provisional_R_wc" not in a.info
+    off = PoseAnswerer(DevicePriorConfig(), provisional=False)
+    assert off.answer(_frame(3, None), r, {}).T_wc is None
+    tracked = pa.answer(_frame(4, None), TrackResult(4, 0.13, np.eye(4), TrackStatus.TRACKING), {})
+    assert not tracked.info["provisional"] and tracked.info["pose_source"] == "tracked"
