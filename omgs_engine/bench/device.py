@@ -221,3 +221,28 @@ def focal_benchmark(frames, cfg, max_frames: int = 80) -> dict[str, Any]:
 
 
 __all__ += ["focal_benchmark"]
+
+
+def synthetic_turn_focal(seed: int = 3, frames: int = 30, width: int = 160, height: int = 120) -> dict[str, Any]:
+    """The focal estimate on the synthetic scene (exact intrinsics) seen by a camera turning on the spot, as a
+    phone user looking around a room does: pan ~0.6 rad/s with a little tilt and roll."""
+    from ..datasets.synthetic import camera_path, make_scene, render_view, synthetic_intrinsics
+    from ..tracking.focal import estimate_focal
+
+    scene = make_scene(seed, 6)
+    K = synthetic_intrinsics(width, height)
+    T0 = camera_path(seed, 1, scene)[0]
+    images = []
+    for i in range(frames):
+        a = i / 30.0
+        T = T0.copy()
+        T[:3, :3] = T0[:3, :3] @ so3_exp(np.array([0.15 * np.sin(2 * a), 0.6 * a, 0.05 * np.sin(3 * a)]))
+        images.append(render_view(scene, T, K).image)
+    t0 = time.perf_counter()
+    est = estimate_focal(images)
+    return {"scene_seed": seed, "frames": frames, "size": f"{width}x{height}", "true_fx": K.fx,
+            "estimate": None if est is None else est.to_dict(),
+            "rel_error_fx": None if est is None else est.f / K.fx - 1.0, "seconds": time.perf_counter() - t0}
+
+
+__all__ += ["synthetic_turn_focal"]

@@ -47,7 +47,7 @@ def provenance(argv: list[str]) -> dict:
 
 
 def cmd_bench_device(args: argparse.Namespace) -> int:
-    from ..bench.device import device_benchmark, focal_benchmark
+    from ..bench.device import device_benchmark, focal_benchmark, synthetic_turn_focal
     from ..config import load_config
     from ..datasets import open_dataset, parse_size
 
@@ -62,6 +62,7 @@ def cmd_bench_device(args: argparse.Namespace) -> int:
                               drift=args.drift, jump_m=args.jump_m)}
     if args.focal:
         out["focal"] = focal_benchmark(frames, cfg)
+        out["focal_synthetic_turn"] = synthetic_turn_focal()
     out["provenance"] = provenance(sys.argv[3:] if len(sys.argv) > 3 else [])
     text = json.dumps(out, indent=2, default=float)
     if args.out:
