@@ -64,7 +64,9 @@ def test_focal_from_point_pairs(rotating):
     assert est.to_dict()["rel_std"] == pytest.approx(est.std / est.f)
 
 
-def test_focal_of_a_camera_turning_in_the_synthetic_scene():
+@pytest.fixture(scope="module")
+def turning():
+    """Frames of the synthetic scene seen by a camera turning on the spot, and their exact intrinsics."""
     from omgs_engine.datasets.synthetic import camera_path, make_scene, render_view, synthetic_intrinsics
 
     scene = make_scene(3, 6)
@@ -76,8 +78,35 @@ def test_focal_of_a_camera_turning_in_the_synthetic_scene():
         T = T0.copy()
         T[:3, :3] = T0[:3, :3] @ so3_exp(np.array([0.15 * np.sin(2 * a), 0.6 * a, 0.05 * np.sin(3 * a)]))
         images.append(render_view(scene, T, K).image)
+    return images, K
+
+
+def test_focal_of_a_camera_turning_in_the_synthetic_scene(turning):
+    images, K = turning
     est = estimate_focal(images)
     assert est is not None
     assert est.f == pytest.approx(K.fx, rel=0.05)
     # a camera that does not move gives no estimate rather than a guess
     assert estimate_focal([images[0]] * 10) is None
+
+
+def test_session_holds_frames_back_then_tracks_with_the_estimate(turning):
+    from dataclasses import replace
+
+    from omgs_engine.frame import Frame
+    from omgs_engine.system.device import FocalBuffer
+
+    images, K = turning
+    guess = replace(K, fx=1.3 * K.fx, fy=1.3 * K.fx)  # a 60-degree guess, say: 30 % off
+    buf = FocalBuffer(frames=20, max_rel_std=0.1)
+    frames = [Frame(i, i / 30.0, im, guess) for i, im in enumerate(images)]
+    assert all(buf.add(f) == [] for f in frames[:19]) and buf.info["state"] == "collecting"
+    ready = buf.add(frames[19])
+    assert [f.index for f in ready] == list(range(20))
+    assert buf.info["estimated"] and buf.info["f"] == pytest.approx(K.fx, rel=0.05)
+    assert all(f.intrinsics.fx == buf.K.fx for f in ready)
+    assert buf.add(frames[20])[0].intrinsics == buf.K  # later frames take the estimate too
+    still = FocalBuffer(frames=6, max_rel_std=0.1)
+    out = [still.add(Frame(i, i / 30.0, images[0], guess)) for i in range(6)][-1]
+    assert still.info["state"] == "fallback" and "too little camera motion" in still.info["reason"]
+    assert out[0].intrinsics == guess
