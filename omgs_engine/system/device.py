@@ -137,6 +137,11 @@ class PoseAnswerer:
         world = self.alignment.world_poses({i: T for i, _, T in traj})
         return [(i, t, world[i] if i in world else self.to_world(T)) for i, t, T in traj]
 
+    def depth_scale(self) -> float:
+        """Map depths (frontend units) -> the session's world (metres once device poses are aligned)."""
+        fit = self.alignment.fit_result
+        return float(fit.s) if self.device_world and fit is not None else 1.0
+
     def from_world(self, T_wc: np.ndarray) -> np.ndarray:
         """A pose in the session's world (as a client sends it to render) -> the frontend's world."""
         fit = self.alignment.fit_result

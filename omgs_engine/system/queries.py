@@ -74,7 +74,8 @@ class Readers:
             if output == "depth":
                 a = out.alpha
                 d = torch.where(a > 0.5, out.depth / a.clamp_min(1e-6), torch.zeros_like(a))
-                return d.float().cpu().numpy()
+                answers = getattr(self, "_answers", None)  # a session in a device's world: its metres
+                return d.float().cpu().numpy() * (1.0 if answers is None else answers.depth_scale())
             if output == "features":
                 from ..semantics.reader import pca_colors
 
