@@ -287,7 +287,7 @@ def _session_config(args) -> dict | None:
 def cmd_upload(args, argv: Sequence[str]) -> int:
     # everything the arguments decide is checked before a session is made
     src = open_source(args.path, fps=args.fps, resize=_parse_resize(args.resize), intrinsics=args.intrinsics,
-                      hfov_deg=args.hfov)
+                      device_poses=args.device_poses, hfov_deg=args.hfov)
     stamps = read_timestamps(args.timestamps) if args.timestamps else None
     config = None if args.resume else _session_config(args)
     if args.resume and (args.config or args.set or args.refine_seconds is not None):
@@ -359,7 +359,8 @@ def cmd_upload(args, argv: Sequence[str]) -> int:
                 if stamps is not None and f.source_index >= len(stamps):
                     raise CliError(f"--timestamps {args.timestamps} has {len(stamps)} timestamps, the source has "
                                    f"more frames (frame {f.source_index})")
-                st.send(f.image, f.timestamp if stamps is None else float(stamps[f.source_index]))
+                st.send(f.image, f.timestamp if stamps is None else float(stamps[f.source_index]),
+                        device=f.device)
                 _progress()
             st.send_end()
             for a in st.answers(timeout=args.answer_timeout):
@@ -802,6 +803,8 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--timestamps", metavar="FILE", help="one time in seconds per frame of the source (before --fps), "
                    "first number of each line (TUM rgb.txt works); a video's frames otherwise get frame number / "
                    "container fps, from 0")
+    u.add_argument("--device-poses", metavar="FILE", help="the device's own poses of the frames (ARKit / ARCore): a "
+                   "TUM trajectory or a JSON list, see docs/device-poses.md; sent as priors with the frames")
     u.add_argument("--out", help="folder for trajectory.txt, map.ply, session.json (default omgs_out/SESSION)")
     u.add_argument("--name", help="session name (default: the file name)")
     u.add_argument("--mode", choices=["upload", "live"], default="upload",

@@ -20,6 +20,10 @@ class Pose:
     T_wc: np.ndarray | None
     status: str  # initializing | tracking | lost | relocalized
     keyframe: bool
+    provisional: bool = False  # a rotation-only pose made while initialising (refined later in /trajectory)
+    pose_source: str | None = None  # tracked | device | rotation_only | motion_model
+    device_pose: str | None = None  # used | down_weighted | rejected | ignored (None: the frame sent none)
+    device_pose_reason: str | None = None
 
     kind = "pose"
 
@@ -90,7 +94,8 @@ class StreamStats:
 def to_answer(msg: wire.PoseAnswer | wire.SkippedAnswer | wire.ErrorAnswer) -> Answer:
     if isinstance(msg, wire.PoseAnswer):
         T = None if msg.T_wc is None else np.asarray(msg.T_wc, dtype=np.float64).reshape(4, 4)
-        return Pose(msg.seq, msg.timestamp, T, msg.status, msg.keyframe)
+        return Pose(msg.seq, msg.timestamp, T, msg.status, msg.keyframe, msg.provisional, msg.pose_source,
+                    msg.device_pose, msg.device_pose_reason)
     if isinstance(msg, wire.SkippedAnswer):
         return Skipped(msg.seq, msg.reason)
     return FrameError(int(msg.seq), msg.code, msg.message)

@@ -170,15 +170,22 @@ class AsyncFrameStreamer:
         return encode_frame(image, self.image_format, self.jpeg_quality)
 
     async def send(self, image: np.ndarray | bytes, timestamp: float | None = None, *, seq: int | None = None,
-                   intrinsics: tuple[float, float, float, float] | None = None) -> int:
+                   intrinsics: tuple[float, float, float, float] | None = None, device=None) -> int:
         """Send one frame (an RGB [H, W, 3] uint8 array, encoded off the event loop, or JPEG/PNG bytes); returns
-        its seq. Waits while the window is full. ``timestamp`` defaults to the wall clock."""
+        its seq. Waits while the window is full. ``timestamp`` defaults to the wall clock. ``device``: the device's
+        pose of the frame, a :class:`~omgs_client.sources.DeviceSample` or a [4, 4] / 16-float camera-to-world."""
         data = await asyncio.to_thread(self.encode, image) if isinstance(image, np.ndarray) else self.encode(image)
-        return await self.send_encoded(data, timestamp, seq=seq, intrinsics=intrinsics)
+        return await self.send_encoded(data, timestamp, seq=seq, intrinsics=intrinsics, device=device)
 
     async def send_encoded(self, data: bytes, timestamp: float | None = None, *, seq: int | None = None,
-                           intrinsics: tuple[float, float, float, float] | None = None) -> int:
+                           intrinsics: tuple[float, float, float, float] | None = None, device=None) -> int:
         """:meth:`send` for bytes that are already JPEG/PNG."""
+        if device is None:
+            dev_fields: dict = {}
+        elif hasattr(device, "message_fields"):
+            dev_fields = device.message_fields()
+        else:
+            dev_fields = {"device_pose": [float(v) for v in np.asarray(device, np.float64).reshape(-1)]}
         self._check_usable()
         if self._ended:
             raise StreamError("the stream was ended; no more frames can be sent", code="stream_ended")
@@ -192,7 +199,7 @@ class AsyncFrameStreamer:
             self._pending.check_next(seq)
             msg = wire.FrameMessage(seq=seq, timestamp=float(time.time() if timestamp is None else timestamp),
                                     image=data, intrinsics=None if intrinsics is None else
-                                    [float(v) for v in intrinsics])
+                                    [float(v) for v in intrinsics], **dev_fields)
             packed = wire.encode(msg)
             limit = self.hello.max_message_bytes if self.hello is not None else None
             if limit and len(packed) > limit:
@@ -289,7 +296,7 @@ class AsyncFrameStreamer:
 
         async def _send_one(f):
             if hasattr(f, "image"):
-                await self.send(f.image, getattr(f, "timestamp", None))
+                await self.send(f.image, getattr(f, "timestamp", None), device=getattr(f, "device", None))
             elif isinstance(f, tuple):
                 await self.send(f[0], f[1])
             else:

@@ -79,9 +79,11 @@ class FrameStreamer:
             raise
 
     def send(self, image: np.ndarray | bytes, timestamp: float | None = None, *, seq: int | None = None,
-             intrinsics: tuple[float, float, float, float] | None = None, timeout: float | None = None) -> int:
+             intrinsics: tuple[float, float, float, float] | None = None, timeout: float | None = None,
+             device=None) -> int:
         data = self._async.encode(image)
-        return self._run(self._async.send_encoded(data, timestamp, seq=seq, intrinsics=intrinsics), timeout)
+        return self._run(self._async.send_encoded(data, timestamp, seq=seq, intrinsics=intrinsics, device=device),
+                         timeout)
 
     def end(self, timeout: float | None = None) -> wire.DoneMessage:
         return self._run(self._async.end(timeout))
