@@ -117,7 +117,7 @@ def build_tiny_siglip(path: Path) -> Path:
     return path
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def make_tiny_clip():
     return build_tiny_clip
 

@@ -14,7 +14,6 @@ import threading
 
 import httpx
 import pytest
-from conftest import build_tiny_clip
 from omgs_client import FrameStreamer, OmgsClient
 
 from .live_server import ServerProcess
@@ -46,10 +45,10 @@ def scene():
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
+def server(tmp_path_factory, make_tiny_clip):
     chromium_path()  # skip (or fail under CI) before paying for a server
     d = tmp_path_factory.mktemp("viewer")
-    clip = build_tiny_clip(d / "clip")
+    clip = make_tiny_clip(d / "clip")
     cfg = d / "engine.yaml"
     cfg.write_text(f"semantics:\n  encoder: clip\n  encoder_path: {clip}\n")
     srv = ServerProcess(d / "data", KEY, env={"OMGS_ENGINE_CONFIG": str(cfg), "OMGS_FSYNC": "false"})
