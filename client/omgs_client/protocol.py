@@ -98,6 +98,8 @@ ERROR_CODES = {
     "not_found": "no such route (404)",
     "method_not_allowed": "wrong HTTP method (405)",
     "internal_error": "unexpected server error (500)",
+    "storage_error": "the server's disk refused the write (full, read-only): nothing was stored, the frame is not "
+                     "acknowledged; send the same seq again later (503 / frame error)",
     # WebSocket frame errors
     "bad_message": "not a msgpack map, unknown type, or missing / mistyped fields",
     "message_too_large": "WebSocket message over max_message_bytes",
@@ -186,6 +188,11 @@ class SessionInfo(BaseModel):
     backends: dict[str, str] = Field(default_factory=dict)
     text_queries: dict[str, Any] = Field(default_factory=dict)
     error: str | None = Field(None, description="why the session failed (state 'failed')")
+    storage_error: str | None = Field(None, description="the last write error while the session's storage refuses "
+                                      "writes (its frames get storage_error answers); None once writes work")
+    recovery: dict[str, Any] | None = Field(None, description="what opening the session's storage found and "
+                                            "repaired after a crash or damage: problems, answers_lost, frames_lost, "
+                                            "seqs_lost [first, last], checkpoints_skipped; None if it was whole")
 
 
 class SessionList(BaseModel):
@@ -260,11 +267,14 @@ class ErrorResponse(BaseModel):
 
 
 class Health(BaseModel):
-    status: Literal["ok"] = "ok"
+    status: Literal["ok", "degraded"] = Field("ok", description="degraded: the server is up but some session's "
+                                              "storage refuses writes (its frames get storage_error answers)")
     version: str
     protocol: int = PROTOCOL_VERSION
     device: str
     sessions: int
+    storage_degraded: int = Field(0, description="sessions whose storage refuses writes now")
+    storage_errors: int = Field(0, description="writes that failed since the server started")
 
 
 # --------------------------------------------------------------------------------------------------------- WebSocket

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import shutil
 import threading
 import time
 from pathlib import Path
@@ -12,10 +13,11 @@ from pydantic import ValidationError
 
 from omgs_engine.config import OmgsConfig, load_config
 
+from . import faults
 from .errors import ApiError, validation_message
 from .session import Session
 from .settings import ServerSettings
-from .store import SESSION_ID_RE, SessionStore, session_dir
+from .store import DELETED_PREFIX, SESSION_ID_RE, SessionStore, StorageError, session_dir
 from .tokens import new_token
 
 log = logging.getLogger("omgs.server")
@@ -35,13 +37,22 @@ class SessionManager:
         """Load every session found in the data directory; each restores on its own worker (state 'restoring')."""
         (self.data_dir / "sessions").mkdir(parents=True, exist_ok=True)
         for d in sorted((self.data_dir / "sessions").iterdir()):
-            if not (SESSION_ID_RE.match(d.name) and (d / "meta.sqlite").is_file()):
+            if d.name.startswith(DELETED_PREFIX):  # a delete that a crash interrupted: finish it
+                shutil.rmtree(d, ignore_errors=True)
+                continue
+            if not (SESSION_ID_RE.match(d.name) and any((d / f).is_file() for f in ("meta.sqlite", "meta.json",
+                                                                                   "stream.log"))):
                 continue
             try:
                 store = SessionStore(d, fsync=self.settings.fsync)
                 meta = store.meta()
-                if "owner" not in meta:  # creation never finished
-                    store.remove()
+                if "owner" not in meta:
+                    if store.counts()["last_seq"] < 0:  # creation never finished (nothing was ever answered)
+                        store.remove()
+                    else:  # answered frames but no owner (index and meta.json both lost): keep the data
+                        store.close()
+                        log.error("session folder %s has stored frames but no owner (meta.sqlite and meta.json "
+                                  "lost); left as is", d)
                     continue
                 cfg = session_config(self.base_cfg, meta.get("mode", "upload"), meta.get("config") or {})
                 sess = Session(d.name, meta["owner"], store, self.settings, cfg, self.settings.device, meta)
@@ -105,13 +116,25 @@ class SessionManager:
                                f"limit (OMGS_MAX_SESSIONS={self.settings.max_sessions}); delete one or retry later",
                                headers={"Retry-After": "30"})
             self._sessions[sid] = None  # type: ignore[assignment]  # reserve the place
+        store = None
         try:
-            store = SessionStore(session_dir(self.data_dir, sid), fsync=self.settings.fsync, create=True)
+            try:
+                faults.check_write()
+                store = SessionStore(session_dir(self.data_dir, sid), fsync=self.settings.fsync, create=True)
+            except OSError as exc:
+                shutil.rmtree(session_dir(self.data_dir, sid), ignore_errors=True)
+                raise ApiError(503, "storage_error", f"the session could not be stored ({exc}): the server's data "
+                               "directory takes no writes; retry later", headers={"Retry-After": "30"}) from None
             meta = {"name": body.name, "mode": body.mode, "created_at": time.time(),
                     "intrinsics": body.intrinsics.model_dump() if body.intrinsics else None,
                     "config": body.config or {}, "state": "active"}
-            store.set_meta(**meta)
-            store.set_meta(owner=owner)  # last: a folder without an owner is an unfinished creation
+            try:
+                store.set_meta(**meta)
+                store.set_meta(owner=owner)  # last: a folder without an owner is an unfinished creation
+            except StorageError as exc:
+                store.remove()
+                raise ApiError(503, "storage_error", f"the session could not be stored ({exc}): the server's data "
+                               "directory takes no writes; retry later", headers={"Retry-After": "30"}) from None
             sess = Session(sid, owner, store, self.settings, cfg, self.settings.device, meta)
             sess.start(restore=False).result()
         except BaseException:
@@ -124,6 +147,13 @@ class SessionManager:
             self.delete(sess)
             raise ApiError(500, "session_failed", sess.error or "engine failed to start")
         return sess
+
+    def storage_health(self) -> dict:
+        """/healthz: the sessions whose storage refuses writes now, and the failed writes so far."""
+        sessions = self.all()
+        degraded = sum(1 for s in sessions if s.storage_error is not None)
+        return {"status": "degraded" if degraded else "ok", "storage_degraded": degraded,
+                "storage_errors": sum(s.storage_failures for s in sessions)}
 
     def delete(self, sess: Session) -> None:
         """Blocking: stop the engine and remove the session's folder."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
-from prometheus_client.core import GaugeMetricFamily
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 
 if TYPE_CHECKING:
     from .manager import SessionManager
@@ -25,9 +25,15 @@ class _SessionCollector:
         gaussians = GaugeMetricFamily("omgs_gaussians", "Gaussians in each session's map", labels=["session"])
         keyframes = GaugeMetricFamily("omgs_keyframes", "keyframes in each session", labels=["session"])
         queues = GaugeMetricFamily("omgs_queue_depth", "engine worker queue depth", labels=["session", "queue"])
+        degraded = GaugeMetricFamily("omgs_storage_degraded", "sessions whose storage refuses writes now (their "
+                                     "frames get storage_error answers)")
+        failed = CounterMetricFamily("omgs_storage_errors", "store writes that failed (disk full, read-only, I/O)")
         by_state: dict[str, int] = {}
+        n_degraded = n_failed = 0
         for s in self.manager.all():
             by_state[s.state] = by_state.get(s.state, 0) + 1
+            n_degraded += s.storage_error is not None
+            n_failed += s.storage_failures
             st = s.engine_status()
             short = s.id[:8]
             gaussians.add_metric([short], float(st.get("gaussians", 0)))
@@ -36,7 +42,11 @@ class _SessionCollector:
                 queues.add_metric([short, q], float(n))
         for state in ("restoring", "active", "finalizing", "ready", "failed"):
             sessions.add_metric([state], float(by_state.get(state, 0)))
+        degraded.add_metric([], float(n_degraded))
+        failed.add_metric([], float(n_failed))
         yield sessions
+        yield degraded
+        yield failed
         yield gaussians
         yield keyframes
         yield queues

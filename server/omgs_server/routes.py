@@ -21,6 +21,7 @@ from .auth import require_owner
 from .errors import ApiError
 from .images import depth_png, png_bytes, unit_png
 from .session import Session
+from .store import StorageError
 
 _E = {"model": P.ErrorResponse}
 _COMMON = {401: _E, 404: _E, 409: _E, 422: _E}
@@ -109,7 +110,8 @@ async def healthz(request: Request) -> P.Health:
         v = version("omgs")
     except PackageNotFoundError:
         v = "unknown"
-    return P.Health(version=v, device=request.app.state.settings.device, sessions=_manager(request).count())
+    m = _manager(request)
+    return P.Health(version=v, device=request.app.state.settings.device, sessions=m.count(), **m.storage_health())
 
 
 @router.get("/metrics", response_class=PlainTextResponse, tags=["service"], responses={401: _E})
@@ -161,6 +163,9 @@ async def finalize(sess: Session = Depends(_session)) -> P.SessionInfo:
         raise ApiError(500, "session_failed", sess.error or "session failed")
     try:
         await asyncio.wrap_future(sess.submit(sess.finalize))
+    except StorageError as exc:
+        raise ApiError(503, "storage_error", f"finalize could not be stored ({exc}); the session is not "
+                       "finalized: retry once the server's disk takes writes", headers={"Retry-After": "30"}) from None
     except Exception as exc:
         raise ApiError(500, "session_failed", f"finalize failed: {type(exc).__name__}: {exc}") from None
     return await asyncio.to_thread(sess.info)

@@ -8,6 +8,7 @@ them. Readers (render, query, export, trajectory) run on the default thread pool
 from __future__ import annotations
 
 import gc
+import json
 import logging
 import math
 import threading
@@ -26,9 +27,10 @@ from omgs_engine.camera import Intrinsics
 from omgs_engine.config import OmgsConfig
 from omgs_engine.frame import Frame
 
+from . import faults
 from .images import ImageError, decode_rgb
 from .settings import ServerSettings
-from .store import SessionStore
+from .store import SessionStore, StorageError
 
 log = logging.getLogger("omgs.server.session")
 
@@ -58,6 +60,14 @@ def pack(msg: P.BaseModel) -> bytes:
 
 def error_answer(seq: int | None, code: str, message: str) -> Answer:
     return Answer(seq, "error", pack(P.ErrorAnswer(seq=seq, code=code, message=message)))
+
+
+def storage_error_answer(seq: int | None, exc: BaseException, received: float | None = None) -> Answer:
+    """The answer to a frame whose storing failed: not acknowledged, its seq may be sent again."""
+    ans = error_answer(seq, "storage_error", f"the server could not store this frame ({exc}); it is not "
+                       "acknowledged: send the same seq again later")
+    ans.received = received
+    return ans
 
 
 ASPECT_TOLERANCE = 0.02  # a resize that rounds one side (1296x968 -> 320x239) stays well inside
@@ -129,6 +139,18 @@ class Session:
         self._count_lock = threading.Lock()
         self.deleted = False
         self.websocket = None  # the connected stream, if any
+        # storage faults: the last write error (None: writes work), how many writes failed, the seqs answered
+        # storage_error (they may come again), whether the engine holds a frame the store lost (rebuild it)
+        self.storage_error: str | None = None
+        self.storage_failures = 0
+        self.retry_seqs: set[int] = set()
+        self._resync = False
+        self.recovery: dict[str, Any] | None = store.recovery or meta.get("last_recovery")
+        if store.recovery:
+            try:
+                store.set_meta(last_recovery=store.recovery)
+            except StorageError:
+                log.warning("session %s: could not store its recovery report", session_id)
 
     # ------------------------------------------------------------------------------------------------ worker
 
@@ -149,39 +171,83 @@ class Session:
             self._fail(f"engine could not start: {type(exc).__name__}: {exc}")
         _freeze_startup_objects()
 
-    def _restore(self) -> None:
+    def _rebuild_engine(self) -> tuple[int, int]:
+        """The engine from the store: the latest whole checkpoint, then the logged frames after it replayed.
+        Returns (frames the checkpoint covered, frames replayed)."""
         from omgs_engine.system import SlamSystem
 
+        self.system = None
+        start = 0
+        ck = self.store.latest_checkpoint(max_frames=self.frames_pushed)
+        skipped = list(getattr(self.store, "checkpoint_problems", []))
+        if ck is not None:
+            try:
+                self.system = SlamSystem.restore(ck[1], self.cfg, device=self.device)
+                start = ck[0]
+            except Exception as exc:  # the frame log is the source of truth: replay it all
+                log.exception("session %s: checkpoint %s unusable; replaying every stored frame", self.id,
+                              ck[1].name)
+                skipped.append(f"checkpoint {ck[1].name} not used: {type(exc).__name__}: {exc}")
+        if skipped:  # nothing is lost (the log holds every frame): the restore replays more of it
+            self.recovery = {**(self.recovery or {}), "checkpoints_skipped": skipped}
+        if self.system is None:
+            self.system = SlamSystem(self.cfg, device=self.device)
+        replayed = 0
+        for idx, seq, raw in self.store.frames_from(start):
+            msg = P.FrameMessage.model_validate(msgpack.unpackb(raw, raw=False))
+            frame = self._to_frame(msg, idx)
+            try:
+                self.system.push(frame)
+            except ValueError as exc:  # was accepted before; the engine state is unchanged
+                log.warning("session %s: replayed frame seq %d rejected: %s", self.id, seq, exc)
+            replayed += 1
+            faults.point("restore_replay")
+        self._checkpointed = start
+        return start, replayed
+
+    def _restore(self) -> None:
         t0 = time.monotonic()
         try:
-            start = 0
-            ck = self.store.latest_checkpoint()
-            if ck is not None:
-                try:
-                    self.system = SlamSystem.restore(ck[1], self.cfg, device=self.device)
-                    start = ck[0]
-                except Exception:  # the frame log is the source of truth: replay it all
-                    log.exception("session %s: checkpoint %s unusable; replaying every stored frame", self.id,
-                                  ck[1].name)
-            if self.system is None:
-                self.system = SlamSystem(self.cfg, device=self.device)
-            replayed = 0
-            for idx, seq, raw in self.store.frames_from(start):
-                msg = P.FrameMessage.model_validate(msgpack.unpackb(raw, raw=False))
-                frame = self._to_frame(msg, idx)
-                try:
-                    self.system.push(frame)
-                except ValueError as exc:  # was accepted before; the engine state is unchanged
-                    log.warning("session %s: replayed frame seq %d rejected: %s", self.id, seq, exc)
-                replayed += 1
-            self._checkpointed = start
+            start, replayed = self._rebuild_engine()
             self.state = "ready" if self._finalized else "active"
             log.info("session %s restored: checkpoint at frame %d, %d frames replayed in %.1fs", self.id, start,
                      replayed, time.monotonic() - t0)
+            if self.recovery:
+                log.warning("session %s: storage recovery: %s", self.id, json.dumps(self.recovery))
             _freeze_startup_objects()  # after a restart too, not only for sessions created by this process
         except Exception as exc:
             log.exception("session %s: restore failed", self.id)
             self._fail(f"restore failed: {type(exc).__name__}: {exc}")
+
+    def _storage_failed(self, seq: int | None, exc: BaseException, received: float | None,
+                        engine_has_frame: bool = False) -> Answer:
+        """Worker thread: a write failed. Nothing of the frame is stored or acknowledged; the seq may come again."""
+        log.error("session %s: storage error on seq %s: %s", self.id, seq, exc)
+        self.storage_error = str(exc)
+        self.storage_failures += 1
+        if seq is not None:
+            self.retry_seqs.add(seq)
+        if engine_has_frame:  # the engine took a frame the log does not hold: rebuild it once writes work again
+            self._resync = True
+        return storage_error_answer(seq, exc, received)
+
+    def _storage_check(self) -> None:
+        """Worker thread, while writes were failing: raise StorageError unless they work now; then bring the engine
+        back in line with the store (if it holds a frame the store lost) and clear the degraded state."""
+        self.store.probe()
+        if self._resync:
+            old = self.system
+            try:
+                if old is not None:
+                    old.close()
+            except Exception:  # noqa: BLE001 - the old engine is dropped either way
+                log.exception("session %s: engine close failed", self.id)
+            start, replayed = self._rebuild_engine()
+            self._resync = False
+            log.warning("session %s: engine rebuilt from the store after storage errors (checkpoint %d, %d frames "
+                        "replayed)", self.id, start, replayed)
+        log.warning("session %s: storage works again (%d writes had failed)", self.id, self.storage_failures)
+        self.storage_error = None
 
     def _fail(self, message: str) -> None:
         self.state, self.error = "failed", message
@@ -202,7 +268,17 @@ class Session:
         return Frame(index=index, timestamp=msg.timestamp, image=image, intrinsics=K)
 
     def process(self, seq: int, raw: bytes, received: float, msg: P.FrameMessage) -> Answer:
-        """Worker thread: validate, decode, track, store durably; the answer to send (always one)."""
+        """Worker thread: validate, decode, track, store durably; the answer to send (always one). A storage failure
+        answers ``storage_error`` (nothing kept, not acknowledged)."""
+        pushed = [False]
+        try:
+            if self.storage_error is not None or self._resync:
+                self._storage_check()
+            return self._process(seq, raw, received, msg, pushed)
+        except StorageError as exc:
+            return self._storage_failed(seq, exc, received, engine_has_frame=pushed[0])
+
+    def _process(self, seq: int, raw: bytes, received: float, msg: P.FrameMessage, pushed: list) -> Answer:
         try:
             if self.state == "failed":
                 raise FrameError("session_failed", self.error or "session failed")
@@ -215,6 +291,7 @@ class Session:
                 result = self.system.push(frame)
             except ValueError as exc:
                 raise FrameError("frame_rejected", str(exc)) from None
+            pushed[0] = True
             t_push = time.perf_counter() - t_push
             T = None if result.T_wc is None else [float(v) for v in np.asarray(result.T_wc, np.float64).reshape(-1)]
             ans = Answer(seq, "pose", pack(P.PoseAnswer(seq=seq, timestamp=msg.timestamp, T_wc=T,
@@ -241,6 +318,8 @@ class Session:
             ans.received = received
             self.store.record(seq, "error", ans.data)
             self._answered(seq, "error")
+        except StorageError:
+            raise
         except Exception as exc:  # an engine bug: answer it, keep the session
             log.exception("session %s: frame seq %d failed", self.id, seq)
             ans = error_answer(seq, "internal_error", f"{type(exc).__name__}: {exc}")
@@ -258,14 +337,20 @@ class Session:
         """Store and return an error answer for a message that consumed a new seq but is not a usable frame."""
         ans = error_answer(seq, code, message)
         ans.received = received
-        self.store.record(seq, "error", ans.data)
+        try:
+            self.store.record(seq, "error", ans.data)
+        except StorageError as exc:
+            return self._storage_failed(seq, exc, received)
         self._answered(seq, "error")
         return ans
 
     def skip(self, seq: int, reason: str, received: float) -> Answer:
         """Store and return a skipped answer (live mode)."""
         ans = Answer(seq, "skipped", pack(P.SkippedAnswer(seq=seq, reason=reason)), received)
-        self.store.record(seq, "skipped", ans.data)
+        try:
+            self.store.record(seq, "skipped", ans.data)
+        except StorageError as exc:
+            return self._storage_failed(seq, exc, received)
         self._answered(seq, "skipped")
         return ans
 
@@ -287,6 +372,11 @@ class Session:
             self.store.write_checkpoint(n, self.system.checkpoint)
             self._checkpointed = n
             log.info("session %s: checkpoint at frame %d in %.2fs", self.id, n, time.monotonic() - t0)
+        except StorageError as exc:
+            self.storage_error = str(exc)
+            self.storage_failures += 1
+            log.error("session %s: checkpoint not written (frames stay in the log; restore replays them): %s",
+                      self.id, exc)
         except Exception:
             log.exception("session %s: checkpoint failed (frames stay in the log; restore replays them)", self.id)
 
@@ -301,9 +391,17 @@ class Session:
             except Exception as exc:
                 self._fail(f"finalize failed: {type(exc).__name__}: {exc}")
                 raise
+            faults.point("finalize_finish")
+            try:
+                self.store.set_meta(state="ready")
+            except StorageError as exc:  # not finalized: the caller is told, and may finalize again
+                self.state = "active"
+                self.storage_error = str(exc)
+                self.storage_failures += 1
+                raise
             self._finalized = True
             self.state = "ready"
-            self.store.set_meta(state="ready")
+            faults.point("finalize_stored")
         self._checkpointed = -1  # a checkpoint holding the refined map (the engine is idle after finish)
         self.checkpoint(force=True)
 
@@ -342,7 +440,8 @@ class Session:
             keyframes=int(st.get("keyframes", 0)), gaussians=int(st.get("gaussians", 0)), timings_ms=timings,
             queue_depths={k: int(v) for k, v in st.get("queue_depths", {}).items()},
             worker_errors=list(st.get("worker_errors", [])), backends=dict(st.get("backends", {})),
-            text_queries=dict(st.get("text_queries", {})), error=self.error)
+            text_queries=dict(st.get("text_queries", {})), error=self.error, storage_error=self.storage_error,
+            recovery=self.recovery)
 
     def done_message(self) -> P.DoneMessage:
         i = self.info()

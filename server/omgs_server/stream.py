@@ -22,6 +22,7 @@ from fastapi import WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse
 from omgs_client import protocol as P
 
+from . import faults
 from .auth import websocket_owner
 from .errors import error_body
 from .session import Answer, Session, error_answer, pack, parse_frame
@@ -110,6 +111,7 @@ class _Connection:
                 if window:
                     self.window.release()
             if not self.closed:
+                faults.point("before_send")
                 try:
                     await self.ws.send_bytes(ans.data)
                 except Exception:
@@ -224,10 +226,12 @@ class _Connection:
             if seq is None:
                 self._queue(error_answer(None, "bad_message", f"frame without a valid seq: {problem or 'seq'}"))
                 continue
-            if seq <= sess.last_seen:
+            if seq in sess.retry_seqs and seq not in self.inflight:  # answered storage_error: it may come again
+                sess.retry_seqs.discard(seq)
+            elif seq <= sess.last_seen:
                 await self._repeat(seq)
                 continue
-            sess.last_seen = seq
+            sess.last_seen = max(sess.last_seen, seq)
             if len(data) > s.max_message_bytes:
                 self._queue_thread(sess.reject, seq, "message_too_large", f"message is {len(data)} bytes, the "
                                    f"limit is {s.max_message_bytes}", received, seq=seq)
