@@ -9,7 +9,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 from omgs_client import protocol as P
 
-from .auth import KeyRing, load_or_generate_key
+from .auth import KeyRing, install_key_redaction, load_or_generate_key
 from .errors import BodyLimit, install_error_handlers
 from .metrics import Metrics
 from .routes import router, v1
@@ -40,6 +40,7 @@ def resolve_keys(settings: ServerSettings) -> tuple[KeyRing, str | None]:
 
 def create_app(settings: ServerSettings | None = None) -> FastAPI:
     settings = settings or ServerSettings()
+    install_key_redaction()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import logging
 import os
+import re
 from pathlib import Path
 
 from fastapi import Depends, Request, WebSocket
@@ -36,6 +38,33 @@ class KeyRing:
             if hmac.compare_digest(known, d):
                 ok = d
         return ok
+
+
+_TOKEN_RE = re.compile(r"((?:[?&]token=)|(?:[Bb]earer\s+))[^&\s\"']+")
+
+
+class RedactKeys(logging.Filter):
+    """Keeps API keys out of the logs: a ``?token=KEY`` in a logged URL (uvicorn logs each WebSocket's path with its
+    query) or a ``Bearer KEY`` becomes ``[redacted]``."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        try:
+            msg = record.getMessage()
+        except Exception:  # noqa: BLE001 - a record that cannot format is left to logging's own handling
+            return True
+        if "token=" in msg or "earer" in msg:
+            clean = _TOKEN_RE.sub(r"\1[redacted]", msg)
+            if clean != msg:
+                record.msg, record.args = clean, ()
+        return True
+
+
+def install_key_redaction() -> None:
+    """Add :class:`RedactKeys` to the loggers that can see request URLs (once)."""
+    for name in ("uvicorn.error", "uvicorn.access", "uvicorn", "omgs"):
+        lg = logging.getLogger(name)
+        if not any(isinstance(f, RedactKeys) for f in lg.filters):
+            lg.addFilter(RedactKeys())
 
 
 def load_or_generate_key(data_dir: Path) -> tuple[str, bool]:
