@@ -31,8 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
 KEY = "fault-matrix-key"
 #: (crash point, the hit to die on, what the client does: stream / finalize / delete / restore)
 CASES = [
-    ("before_fsync", 5, "stream"), ("after_fsync", 5, "stream"), ("after_index", 5, "stream"),
-    ("before_send", 5, "stream"), ("set_meta", 3, "stream"), ("checkpoint_files", 1, "finalize"),
+    ("before_fsync", 9, "stream"), ("after_fsync", 9, "stream"), ("after_index", 9, "stream"),
+    ("before_send", 9, "stream"), ("set_meta", 3, "stream"), ("checkpoint_files", 1, "finalize"),
     ("checkpoint_rename", 1, "finalize"), ("finalize_finish", 1, "finalize"), ("finalize_stored", 1, "finalize"),
     ("delete_renamed", 1, "delete"), ("restore_replay", 3, "restore"),
 ]
@@ -310,7 +310,8 @@ def run_case(point: str, nth: int, action: str, engine: str, work: Path, n_frame
             if a["type"] == "pose" and a.get("T_wc") is not None:
                 T = restored.get(round(frames[s][0], 6))
                 diffs.append(float("inf") if T is None else float(np.abs(np.array(T) - np.array(a["T_wc"])).max()))
-        res["pose_max_abs_diff"] = max(diffs) if diffs else 0.0
+        res["poses_compared"] = len(diffs)
+        res["pose_max_abs_diff"] = max(diffs) if diffs else None
         # every acknowledged frame present: its seq resent gives the stored answer, identical
         _, again, _ = stream(srv, sid, frames, sorted(acked), end=False)
         res["acknowledged_resent_identical"] = {a["seq"]: a for a in again} == acked
@@ -332,7 +333,7 @@ def run_case(point: str, nth: int, action: str, engine: str, work: Path, n_frame
         deterministic = engine in ("fake", "sync")
         res["ok"] = bool(res["killed"] and res["acknowledged_resent_identical"] and res["answered_once"]
                          and res["no_frame_twice"] and lost == 0
-                         and (not deterministic or res["pose_max_abs_diff"] <= POSE_TOL)
+                         and (not deterministic or not diffs or res["pose_max_abs_diff"] <= POSE_TOL)
                          and res.get("finalized_after_restart", True))
         return res
     except Exception as exc:  # noqa: BLE001 - recorded as the case's failure
@@ -359,7 +360,8 @@ def run_matrix(engines, out: Path | None, n_frames: int = 12, points: list[str] 
                         r = run_case(point, nth, action, engine, Path(tmp), frames=frames, zygote=zygote)
                     cases.append(r)
                     print(json.dumps({k: r.get(k) for k in ("engine", "point", "ok", "acknowledged", "lost",
-                                                            "pose_max_abs_diff", "seconds", "exception")}),
+                                                            "poses_compared", "pose_max_abs_diff", "seconds",
+                                                            "exception")}),
                           flush=True)
         finally:
             zygote.close()
@@ -371,7 +373,8 @@ def run_matrix(engines, out: Path | None, n_frames: int = 12, points: list[str] 
            "totals": {"cases": len(cases), "cases_ok": sum(bool(c.get("ok")) for c in cases),
                       "faults_injected": sum(c.get("faults_injected", 0) for c in cases),
                       "frames_acknowledged": sum(c.get("acknowledged", 0) for c in cases),
-                      "frames_lost": sum(c.get("lost", 0) for c in cases)},
+                      "frames_lost": sum(c.get("lost", 0) for c in cases),
+                      "restored_poses_compared": sum(c.get("poses_compared", 0) for c in cases)},
            "cases": cases}
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -458,7 +461,7 @@ def main(argv: list[str] | None = None) -> int:
         return zygote(argv[1:])
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--engines", nargs="+", choices=ENGINES, default=list(ENGINES))
-    ap.add_argument("--frames", type=int, default=12)
+    ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--points", nargs="*", choices=[c[0] for c in CASES], help="only these crash points")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "fault_matrix.json"))
     args = ap.parse_args(argv)

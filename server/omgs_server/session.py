@@ -297,15 +297,16 @@ class Session:
             ans = Answer(seq, "pose", pack(P.PoseAnswer(seq=seq, timestamp=msg.timestamp, T_wc=T,
                                                         status=result.status.value, keyframe=result.is_keyframe)),
                          received, t_push)
-            if self.first_size is None:
-                self.first_size = (frame.intrinsics.width, frame.intrinsics.height)
+            if self.first_size is None:  # kept in memory only once stored (a storage error leaves it unset)
                 k = frame.intrinsics
-                meta = {"first_size": list(self.first_size)}
-                if self.intrinsics is None:
-                    self.intrinsics = P.Intrinsics(fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy, width=k.width,
-                                                   height=k.height)
-                    meta["intrinsics"] = self.intrinsics.model_dump()
+                first_size = (k.width, k.height)
+                meta = {"first_size": list(first_size)}
+                intrinsics = self.intrinsics
+                if intrinsics is None:
+                    intrinsics = P.Intrinsics(fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy, width=k.width, height=k.height)
+                    meta["intrinsics"] = intrinsics.model_dump()
                 self.store.set_meta(**meta)
+                self.first_size, self.intrinsics = first_size, intrinsics
             self.store.record(seq, "pose", ans.data, frame_index=self.frames_pushed, message=raw)
             self.frames_pushed += 1
             self._answered(seq, "pose")

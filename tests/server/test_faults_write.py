@@ -162,3 +162,23 @@ def test_server_opens_damaged_session_folders_and_says_what_was_found(make_clien
         nxt = unpack(ws.receive_bytes())["next_seq"]
         a = _send(ws, range(nxt, 7), img)
         assert [x["type"] for x in a] == ["pose"] * (7 - nxt)
+
+
+def test_write_error_on_the_first_frame(make_client, fake_engine):
+    """The first frame also stores the session's frame size and intrinsics: refused there, nothing of it stays."""
+    c = make_client()
+    r = c.post("/v1/sessions", json={}, headers=AUTH)  # no intrinsics: the first frame's own are stored
+    sid = r.json()["session_id"]
+    img = jpeg()
+    k = [260.0, 260.0, 159.5, 119.5]
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+        unpack(ws.receive_bytes())
+        faults.fail_writes(errno.ENOSPC)
+        ws.send_bytes(frame_msg(0, img, intrinsics=k))
+        assert unpack(ws.receive_bytes())["code"] == "storage_error"
+        assert c.get(f"/v1/sessions/{sid}", headers=AUTH).json()["intrinsics"] is None
+        faults.heal()
+        ws.send_bytes(frame_msg(0, img, intrinsics=k))
+        assert unpack(ws.receive_bytes())["type"] == "pose"
+    info = make_client().get(f"/v1/sessions/{sid}", headers=AUTH).json()
+    assert info["intrinsics"]["fx"] == 260.0 and info["next_seq"] == 1
