@@ -491,6 +491,8 @@ def run_all(out_dir: Path, dry: bool, only: list[str] | None, budget_s: float, i
                 entry.update(status="ok" if ok else ("error" if "exception" in result else "failed"), result=result)
                 if "exception" in result:
                     entry["error"] = result.get("traceback", result["exception"])[-3000:]
+                elif not ok and result.get("output_tail"):
+                    entry["error"] = result["output_tail"][-3000:]
         except subprocess.TimeoutExpired as exc:
             entry.update(status="timeout", seconds=round(time.perf_counter() - t0, 2), limit_s=limit,
                          error=((exc.stdout or b"")[-1500:].decode(errors="replace") if isinstance(exc.stdout, bytes)

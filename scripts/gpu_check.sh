@@ -42,7 +42,7 @@ T_START=$(date +%s)
 if [ "$DRY" = 1 ]; then  # the dry run never writes the recorded results: $OUT / --out, else a temporary folder
   PY="${PYTHON:-python}"
   if [ -x "$ROOT/.venv/bin/python" ] && [ -z "${PYTHON:-}" ]; then PY="$ROOT/.venv/bin/python"; fi
-  exec "$PY" scripts/gpu_check.py --dry-run ${OUT_DIR:+--out "$OUT_DIR"} "${PASS[@]}"
+  exec "$PY" scripts/gpu_check.py --dry-run ${OUT_DIR:+--out "$OUT_DIR"} ${PASS[@]+"${PASS[@]}"}
 fi
 OUT_DIR="${OUT_DIR:-$ROOT/benchmarks/results}"
 mkdir -p "$OUT_DIR"
@@ -69,8 +69,11 @@ timed() {  # timed NAME CMD...: runs CMD, records NAME_s and NAME_rc
 
 if [ "$SKIP_INSTALL" = 0 ]; then
   log "installing into $VENV"
-  if [ ! -x "$PY" ]; then
-    timed venv python3 -m venv "$VENV" || { log "venv failed"; }
+  if [ ! -x "$PY" ] && ! timed venv python3 -m venv "$VENV"; then  # no venv module: the system python (fallback)
+    log "python3 -m venv failed: installing into the system python3"
+    PY=python3
+    export PIP_BREAK_SYSTEM_PACKAGES=1
+    rec venv_fallback "system python3"
   fi
   timed pip_upgrade "$PY" -m pip install -q --upgrade pip
   timed torch "$PY" -m pip install -q "torch==2.13.0"
@@ -146,4 +149,4 @@ ELAPSED=$(( $(date +%s) - T_START ))
 BUDGET=$(( 470 - ELAPSED ))  # the steps get what the 8 minutes leave (10 s kept for writing)
 [ $BUDGET -lt 60 ] && BUDGET=60
 log "install done in ${ELAPSED}s; steps get ${BUDGET}s"
-exec "$PY" scripts/gpu_check.py --out "$OUT_DIR" --install-json "$INSTALL_JSON" --budget "$BUDGET" "${PASS[@]}"
+exec "$PY" scripts/gpu_check.py --out "$OUT_DIR" --install-json "$INSTALL_JSON" --budget "$BUDGET" ${PASS[@]+"${PASS[@]}"}

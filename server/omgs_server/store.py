@@ -308,6 +308,7 @@ class SessionStore:
         if self._problems:
             report["problems"] = list(self._problems)
             report["log_bytes_kept"] = good
+            report["time"] = time.time()  # when it was found (the report is kept with the session)
             self.recovery = report
             log.warning("store %s repaired: %s", self.dir.name, "; ".join(self._problems))
 
