@@ -1,8 +1,8 @@
 """Kill -9 at every step that writes: a real omgs-server process SIGKILLs itself at a crash point (``OMGS_FAULT``, see
 ``omgs_server.faults``), is restarted, and the history the client saw is checked.
 
-    python scripts/fault_matrix.py                      every point x {fake, real engine synchronous, asynchronous}
-    python scripts/fault_matrix.py --engines fake       the fake engine only (what tests/server/test_faults_kill.py runs)
+    python scripts/fault_matrix.py                      every point x {fake, real engine sync, async}
+    python scripts/fault_matrix.py --engines fake       the fake engine only (tests/server/test_faults_kill.py)
     python scripts/fault_matrix.py --out FILE.json      default: benchmarks/results/fault_matrix.json
 
 Per case, after the restart: every acknowledged frame is present (resending its seq gives the identical stored
@@ -249,8 +249,31 @@ def _trajectory(srv: Server, sid: str) -> dict[float, list[float]]:
     return out
 
 
+def _reference(srv: Server, frames, K: dict, cfg: dict, finalize: bool) -> dict[float, list[float]]:
+    """The trajectory of a session that got every frame without a fault (and was finalized if ``finalize``)."""
+    import httpx
+
+    r = httpx.post(srv.url + "/v1/sessions", json={"intrinsics": K, "config": cfg}, headers=srv.headers, timeout=120)
+    r.raise_for_status()
+    sid = r.json()["session_id"]
+    stream(srv, sid, frames, list(range(len(frames))), end=True)
+    if finalize:
+        httpx.post(f"{srv.url}/v1/sessions/{sid}/finalize", headers=srv.headers, timeout=600).raise_for_status()
+    traj = _trajectory(srv, sid)
+    httpx.delete(f"{srv.url}/v1/sessions/{sid}", headers=srv.headers, timeout=120)
+    return traj
+
+
+def _traj_diff(a: dict, b: dict) -> float:
+    import numpy as np
+
+    if set(a) != set(b):
+        return float("inf")
+    return max((float(np.abs(np.array(a[t]) - np.array(b[t])).max()) for t in a), default=0.0)
+
+
 def run_case(point: str, nth: int, action: str, engine: str, work: Path, n_frames: int = 12, frames=None,
-             zygote: Zygote | None = None) -> dict:
+             zygote: Zygote | None = None, refs: dict | None = None) -> dict:
     """One kill -9 case; the dict of what happened and each check (``ok`` when all hold)."""
     import httpx
     import numpy as np
@@ -263,8 +286,10 @@ def run_case(point: str, nth: int, action: str, engine: str, work: Path, n_frame
     cfg = {**CHEAP, "system": {"synchronous": engine != "async"}} if engine != "fake" else {}
     fault = f"{point}:{nth}"
     t0 = time.monotonic()
+    # the restore case: no checkpoint, so the restart replays every frame (and reaches the crash point)
+    extra = {"OMGS_CHECKPOINT_EVERY": "1000"} if action == "restore" else None
     try:
-        srv.start(fault=None if action == "restore" else fault)
+        srv.start(fault=None if action == "restore" else fault, extra=extra)
         r = httpx.post(srv.url + "/v1/sessions", json={"intrinsics": K, "config": cfg}, headers=srv.headers,
                        timeout=120)
         r.raise_for_status()
@@ -285,7 +310,7 @@ def run_case(point: str, nth: int, action: str, engine: str, work: Path, n_frame
         rc = srv.wait_dead(timeout=5 if action == "restore" else 60)
         res["killed"] = rc == -signal.SIGKILL
         if action == "restore":
-            srv.start(fault=fault)  # dies replaying the log
+            srv.start(fault=fault, extra=extra)  # dies replaying the log
             rc = srv.wait_dead(timeout=120)
             res["killed"] = rc == -signal.SIGKILL
         acked = {a["seq"]: a for a in acked_list if a.get("seq") is not None and a["type"] != "error"}
@@ -331,9 +356,20 @@ def run_case(point: str, nth: int, action: str, engine: str, work: Path, n_frame
             r = httpx.post(f"{srv.url}/v1/sessions/{sid}/finalize", headers=srv.headers, timeout=600)
             res["finalized_after_restart"] = r.status_code == 200 and r.json()["state"] == "ready"
         deterministic = engine in ("fake", "sync")
+        if deterministic:
+            # the resumed session against one that saw every frame without a fault: a deterministic engine's
+            # restored state (checkpoint + replay) must give the same trajectory
+            refs = {} if refs is None else refs
+            key = (engine, action == "finalize")
+            if key not in refs:
+                refs[key] = _reference(srv, frames, K, cfg, action == "finalize")
+            res["resumed_vs_uninterrupted_max_abs_diff"] = _traj_diff(_trajectory(srv, sid), refs[key])
+        # acknowledged poses: exact for the fake engine; the real one refines poses after answering them (bundle
+        # adjustment), so for it the check is the resumed trajectory against the uninterrupted one
         res["ok"] = bool(res["killed"] and res["acknowledged_resent_identical"] and res["answered_once"]
                          and res["no_frame_twice"] and lost == 0
-                         and (not deterministic or not diffs or res["pose_max_abs_diff"] <= POSE_TOL)
+                         and (engine != "fake" or not diffs or res["pose_max_abs_diff"] <= POSE_TOL)
+                         and (not deterministic or res["resumed_vs_uninterrupted_max_abs_diff"] <= POSE_TOL)
                          and res.get("finalized_after_restart", True))
         return res
     except Exception as exc:  # noqa: BLE001 - recorded as the case's failure
@@ -348,7 +384,7 @@ def run_case(point: str, nth: int, action: str, engine: str, work: Path, n_frame
 
 def run_matrix(engines, out: Path | None, n_frames: int = 12, points: list[str] | None = None) -> dict:
     frames = make_frames(n_frames)
-    cases = []
+    cases, refs = [], {}
     for fake in sorted({e == "fake" for e in engines}, reverse=True):
         zygote = Zygote(fake)
         try:
@@ -357,10 +393,12 @@ def run_matrix(engines, out: Path | None, n_frames: int = 12, points: list[str] 
                     if points and point not in points:
                         continue
                     with tempfile.TemporaryDirectory(prefix="omgs-fault-") as tmp:
-                        r = run_case(point, nth, action, engine, Path(tmp), frames=frames, zygote=zygote)
+                        r = run_case(point, nth, action, engine, Path(tmp), frames=frames, zygote=zygote,
+                                     refs=refs)
                     cases.append(r)
                     print(json.dumps({k: r.get(k) for k in ("engine", "point", "ok", "acknowledged", "lost",
-                                                            "poses_compared", "pose_max_abs_diff", "seconds",
+                                                            "poses_compared", "pose_max_abs_diff",
+                                                            "resumed_vs_uninterrupted_max_abs_diff", "seconds",
                                                             "exception")}),
                           flush=True)
         finally:
@@ -428,6 +466,12 @@ def zygote(argv: list[str]) -> int:
         pid = os.fork()
         if pid == 0:  # the server: its own env, output to its log, then omgs-server's main
             try:
+                try:  # Linux: die with the zygote, so no server outlives the run
+                    import ctypes
+
+                    ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+                except (OSError, AttributeError):
+                    pass
                 fd = os.open(req["log"], os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
                 os.dup2(fd, 1)
                 os.dup2(fd, 2)

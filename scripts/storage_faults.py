@@ -39,7 +39,7 @@ def build(d: Path, frames: int) -> tuple[bytes, bytes, int]:
     from omgs_server.store import SessionStore
 
     imgs = []
-    for f in render_sequence(0, frames=frames, width=160, height=120):
+    for f in render_sequence(0, frames=frames, width=80, height=60):
         ok, buf = cv2.imencode(".jpg", cv2.cvtColor(f.image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 92])
         imgs.append(buf.tobytes())
     s = SessionStore(d, fsync=False, create=True)

@@ -173,10 +173,12 @@ class Session:
 
     def _rebuild_engine(self) -> tuple[int, int]:
         """The engine from the store: the latest whole checkpoint, then the logged frames after it replayed.
-        Returns (frames the checkpoint covered, frames replayed)."""
+        Returns (frames the checkpoint covered, frames replayed); ``self._restored_final`` says whether that
+        checkpoint holds the final refinement."""
         from omgs_engine.system import SlamSystem
 
         self.system = None
+        self._restored_final = False
         start = 0
         ck = self.store.latest_checkpoint(max_frames=self.frames_pushed)
         skipped = list(getattr(self.store, "checkpoint_problems", []))
@@ -184,6 +186,7 @@ class Session:
             try:
                 self.system = SlamSystem.restore(ck[1], self.cfg, device=self.device)
                 start = ck[0]
+                self._restored_final = bool(json.loads((ck[1] / "server.json").read_text()).get("final"))
             except Exception as exc:  # the frame log is the source of truth: replay it all
                 log.exception("session %s: checkpoint %s unusable; replaying every stored frame", self.id,
                               ck[1].name)
@@ -209,6 +212,15 @@ class Session:
         t0 = time.monotonic()
         try:
             start, replayed = self._rebuild_engine()
+            if self._finalized and not self._restored_final:
+                # finalize stored 'ready' but its final checkpoint was never written (a crash in between): the
+                # refinement is run again, so a 'ready' session always holds a refined map
+                log.warning("session %s: finalized, but no checkpoint holds the final refinement: running it again",
+                            self.id)
+                self.state = "finalizing"
+                self.system.finish()
+                self._checkpointed = -1
+                self.checkpoint(force=True)
             self.state = "ready" if self._finalized else "active"
             log.info("session %s restored: checkpoint at frame %d, %d frames replayed in %.1fs", self.id, start,
                      replayed, time.monotonic() - t0)
@@ -370,7 +382,7 @@ class Session:
         n = self.frames_pushed
         t0 = time.monotonic()
         try:
-            self.store.write_checkpoint(n, self.system.checkpoint)
+            self.store.write_checkpoint(n, self.system.checkpoint, final=self._finalized)
             self._checkpointed = n
             log.info("session %s: checkpoint at frame %d in %.2fs", self.id, n, time.monotonic() - t0)
         except StorageError as exc:

@@ -402,9 +402,9 @@ class SessionStore:
     def checkpoints_dir(self) -> Path:
         return self.dir / "checkpoints"
 
-    def write_checkpoint(self, frames: int, save) -> Path:
+    def write_checkpoint(self, frames: int, save, final: bool = False) -> Path:
         """``save(tmp_dir)`` writes the engine state; the folder becomes ``ckpt-<frames>`` atomically, with a list of
-        its files (size, CRC-32) in ``server.json``."""
+        its files (size, CRC-32) in ``server.json`` (``final``: the state after the session's final refinement)."""
         faults.check_write()
         tmp = self.checkpoints_dir / f".tmp-{frames:010d}-{time.monotonic_ns()}"
         try:
@@ -418,7 +418,8 @@ class SessionStore:
                         with open(p, "rb") as f:
                             os.fsync(f.fileno())
             faults.check_write()
-            (tmp / "server.json").write_text(json.dumps({"frames": frames, "time": time.time(), "files": files}))
+            (tmp / "server.json").write_text(json.dumps({"frames": frames, "time": time.time(), "final": final,
+                                                         "files": files}))
             if self.fsync:
                 with open(tmp / "server.json", "rb") as f:
                     os.fsync(f.fileno())

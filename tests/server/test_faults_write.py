@@ -182,3 +182,31 @@ def test_write_error_on_the_first_frame(make_client, fake_engine):
         assert unpack(ws.receive_bytes())["type"] == "pose"
     info = make_client().get(f"/v1/sessions/{sid}", headers=AUTH).json()
     assert info["intrinsics"]["fx"] == 260.0 and info["next_seq"] == 1
+
+
+def test_finalized_session_without_a_final_checkpoint_is_refined_again(make_client, fake_engine):
+    """A crash between storing 'ready' and writing the final checkpoint: the restore runs the refinement again and
+    writes that checkpoint, so a 'ready' session always holds the refined map."""
+    import json
+
+    c = make_client()
+    sid = _session(c)
+    img = jpeg()
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+        unpack(ws.receive_bytes())
+        _send(ws, range(4), img)
+    assert c.post(f"/v1/sessions/{sid}/finalize", headers=AUTH).json()["state"] == "ready"
+    root = c.app.state.manager.data_dir / "sessions" / sid / "checkpoints"
+    c.__exit__(None, None, None)
+    (ck,) = root.glob("ckpt-*")
+    info = json.loads((ck / "server.json").read_text())
+    assert info["final"] is True
+    (ck / "server.json").write_text(json.dumps({**info, "final": False}))  # as if the final one was never written
+    c2 = make_client()
+    for _ in range(200):
+        state = c2.get(f"/v1/sessions/{sid}", headers=AUTH).json()["state"]
+        if state != "restoring":
+            break
+    assert state == "ready"
+    (ck,) = root.glob("ckpt-*")
+    assert json.loads((ck / "server.json").read_text())["final"] is True
