@@ -41,7 +41,7 @@ STEPS = ("cuda_tests", "gsplat_parity", "bench_render", "mast3r", "server", "run
 # seconds each step may take on the GPU machine (the whole script: 8 minutes including the install)
 STEP_LIMIT_S = {"cuda_tests": 90, "gsplat_parity": 60, "bench_render": 90, "mast3r": 60, "server": 90,
                 "run_tum": 240}
-DRY_LIMIT_S = {k: 60 for k in STEPS}
+DRY_LIMIT_S = {k: 240 for k in STEPS}  # a few seconds each on 2 idle cores; generous for a shared, loaded machine
 TUM_CANDIDATES = ("../shared/data/tum_fr1_rpy_200", "shared/data/tum_fr1_rpy_200", "/work/shared/data/tum_fr1_rpy_200")
 
 # Tolerances of the parity step. gsplat composites whole 16x16 tiles up to its own 3-sigma bound and uses fast math;
@@ -536,7 +536,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dry-run", action="store_true", help="CPU, tiny sizes: checks the plumbing")
     ap.add_argument("--only", nargs="*", choices=STEPS, help="run only these steps")
     ap.add_argument("--budget", type=float, default=None, help="seconds for all steps (default: 330 on the GPU, "
-                    "what the 8 minutes leave after the install; 300 in a dry run)")
+                    "what the 8 minutes leave after the install; 1200 in a dry run)")
     ap.add_argument("--install-json", default=None, help="the install phase's record (written by gpu_check.sh)")
     args = ap.parse_args(argv)
     if args.cmd == "step":
@@ -553,7 +553,7 @@ def main(argv: list[str] | None = None) -> int:
     install = None
     if args.install_json and Path(args.install_json).is_file():
         install = json.loads(Path(args.install_json).read_text())
-    budget = args.budget if args.budget is not None else (300.0 if args.dry_run else 330.0)
+    budget = args.budget if args.budget is not None else (1200.0 if args.dry_run else 330.0)
     out = args.out or os.environ.get("OUT") or (tempfile.mkdtemp(prefix="omgs-gpu-dry-") if args.dry_run
                                                 else str(ROOT / "benchmarks" / "results"))
     args.out = out

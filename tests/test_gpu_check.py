@@ -20,7 +20,7 @@ def test_dry_run_writes_every_step(tmp_path):
     env = {**os.environ, "PYTHON": sys.executable}
     env.pop("OUT", None)
     proc = subprocess.run(["bash", str(ROOT / "scripts" / "gpu_check.sh"), "--dry-run", "--out", str(tmp_path)],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=1300)
     path = tmp_path / "gpu_check.json"
     assert path.is_file(), proc.stdout + proc.stderr
     rec = json.loads(path.read_text())
