@@ -12,7 +12,7 @@ from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
 from omgs_client import protocol as P
 
-from .auth import KeyRing, load_or_generate_key
+from .auth import KeyRing, install_key_redaction, load_or_generate_key
 from .errors import BodyLimit, install_error_handlers
 from .events import EventHub, end_streams_on_exit_signals
 from .metrics import Metrics
@@ -45,6 +45,7 @@ def resolve_keys(settings: ServerSettings) -> tuple[KeyRing, str | None]:
 
 def create_app(settings: ServerSettings | None = None) -> FastAPI:
     settings = settings or ServerSettings()
+    install_key_redaction()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
