@@ -23,6 +23,7 @@ SERVER_EXTRA_MODULES = {
     "plyfile": "plyfile",
     "fastapi": "fastapi",
     "uvicorn": "uvicorn",
+    "fastapi-offline": "fastapi_offline",
     "prometheus-client": "prometheus_client",
     "transformers": "transformers",
     "matplotlib": "matplotlib",

@@ -50,13 +50,21 @@ def test_benchmarks_page_and_readme_status_are_current():
 
 
 def test_benchmark_results_carry_their_provenance():
+    """A result of a ``Bench`` record matches its record; every other JSON kept beside them (a script's own output:
+    ladders, fault matrices, latency runs) says at least when, on which commit and machine, and by which command."""
     bench = _load("benchmarks")
     names = {b.name for b in bench.BENCHES}
     files = sorted((REPO / "benchmarks" / "results").glob("*.json"))
     assert files, "no benchmark results committed"
     for p in files:
         rec = json.loads(p.read_text())
-        assert rec["name"] == p.stem and rec["name"] in names, p
+        if p.stem not in names:
+            prov = rec.get("provenance", rec)
+            for key in ("date", "commit", "machine", "command"):
+                assert prov.get(key), (p, key)
+            assert len(prov["commit"]) == 40, p
+            continue
+        assert rec["name"] == p.stem, p
         assert len(rec["commit"]) == 40 and isinstance(rec["dirty"], bool), p
         for key in ("cpu", "cores", "ram_gib", "python", "torch"):
             assert key in rec["machine"], (p, key)
