@@ -2,5 +2,5 @@
 # Install omgs with the server and dev extras into .venv, then run the whole test suite.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/bootstrap.sh server,dev
+bash scripts/bootstrap.sh server,dev,ray
 exec .venv/bin/python -m pytest "$@"

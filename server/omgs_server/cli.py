@@ -17,6 +17,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", choices=["cpu", "cuda", "auto"], default=None, help="engine device (default cpu)")
     p.add_argument("--data-dir", default=None, help="sessions, frames and checkpoints (default OMGS_DATA_DIR)")
     p.add_argument("--engine-config", default=None, help="YAML engine config every session starts from")
+    p.add_argument("--engine", choices=["local", "ray"], default=None, help="where session engines run: this process "
+                   "(default) or Ray actors on a cluster (docs/ray.md)")
+    p.add_argument("--ray-address", default=None, help="with --engine ray: auto, or HOST:PORT of the head (default "
+                   "OMGS_RAY_ADDRESS, else a one-node Ray instance of its own)")
     p.add_argument("--log-level", default="info")
     return p
 
@@ -32,7 +36,8 @@ def main(argv: list[str] | None = None) -> int:
     from .settings import ServerSettings
 
     overrides = {k: v for k, v in {"host": args.host, "port": args.port, "device": args.device,
-                                   "data_dir": args.data_dir, "engine_config": args.engine_config}.items()
+                                   "data_dir": args.data_dir, "engine_config": args.engine_config,
+                                   "engine": args.engine, "ray_address": args.ray_address}.items()
                  if v is not None}
     try:
         settings = ServerSettings(**overrides)
@@ -54,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     except StartupError as exc:
         print(f"omgs-server: {exc}", file=sys.stderr)
         return 2
-    if settings.device == "cuda":
+    if settings.device == "cuda" and settings.engine == "local":  # with ray, the GPUs are the workers'
         import torch
 
         if not torch.cuda.is_available():

@@ -13,6 +13,7 @@ from pydantic import ValidationError
 from omgs_engine.config import OmgsConfig, load_config
 
 from .errors import ApiError, validation_message
+from .placement import make_placement
 from .session import Session
 from .settings import ServerSettings
 from .store import SESSION_ID_RE, SessionStore, session_dir
@@ -28,6 +29,7 @@ class SessionManager:
         self.base_cfg = load_config(settings.engine_config) if settings.engine_config else OmgsConfig()
         self._sessions: dict[str, Session] = {}
         self._lock = threading.Lock()
+        self.placement = make_placement(settings)  # where engines run: this process or a Ray cluster
 
     # ------------------------------------------------------------------------------------------------ life
 
@@ -44,7 +46,8 @@ class SessionManager:
                     store.remove()
                     continue
                 cfg = session_config(self.base_cfg, meta.get("mode", "upload"), meta.get("config") or {})
-                sess = Session(d.name, meta["owner"], store, self.settings, cfg, self.settings.device, meta)
+                sess = Session(d.name, meta["owner"], store, self.settings, cfg, self.settings.device, meta,
+                               placement=self.placement)
                 self._sessions[d.name] = sess
                 sess.start(restore=True)
                 log.info("session %s found: restoring (%d answers stored)", d.name, sum(sess.counts.values()))
@@ -60,6 +63,7 @@ class SessionManager:
                 s.close()
             except Exception:
                 log.exception("session %s: close failed", s.id)
+        self.placement.close()
 
     # ------------------------------------------------------------------------------------------------ access
 
@@ -98,6 +102,7 @@ class SessionManager:
             raise ApiError(422, "invalid_config", "config: " + validation_message(exc.errors(include_url=False)))
         except ValueError as exc:
             raise ApiError(422, "invalid_config", f"config: {exc}")
+        self.placement.check(cfg, self.settings.device)  # fast: what the cluster can never (or not now) give
         sid = new_token(24)
         with self._lock:
             if len(self._sessions) >= self.settings.max_sessions:
@@ -112,7 +117,8 @@ class SessionManager:
                     "config": body.config or {}, "state": "active"}
             store.set_meta(**meta)
             store.set_meta(owner=owner)  # last: a folder without an owner is an unfinished creation
-            sess = Session(sid, owner, store, self.settings, cfg, self.settings.device, meta)
+            sess = Session(sid, owner, store, self.settings, cfg, self.settings.device, meta,
+                           placement=self.placement)
             sess.start(restore=False).result()
         except BaseException:
             with self._lock:

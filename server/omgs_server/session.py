@@ -3,6 +3,10 @@
 Every engine call that changes the session (restore, push, checkpoint, finish, close) and every durable write of a
 frame runs on the session's own worker thread, one at a time, in submission order; the event loop never blocks on
 them. Readers (render, query, export, trajectory) run on the default thread pool against the engine's snapshots.
+
+Where the engine runs is the :mod:`~.placement`'s business (this process, or a Ray actor). When the engine's process
+dies (``EngineLost``), the session makes a new engine from its last checkpoint plus the frame log, on its worker, as
+after a restart: its state is ``restoring`` meanwhile, and frames queued behind are answered in order after it.
 """
 
 from __future__ import annotations
@@ -27,10 +31,14 @@ from omgs_engine.config import OmgsConfig
 from omgs_engine.frame import Frame
 
 from .images import ImageError, decode_rgb
+from .placement import EngineLost, LocalPlacement, Placement
 from .settings import ServerSettings
 from .store import SessionStore
 
 log = logging.getLogger("omgs.server.session")
+
+#: restores tried in a row when the engine keeps dying (each one makes a new engine); then the session fails
+RESTORE_TRIES = 3
 
 
 class FrameError(Exception):
@@ -99,8 +107,9 @@ class Session:
 
     def __init__(self, session_id: str, owner: str, store: SessionStore, settings: ServerSettings,
                  cfg: OmgsConfig, device: str, meta: dict[str, Any],
-                 on_answer: Callable[[str, Answer], None] | None = None):
+                 on_answer: Callable[[str, Answer], None] | None = None, placement: Placement | None = None):
         self.id = session_id
+        self.placement: Placement = placement or LocalPlacement()
         self.owner = owner
         self.store = store
         self.settings = settings
@@ -129,6 +138,8 @@ class Session:
         self._count_lock = threading.Lock()
         self.deleted = False
         self.websocket = None  # the connected stream, if any
+        self._restore_queued = False
+        self.restores = 0  # engines made again after losing one
 
     # ------------------------------------------------------------------------------------------------ worker
 
@@ -139,32 +150,47 @@ class Session:
         """Create the engine (new session) or restore checkpoint + replay (after a restart), on the worker."""
         return self.submit(self._restore if restore else self._create)
 
-    def _create(self) -> None:
-        from omgs_engine.system import SlamSystem
+    def _new_engine(self, checkpoint=None):
+        engine = self.placement.create(self.id, self.cfg, self.device, checkpoint)
+        if hasattr(engine, "on_lost"):
+            engine.on_lost = lambda: self._engine_lost(engine)
+        return engine
 
+    def _create(self) -> None:
         try:
-            self.system = SlamSystem(self.cfg, device=self.device)
+            self.system = self._new_engine()
             self.state = "active"
         except Exception as exc:
             self._fail(f"engine could not start: {type(exc).__name__}: {exc}")
         _freeze_startup_objects()
 
     def _restore(self) -> None:
-        from omgs_engine.system import SlamSystem
+        for attempt in range(1, RESTORE_TRIES + 1):
+            try:
+                return self._restore_once()
+            except EngineLost as exc:
+                self._drop_engine()
+                log.warning("session %s: engine lost during restore (try %d of %d): %s", self.id, attempt,
+                            RESTORE_TRIES, exc.message)
+        self._fail(f"restore failed: the engine was lost {RESTORE_TRIES} times in a row")
 
+    def _restore_once(self) -> None:
         t0 = time.monotonic()
+        self.system = None
         try:
             start = 0
             ck = self.store.latest_checkpoint()
             if ck is not None:
                 try:
-                    self.system = SlamSystem.restore(ck[1], self.cfg, device=self.device)
+                    self.system = self._new_engine(ck[1])
                     start = ck[0]
+                except EngineLost:
+                    raise
                 except Exception:  # the frame log is the source of truth: replay it all
                     log.exception("session %s: checkpoint %s unusable; replaying every stored frame", self.id,
                                   ck[1].name)
             if self.system is None:
-                self.system = SlamSystem(self.cfg, device=self.device)
+                self.system = self._new_engine()
             replayed = 0
             for idx, seq, raw in self.store.frames_from(start):
                 msg = P.FrameMessage.model_validate(msgpack.unpackb(raw, raw=False))
@@ -179,12 +205,60 @@ class Session:
             log.info("session %s restored: checkpoint at frame %d, %d frames replayed in %.1fs", self.id, start,
                      replayed, time.monotonic() - t0)
             _freeze_startup_objects()  # after a restart too, not only for sessions created by this process
+        except EngineLost:
+            raise
         except Exception as exc:
             log.exception("session %s: restore failed", self.id)
             self._fail(f"restore failed: {type(exc).__name__}: {exc}")
 
     def _fail(self, message: str) -> None:
         self.state, self.error = "failed", message
+
+    def _drop_engine(self) -> None:
+        engine, self.system = self.system, None
+        if engine is not None:
+            try:
+                engine.close()
+            except Exception:
+                log.exception("session %s: closing a lost engine failed", self.id)
+
+    def _recover(self, lost) -> None:
+        """Worker thread: the engine ``lost`` died; make a new one from the checkpoint + the frame log (unless that
+        was done already: a reader and a frame can both have met the same dead engine)."""
+        self._restore_queued = False
+        if self.system is not lost or self.state == "failed" or self.deleted:
+            if self.state == "restoring" and self.system is not None:  # a reader marked it after it was done
+                self.state = "ready" if self._finalized else "active"
+            return
+        t0 = time.monotonic()
+        self.state = "restoring"
+        log.warning("session %s: engine lost; restoring it from the checkpoint and the frame log", self.id)
+        self._drop_engine()
+        self._restore()
+        self.restores += 1
+        log.info("session %s: engine restored after its loss in %.2fs (state %s)", self.id, time.monotonic() - t0,
+                 self.state)
+
+    def _engine_lost(self, engine) -> None:
+        """Any thread (a reader met a dead engine): status ``restoring`` now, the restore queued on the worker."""
+        with self._count_lock:
+            if self.system is not engine or self._restore_queued or self.state == "failed" or self.deleted:
+                return
+            self._restore_queued = True
+            self.state = "restoring"
+        self.submit(self._recover, engine)
+
+    def _engine_do(self, fn: Callable):
+        """Worker thread: ``fn(engine)``; when the engine is lost, restore it and try again on the new one."""
+        for _ in range(RESTORE_TRIES):
+            engine = self.system
+            try:
+                return fn(engine)
+            except EngineLost:
+                self._recover(engine)
+                if self.state == "failed":
+                    raise FrameError("session_failed", self.error or "session failed") from None
+        raise FrameError("session_failed", f"the engine was lost {RESTORE_TRIES} times in a row")
 
     # ------------------------------------------------------------------------------------------------ frames
 
@@ -212,7 +286,7 @@ class Session:
             frame = self._to_frame(msg, self.frames_pushed)
             t_push = time.perf_counter()
             try:
-                result = self.system.push(frame)
+                result = self._engine_do(lambda engine: engine.push(frame))
             except ValueError as exc:
                 raise FrameError("frame_rejected", str(exc)) from None
             t_push = time.perf_counter() - t_push
@@ -278,15 +352,18 @@ class Session:
         self._ckpt_queued = False
         if self.system is None or self.state == "failed" or self.deleted or self.frames_pushed == self._checkpointed:
             return
-        if not force and not self.system.wait_idle(timeout=0.0):
-            self._next_ckpt_try = self.frames_pushed + max(1, self.settings.checkpoint_every // 10)
-            return
+        engine = self.system
         n = self.frames_pushed
         t0 = time.monotonic()
         try:
-            self.store.write_checkpoint(n, self.system.checkpoint)
+            if not force and not engine.wait_idle(timeout=0.0):
+                self._next_ckpt_try = self.frames_pushed + max(1, self.settings.checkpoint_every // 10)
+                return
+            self.store.write_checkpoint(n, engine.checkpoint)
             self._checkpointed = n
             log.info("session %s: checkpoint at frame %d in %.2fs", self.id, n, time.monotonic() - t0)
+        except EngineLost:  # nothing is lost but this checkpoint: the log holds every frame
+            self._recover(engine)
         except Exception:
             log.exception("session %s: checkpoint failed (frames stay in the log; restore replays them)", self.id)
 
@@ -297,7 +374,10 @@ class Session:
         if self.state != "ready":
             self.state = "finalizing"
             try:
-                self.system.finish()
+                self._engine_do(lambda engine: engine.finish())
+            except FrameError as exc:
+                self._fail(f"finalize failed: {exc.message}")
+                raise RuntimeError(exc.message) from None
             except Exception as exc:
                 self._fail(f"finalize failed: {type(exc).__name__}: {exc}")
                 raise
@@ -328,7 +408,14 @@ class Session:
     # ------------------------------------------------------------------------------------------------ readers
 
     def engine_status(self) -> dict[str, Any]:
-        return {} if self.system is None else self.system.status()
+        engine = self.system
+        if engine is None:
+            return {}
+        try:
+            return engine.status()
+        except EngineLost:
+            self._engine_lost(engine)
+            return {}
 
     def info(self) -> P.SessionInfo:
         st = self.engine_status()

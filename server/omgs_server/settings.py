@@ -41,6 +41,16 @@ class ServerSettings(BaseSettings):
     fsync: bool = Field(True, description="fsync the frame log and SQLite on every answer (power-loss safe); "
                         "without it a process crash still loses nothing acknowledged")
 
+    engine: Literal["local", "ray"] = Field("local", description="where each session's engine runs: in this "
+                                            "process, or in a Ray actor on a cluster (docs/ray.md)")
+    ray_address: str | None = Field(None, description="engine ray: 'auto' (the cluster this machine joined), "
+                                    "HOST:PORT of the head's GCS, or none (a one-node Ray instance of its own)")
+    ray_num_cpus: float = Field(1.0, ge=0, description="engine ray: CPUs each session's actor asks for")
+    ray_num_gpus: float | None = Field(None, ge=0, description="engine ray: GPUs each session's actor asks for; "
+                                       "none: 1 when the engine needs CUDA (device cuda, gsplat renderer), else 0")
+    ray_start_timeout: float = Field(120.0, gt=0, description="engine ray: seconds for an actor to start (place, "
+                                     "import, restore) before the session creation or restore fails")
+
     def key_list(self) -> list[str]:
         return [k.strip() for k in self.api_keys.split(",") if k.strip()]
 

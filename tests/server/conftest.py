@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import cv2
 import msgpack
 import numpy as np
@@ -64,3 +66,17 @@ def make_client(tmp_path, fake_engine):
     yield make
     for c in clients:
         c.__exit__(None, None, None)
+
+
+@pytest.fixture(scope="session")
+def ray_cluster():
+    """A real one-node Ray cluster on loopback (2 CPUs, no GPU), started once for the whole run and stopped at its
+    end; yields its address (HOST:PORT) for ``omgs-server --engine ray --ray-address``. The test process stays
+    connected to it as a driver (to find and kill engine actors)."""
+    ray = pytest.importorskip("ray") if os.environ.get("CI") != "true" else __import__("ray")
+    ray.init(num_cpus=2, num_gpus=0, include_dashboard=False, _node_ip_address="127.0.0.1", namespace="omgs-tests",
+             log_to_driver=False, configure_logging=False)
+    try:
+        yield ray.get_runtime_context().gcs_address
+    finally:
+        ray.shutdown()
