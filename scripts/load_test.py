@@ -161,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--unique-frames", type=int, default=90, help="synthetic frames rendered (played ping-pong)")
     p.add_argument("--config", default=None, help="engine config overrides for each session, JSON")
     p.add_argument("--keep", action="store_true", help="do not delete the sessions at the end")
+    p.add_argument("--engine", choices=["local", "ray"], default="local", help="the started server's --engine")
+    p.add_argument("--ray-address", default=None, help="the started server's --ray-address (with --engine ray)")
     args = p.parse_args(argv)
 
     print(f"rendering {args.unique_frames} synthetic {args.width}x{args.height} frames ...", flush=True)
@@ -178,7 +180,9 @@ def main(argv: list[str] | None = None) -> int:
         cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "omgs_server.cli"]
         log = open(Path(tmp.name) / "server.log", "wb")
         proc = subprocess.Popen(cmd + ["--host", "127.0.0.1", "--port", str(port), "--device", "cpu",
-                                       "--data-dir", str(Path(tmp.name) / "data"), "--log-level", "warning"],
+                                       "--data-dir", str(Path(tmp.name) / "data"), "--log-level", "warning",
+                                       "--engine", args.engine]
+                                + (["--ray-address", args.ray_address] if args.ray_address else []),
                                 env={**os.environ, "OMGS_API_KEYS": key,
                                      "OMGS_MAX_SESSIONS": str(max(8, args.sessions))},
                                 stdout=log, stderr=subprocess.STDOUT)

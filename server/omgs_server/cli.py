@@ -59,6 +59,12 @@ def main(argv: list[str] | None = None) -> int:
     except StartupError as exc:
         print(f"omgs-server: {exc}", file=sys.stderr)
         return 2
+    if settings.engine == "ray":
+        import importlib.util
+
+        if importlib.util.find_spec("ray") is None:
+            print('omgs-server: --engine ray needs Ray: pip install "omgs[ray]"', file=sys.stderr)
+            return 2
     if settings.device == "cuda" and settings.engine == "local":  # with ray, the GPUs are the workers'
         import torch
 

@@ -21,7 +21,9 @@ from __future__ import annotations
 import logging
 import os
 import shutil
+import signal
 import tempfile
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -201,9 +203,20 @@ class RayPlacement:
             if settings.ray_address:
                 kwargs["address"] = settings.ray_address
             else:  # a Ray instance of this server's own, on this machine (one node: for trying it out)
-                kwargs["include_dashboard"] = False
+                kwargs.update(address="local", include_dashboard=False)
+            handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
             ray.init(**kwargs)
+            if threading.current_thread() is threading.main_thread():
+                # ray.init puts its own SIGTERM handler (exit at once) over the server's graceful shutdown, which
+                # closes the sessions (their engines, their stores): give the server's back
+                for sig, h in handlers.items():
+                    if h is not None:
+                        signal.signal(sig, h)
         self._actor_cls = ray.remote(EngineActor)
+        # the front's routes use the engine's error types and pose helpers (omgs_engine.system, .lie: torch):
+        # imported now, not by the first request after a start (seconds, on a busy machine)
+        import omgs_engine.lie  # noqa: F401
+        import omgs_engine.system  # noqa: F401
         total = ray.cluster_resources()
         log.info("engine placement: Ray cluster %s, resources %s", ray.get_runtime_context().gcs_address,
                  {k: v for k, v in total.items() if k in ("CPU", "GPU", "memory")})

@@ -74,7 +74,7 @@ def ray_cluster():
     end; yields its address (HOST:PORT) for ``omgs-server --engine ray --ray-address``. The test process stays
     connected to it as a driver (to find and kill engine actors)."""
     ray = pytest.importorskip("ray") if os.environ.get("CI") != "true" else __import__("ray")
-    ray.init(num_cpus=2, num_gpus=0, include_dashboard=False, _node_ip_address="127.0.0.1", namespace="omgs-tests",
+    ray.init(address="local", num_cpus=2, num_gpus=0, include_dashboard=False, _node_ip_address="127.0.0.1", namespace="omgs-tests",
              log_to_driver=False, configure_logging=False)
     try:
         yield ray.get_runtime_context().gcs_address

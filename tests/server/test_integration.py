@@ -1,11 +1,13 @@
 """Integration: a real ``omgs-server`` process (CPU mode, real SlamSystem) on a free loopback port, driven with plain
 httpx and websockets (not the SDK): stream a synthetic sequence, render, query, export, finalize, bad input, and a
-kill -9 in the middle of a stream followed by a restart and a reconnect."""
+kill -9 in the middle of a stream followed by a restart and a reconnect; each with the engine in the server process
+(``--engine local``) and in Ray actors on a loopback cluster (``--engine ray``)."""
 
 from __future__ import annotations
 
 import io
 import math
+import os
 import re
 import time
 
@@ -89,11 +91,20 @@ def _stream(srv: ServerProcess, sid: str, messages: list[tuple[int, bytes]], end
     return hello, answers, done
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
+def engine_env(request, engine: str) -> dict[str, str]:
+    """The server's environment for ``--engine local`` or ``--engine ray`` (on the test run's loopback cluster)."""
+    if engine == "local":
+        return {}
+    return {"OMGS_ENGINE": "ray", "OMGS_RAY_ADDRESS": request.getfixturevalue("ray_cluster"),
+            "OMGS_RAY_NUM_CPUS": "0.25"}
+
+
+@pytest.fixture(scope="module", params=["local", "ray"])
+def server(request, tmp_path_factory):
     d = tmp_path_factory.mktemp("omgs")
-    srv = ServerProcess(d / "data", KEY, env={"OMGS_MAX_MESSAGE_BYTES": "300000", "OMGS_MAX_IMAGE_SIDE": "1024"})
-    srv.start()
+    srv = ServerProcess(d / "data", KEY, env={"OMGS_MAX_MESSAGE_BYTES": "300000", "OMGS_MAX_IMAGE_SIDE": "1024",
+                                              **engine_env(request, request.param)})
+    srv.start(timeout=180)
     yield srv
     srv.stop()
 
@@ -221,10 +232,18 @@ def test_bad_input_keeps_the_session_alive(server, frames):
     assert r.status_code == 401 and r.json()["detail"]["code"] == "unauthorized"
 
 
-def test_kill9_restart_reconnect_nothing_acknowledged_is_lost(tmp_path, frames):
+# with --engine ray this passes too (the restarted server makes new actors: 110 s on the 2-core CI machine), so it is
+# left to OMGS_RAY_RESTART_TEST=1 to keep CI short; the engine's own loss under ray is tests/server/test_ray.py's
+_RAY_RESTART = pytest.mark.skipif(os.environ.get("OMGS_RAY_RESTART_TEST") != "1",
+                                  reason="server restart with --engine ray: set OMGS_RAY_RESTART_TEST=1 (~2 min)")
+
+
+@pytest.mark.parametrize("engine", ["local", pytest.param("ray", marks=_RAY_RESTART)])
+def test_kill9_restart_reconnect_nothing_acknowledged_is_lost(request, engine, tmp_path, frames):
     seq_frames, K = frames
-    srv = ServerProcess(tmp_path / "data", KEY, env={"OMGS_CHECKPOINT_EVERY": "8", "OMGS_UPLOAD_WINDOW": "4"})
-    srv.start()
+    srv = ServerProcess(tmp_path / "data", KEY, env={"OMGS_CHECKPOINT_EVERY": "8", "OMGS_UPLOAD_WINDOW": "4",
+                                                     **engine_env(request, engine)})
+    srv.start(timeout=180)
     try:
         # synchronous mapping: the engine is idle between frames, so checkpoints are not postponed and the restore
         # below really is "last checkpoint + replay of the frames after it"
@@ -233,7 +252,7 @@ def test_kill9_restart_reconnect_nothing_acknowledged_is_lost(tmp_path, frames):
         _, acked, _ = _stream(srv, sid, msgs, stop_after=18, on_stop=srv.kill9)
         assert srv.proc is None and [a["seq"] for a in acked] == list(range(18))
 
-        srv.start()  # same data dir, same port
+        srv.start(timeout=180)  # same data dir, same port
         listed = httpx.get(srv.url + "/v1/sessions", headers=srv.headers).json()["sessions"]
         assert [s["session_id"] for s in listed] == [sid]
         info = listed[0]

@@ -20,9 +20,10 @@ import pytest
 from websockets.sync.client import connect
 
 from .live_server import ServerProcess
-from .test_integration import CHEAP, KEY, N, _create, _msg, frames  # noqa: F401  (frames: a fixture)
+from .test_integration import CHEAP, KEY, _create, _msg, frames  # noqa: F401  (frames: a fixture)
 
 SYNC = {**CHEAP, "system": {"synchronous": True}}  # deterministic: a restored engine answers as the first did
+N = 20  # frames of the synthetic sequence streamed here (checkpoints every 8: a kill lands after one)
 
 
 @pytest.fixture(scope="module")
@@ -34,6 +35,10 @@ def ray_server(tmp_path_factory, ray_cluster):
     srv.start(timeout=180)
     yield srv
     srv.stop()
+
+
+def full_log(srv: ServerProcess) -> str:
+    return srv.log_path.read_text(errors="replace")
 
 
 def engine_actor(sid: str):
@@ -88,7 +93,7 @@ def check_trajectory(srv: ServerProcess, sid: str, answers: list[dict]) -> None:
 
 def test_two_sessions_on_two_actors_one_killed_mid_stream(ray_server, frames):  # noqa: F811
     seq_frames, K = frames
-    msgs = [_msg(i, ts, img) for i, (ts, img) in enumerate(seq_frames)]
+    msgs = [_msg(i, ts, img) for i, (ts, img) in enumerate(seq_frames[:N])]
     a, b = _create(ray_server, K, config=SYNC), _create(ray_server, K, config=SYNC)
     (actor_a, pid_a), (_, pid_b) = engine_actor(a), engine_actor(b)
     assert pid_a != pid_b, "each session has its own actor"
@@ -98,7 +103,7 @@ def test_two_sessions_on_two_actors_one_killed_mid_stream(ray_server, frames):  
     killed = threading.Event()
 
     def kill_a(n: int) -> None:
-        if n == 12 and not killed.is_set():
+        if n == 10 and not killed.is_set():
             ray.kill(actor_a, no_restart=True)
             killed.set()
 
@@ -128,27 +133,27 @@ def test_two_sessions_on_two_actors_one_killed_mid_stream(ray_server, frames):  
     check_trajectory(ray_server, a, out[a])
     _, pid_new = engine_actor(a)
     assert pid_new not in (pid_a, pid_b), "a new actor holds the restored engine"
-    assert re.search(r"session %s: engine restored after its loss" % a, ray_server.log())
+    assert f"session {a}: engine restored after its loss" in full_log(ray_server)
 
     # resending acknowledged seqs gives the stored answers, identical
-    again = stream(ray_server, a, msgs[:12])
-    assert again == out[a][:12]
+    again = stream(ray_server, a, msgs[:10])
+    assert again == out[a][:10]
     for sid in (a, b):
         assert httpx.delete(f"{ray_server.url}/v1/sessions/{sid}", headers=ray_server.headers).status_code == 204
 
 
 def test_worker_process_sigkill_mid_stream_then_status_restoring(ray_server, frames):  # noqa: F811
     seq_frames, K = frames
-    msgs = [_msg(i, ts, img) for i, (ts, img) in enumerate(seq_frames)]
+    msgs = [_msg(i, ts, img) for i, (ts, img) in enumerate(seq_frames[:N])]
     sid = _create(ray_server, K, config=SYNC)
     _, pid = engine_actor(sid)
 
     def kill(n: int) -> None:
-        if n == 10:
+        if n == 6:
             os.kill(pid, signal.SIGKILL)
 
-    answers = stream(ray_server, sid, msgs[:20], kill)
-    assert [m["seq"] for m in answers] == list(range(20)) and all(m["type"] == "pose" for m in answers)
+    answers = stream(ray_server, sid, msgs[:12], kill)
+    assert [m["seq"] for m in answers] == list(range(12)) and all(m["type"] == "pose" for m in answers)
     check_trajectory(ray_server, sid, answers)
 
     # an idle session whose worker dies: the next status says restoring, then it is active again and goes on
@@ -163,11 +168,12 @@ def test_worker_process_sigkill_mid_stream_then_status_restoring(ray_server, fra
             break
         time.sleep(0.1)
     assert "restoring" in states and states[-1] == "active", states
-    rest = stream(ray_server, sid, msgs[20:])
-    assert [m["seq"] for m in rest] == list(range(20, N)) and all(m["type"] == "pose" for m in rest)
+    rest = stream(ray_server, sid, msgs[12:])
+    assert [m["seq"] for m in rest] == list(range(12, N)) and all(m["type"] == "pose" for m in rest)
     check_trajectory(ray_server, sid, answers + rest)
     info = httpx.get(url, headers=ray_server.headers).json()
     assert info["frames_received"] == N and info["next_seq"] == N
+    assert len(re.findall(f"session {sid}: engine restored after its loss", full_log(ray_server))) == 2
     assert httpx.delete(url, headers=ray_server.headers).status_code == 204
 
 
