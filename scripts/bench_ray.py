@@ -39,7 +39,7 @@ def load_test(engine: str, address: str, *args: str) -> dict:
         cmd += ["--ray-address", address]
     env = {**os.environ, "OMGS_RAY_NUM_CPUS": "0.1"}  # sessions share the 2 cores in both engines alike
     t0 = time.monotonic()
-    out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900).stdout
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900, check=False).stdout
     res: dict = {"command": " ".join(["scripts/load_test.py", "--engine", engine, *args]), "wall_s": None}
     res["wall_s"] = round(time.monotonic() - t0, 1)
     if m := re.search(r"frames sent (\d+)\s+poses (\d+)\s+skipped (\d+)\s+errors (\d+)", out):
@@ -126,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     ray.init(address="local", num_cpus=2, num_gpus=0, include_dashboard=False, _node_ip_address="127.0.0.1",
              namespace="omgs-bench", log_to_driver=False)
     address = ray.get_runtime_context().gcs_address
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=REPO).stdout.strip()
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=REPO,
+                            check=False).stdout.strip()
     res: dict = {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "commit": commit,
                  "machine": {"node": platform.node(), "cpus": os.cpu_count(), "python": platform.python_version(),
                              "ray": ray.__version__, "shared": "yes: other jobs ran on the same 2 cores"},

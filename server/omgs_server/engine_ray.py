@@ -18,6 +18,7 @@ decoded ``Frame``.
 
 from __future__ import annotations
 
+import importlib
 import logging
 import os
 import shutil
@@ -89,6 +90,11 @@ class EngineActor:
 
     def call(self, name: str, *args, **kwargs):
         return getattr(self.system, name)(*args, **kwargs)
+
+    def describe(self, name: str) -> tuple[str, Any]:
+        """("method", None) or ("value", the attribute's value now): for the front's handle."""
+        value = getattr(self.system, name)
+        return ("method", None) if callable(value) else ("value", value)
 
     def push(self, frame) -> PushResult:
         r = self.system.push(frame)
@@ -164,14 +170,21 @@ class RemoteEngine:
         Path(path).write_bytes(self._get(self.actor.export_ply.remote()))
 
     def __getattr__(self, name: str):
-        if name.startswith("_"):
+        """Any other attribute of the engine: a method (remembered) or a property's value now."""
+        if name.startswith("_") or name in ("actor", "on_lost", "lost", "pid", "node"):
             raise AttributeError(name)
-        return lambda *args, **kwargs: self._call(name, *args, **kwargs)
+        kind, value = self._get(self.actor.describe.remote(name))  # the engine's AttributeError comes back as is
+        if kind == "value":
+            return value
+
+        def method(*args, **kwargs):
+            return self._call(name, *args, **kwargs)
+
+        self.__dict__[name] = method
+        return method
 
     def close(self) -> None:
         """Stop the engine's threads, then end the actor (its resources go back to the cluster)."""
-        import ray
-
         try:
             if not self.lost:
                 self._get(self.actor.call.remote("close"), timeout=60)
@@ -185,8 +198,8 @@ class RemoteEngine:
 
         try:
             ray.kill(self.actor, no_restart=True)
-        except Exception:
-            pass
+        except Exception as exc:  # already gone
+            log.debug("engine actor kill: %s", exc)
 
 
 class RayPlacement:
@@ -215,8 +228,8 @@ class RayPlacement:
         self._actor_cls = ray.remote(EngineActor)
         # the front's routes use the engine's error types and pose helpers (omgs_engine.system, .lie: torch):
         # imported now, not by the first request after a start (seconds, on a busy machine)
-        import omgs_engine.lie  # noqa: F401
-        import omgs_engine.system  # noqa: F401
+        for module in ("omgs_engine.lie", "omgs_engine.system"):
+            importlib.import_module(module)
         total = ray.cluster_resources()
         log.info("engine placement: Ray cluster %s, resources %s", ray.get_runtime_context().gcs_address,
                  {k: v for k, v in total.items() if k in ("CPU", "GPU", "memory")})

@@ -374,7 +374,7 @@ class Session:
         if self.state != "ready":
             self.state = "finalizing"
             try:
-                self._engine_do(lambda engine: engine.finish())
+                self._engine_do(self._finish)
             except FrameError as exc:
                 self._fail(f"finalize failed: {exc.message}")
                 raise RuntimeError(exc.message) from None
@@ -386,6 +386,10 @@ class Session:
             self.store.set_meta(state="ready")
         self._checkpointed = -1  # a checkpoint holding the refined map (the engine is idle after finish)
         self.checkpoint(force=True)
+
+    def _finish(self, engine) -> None:
+        self.state = "finalizing"  # again, after a restore of a lost engine
+        engine.finish()
 
     def close(self, remove: bool = False) -> None:
         """Stop the engine threads and close the store (on the worker, after queued work)."""
