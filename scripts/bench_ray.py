@@ -33,14 +33,20 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 
+RAY_NUM_CPUS = "0.1"  # what each actor reserves: sessions share the 2 cores, in both engines alike (--ray-num-cpus)
+SIZE: list[str] = []  # --width / --height given to load_test
+
+
 def load_test(engine: str, address: str, *args: str) -> dict:
+    args = (*args, *SIZE)
     cmd = [sys.executable, str(REPO / "scripts" / "load_test.py"), "--engine", engine, *args]
     if engine == "ray":
         cmd += ["--ray-address", address]
-    env = {**os.environ, "OMGS_RAY_NUM_CPUS": "0.1"}  # sessions share the 2 cores in both engines alike
+    env = {**os.environ, "OMGS_RAY_NUM_CPUS": RAY_NUM_CPUS}
     t0 = time.monotonic()
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900, check=False).stdout
-    res: dict = {"command": " ".join(["scripts/load_test.py", "--engine", engine, *args]), "wall_s": None}
+    res: dict = {"command": " ".join(["scripts/load_test.py", "--engine", engine, *args]), "wall_s": None,
+                 "OMGS_RAY_NUM_CPUS": RAY_NUM_CPUS if engine == "ray" else None}
     res["wall_s"] = round(time.monotonic() - t0, 1)
     if m := re.search(r"frames sent (\d+)\s+poses (\d+)\s+skipped (\d+)\s+errors (\d+)", out):
         res.update(sent=int(m[1]), poses=int(m[2]), skipped=int(m[3]), errors=int(m[4]))
@@ -118,7 +124,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint-every", type=int, default=20)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--skip", default="", help="comma-separated parts to skip: latency, recovery, capacity")
+    p.add_argument("--ray-num-cpus", default=RAY_NUM_CPUS, help="OMGS_RAY_NUM_CPUS of the ray runs (Ray gives an "
+                   "actor as many OpenMP threads as the CPUs it reserves, at least one)")
+    p.add_argument("--width", type=int, default=None, help="frame size of the load_test runs (its default: 320)")
+    p.add_argument("--height", type=int, default=None)
     args = p.parse_args(argv)
+    global RAY_NUM_CPUS
+    RAY_NUM_CPUS = str(args.ray_num_cpus)
+    if args.width:
+        SIZE.extend(["--width", str(args.width), "--height", str(args.height or args.width * 3 // 4)])
     import ray
 
     skip = set(filter(None, args.skip.split(",")))
