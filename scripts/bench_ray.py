@@ -111,6 +111,23 @@ def recovery(address: str, frames: int, before_kill: int, checkpoint_every: int,
             httpx.delete(f"{srv.url}/v1/sessions/{sid}", headers=srv.headers, timeout=120)
     finally:
         srv.stop()
+    # the server's own account of each restore: new actor placed and started, then checkpoint + replay
+    text = srv.log_path.read_text(errors="replace")
+    stamp = r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d+)"
+    lost = re.findall(stamp + r" WARNING omgs.server.session: session (\S+): engine lost", text)
+    for o, (t_lost, sid) in zip(out, lost):
+        def ts(v):
+            return datetime.strptime(v, "%Y-%m-%d %H:%M:%S,%f").timestamp()
+        started = [t for t, s in re.findall(stamp + r" INFO omgs.server.ray: session (\S+): engine actor", text)
+                   if s == sid.rstrip(":") and ts(t) > ts(t_lost)]
+        m = re.search(r"session %s restored: checkpoint at frame \d+, \d+ frames replayed in ([\d.]+)s"
+                      % re.escape(sid.rstrip(":")), text)
+        if started:
+            o["server_actor_start_s"] = round(ts(started[0]) - ts(t_lost), 2)
+        if m:
+            o["server_restore_s"] = float(m[1])  # actor start + checkpoint load + replay of the logged frames
+            if started:
+                o["server_replay_s"] = round(o["server_restore_s"] - o["server_actor_start_s"], 2)
     times = sorted(o["kill_to_answer_s"] for o in out)
     return {"runs": out, "median_kill_to_answer_s": times[len(times) // 2]}
 
