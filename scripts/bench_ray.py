@@ -133,6 +133,7 @@ def recovery(address: str, frames: int, before_kill: int, checkpoint_every: int,
 
 
 def main(argv: list[str] | None = None) -> int:
+    global RAY_NUM_CPUS
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--out", required=True)
     p.add_argument("--seconds", type=float, default=15.0, help="each load_test run")
@@ -146,7 +147,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--width", type=int, default=None, help="frame size of the load_test runs (its default: 320)")
     p.add_argument("--height", type=int, default=None)
     args = p.parse_args(argv)
-    global RAY_NUM_CPUS
     RAY_NUM_CPUS = str(args.ray_num_cpus)
     if args.width:
         SIZE.extend(["--width", str(args.width), "--height", str(args.height or args.width * 3 // 4)])
