@@ -146,6 +146,8 @@ def main(argv: list[str] | None = None) -> int:
                    "actor as many OpenMP threads as the CPUs it reserves, at least one)")
     p.add_argument("--width", type=int, default=None, help="frame size of the load_test runs (its default: 320)")
     p.add_argument("--height", type=int, default=None)
+    p.add_argument("--all-sessions", action="store_true", help="capacity: run every K up to --max-sessions, also "
+                   "past the first p99 over 100 ms (to see how latency grows)")
     args = p.parse_args(argv)
     RAY_NUM_CPUS = str(args.ray_num_cpus)
     if args.width:
@@ -188,9 +190,13 @@ def main(argv: list[str] | None = None) -> int:
                     runs.append({"sessions": k, **{f: r.get(f) for f in ("p50_ms", "p99_ms", "poses", "skipped",
                                                                          "errors", "command")}})
                     print(e, runs[-1], flush=True)
-                    if (r.get("p99_ms") or 1e9) > 100.0:
+                    if (r.get("p99_ms") or 1e9) > 100.0 and not args.all_sessions:
                         break
-                held = max([x["sessions"] for x in runs if (x["p99_ms"] or 1e9) <= 100.0], default=0)
+                held = 0
+                for x in runs:  # the largest K with every K' <= K under 100 ms
+                    if (x["p99_ms"] or 1e9) > 100.0:
+                        break
+                    held = x["sessions"]
                 cap[e] = {"sessions_held_p99_under_100ms": held, "runs": runs}
             res["capacity_live_10fps"] = cap
     finally:
