@@ -18,6 +18,7 @@ decoded ``Frame``.
 
 from __future__ import annotations
 
+import gc
 import importlib
 import logging
 import os
@@ -82,6 +83,9 @@ class EngineActor:
             with tempfile.TemporaryDirectory(prefix="omgs-restore-") as tmp:
                 _write_folder(Path(tmp), checkpoint)
                 self.system = SlamSystem.restore(tmp, config, device=device)
+        # as the server does for its own engines (session.py): the engine's modules out of the cyclic collector's
+        # reach, or its full collections stop the tracking thread for 100-230 ms
+        gc.freeze()
 
     def ready(self) -> dict[str, Any]:
         import socket
