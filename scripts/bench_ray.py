@@ -1,5 +1,6 @@
 """Measure ``--engine ray`` against ``--engine local`` on this machine, in one run; writes JSON.
 
+0. The bare actor hop: a call carrying one decoded frame to an actor that does nothing with it.
 1. Pose latency p50 / p99 (live, 10 fps) and throughput (upload: poses per second) of one session, each engine
    (``scripts/load_test.py --engine ...``, against a one-node Ray cluster on loopback that this script starts).
 2. Time from an engine actor's death (``ray.kill``) to the session answering frames again: a session streams
@@ -132,6 +133,30 @@ def recovery(address: str, frames: int, before_kill: int, checkpoint_every: int,
     return {"runs": out, "median_kill_to_answer_s": times[len(times) // 2]}
 
 
+def actor_hop(n: int = 300) -> dict:
+    """The bare cost of the actor hop: a call carrying a 320x240 RGB frame (as the front sends each decoded frame) to
+    an actor method that does nothing but answer a small result, p50 / p99 over ``n`` calls."""
+    import numpy as np
+    import ray
+
+    @ray.remote(num_cpus=0.1)
+    class Echo:
+        def push(self, image):
+            return image.shape
+
+    a = Echo.remote()
+    img = np.zeros((240, 320, 3), np.uint8)
+    ray.get(a.push.remote(img))
+    ms = []
+    for _ in range(n):
+        t = time.perf_counter()
+        ray.get(a.push.remote(img))
+        ms.append(1000 * (time.perf_counter() - t))
+    ray.kill(a)
+    q = np.percentile(ms, [50, 99])
+    return {"calls": n, "frame_bytes": img.nbytes, "p50_ms": round(float(q[0]), 2), "p99_ms": round(float(q[1]), 2)}
+
+
 def main(argv: list[str] | None = None) -> int:
     global RAY_NUM_CPUS
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -141,7 +166,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--before-kill", type=int, default=30)
     p.add_argument("--checkpoint-every", type=int, default=20)
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--skip", default="", help="comma-separated parts to skip: latency, recovery, capacity")
+    p.add_argument("--skip", default="", help="comma-separated parts to skip: hop, latency, recovery, "
+                   "capacity")
     p.add_argument("--ray-num-cpus", default=RAY_NUM_CPUS, help="OMGS_RAY_NUM_CPUS of the ray runs (Ray gives an "
                    "actor as many OpenMP threads as the CPUs it reserves, at least one)")
     p.add_argument("--width", type=int, default=None, help="frame size of the load_test runs (its default: 320)")
@@ -168,6 +194,9 @@ def main(argv: list[str] | None = None) -> int:
                  "load_average_before": [round(v, 1) for v in load_before]}
     try:
         sec = str(args.seconds)
+        if "hop" not in skip:
+            res["actor_hop"] = actor_hop()
+            print("actor hop", res["actor_hop"], flush=True)
         if "latency" not in skip:
             res["latency_live_10fps"] = {e: load_test(e, address, "--sessions", "1", "--seconds", sec, "--fps", "10",
                                                       "--mode", "live") for e in ("local", "ray")}
