@@ -289,6 +289,8 @@ def main(argv: list[str] | None = None) -> int:
                    "machine, command) to this file; with no file, print the first run's figures as one JSON object, "
                    "the last line (what scripts/benchmarks.py reads)")
     p.add_argument("--machine-note", default="", help="free text about the machine, kept in the JSON")
+    p.add_argument("--engine", choices=["local", "ray"], default="local", help="the started server's --engine")
+    p.add_argument("--ray-address", default=None, help="the started server's --ray-address (with --engine ray)")
     args = p.parse_args(argv)
 
     print(f"rendering {args.unique_frames} synthetic {args.width}x{args.height} frames ...", flush=True)
@@ -306,7 +308,9 @@ def main(argv: list[str] | None = None) -> int:
         cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "omgs_server.cli"]
         log = open(Path(tmp.name) / "server.log", "wb")
         proc = subprocess.Popen(cmd + ["--host", "127.0.0.1", "--port", str(port), "--device", "cpu",
-                                       "--data-dir", str(Path(tmp.name) / "data"), "--log-level", "warning"],
+                                       "--data-dir", str(Path(tmp.name) / "data"), "--log-level", "warning",
+                                       "--engine", args.engine]
+                                + (["--ray-address", args.ray_address] if args.ray_address else []),
                                 env={**os.environ, "OMGS_API_KEYS": key,
                                      "OMGS_MAX_SESSIONS": str(max(8, args.sessions))},
                                 stdout=log, stderr=subprocess.STDOUT)

@@ -15,6 +15,7 @@ from omgs_engine.config import OmgsConfig, load_config
 
 from . import faults
 from .errors import ApiError, validation_message
+from .placement import make_placement
 from .session import Session
 from .settings import ServerSettings
 from .store import DELETED_PREFIX, SESSION_ID_RE, SessionStore, StorageError, session_dir
@@ -31,6 +32,7 @@ class SessionManager:
         self._sessions: dict[str, Session] = {}
         self._lock = threading.Lock()
         self.on_answer = None  # called on a session's worker thread with (session id, Answer) after each pose
+        self.placement = make_placement(settings)  # where engines run: this process or a Ray cluster
 
     # ------------------------------------------------------------------------------------------------ life
 
@@ -57,7 +59,7 @@ class SessionManager:
                     continue
                 cfg = session_config(self.base_cfg, meta.get("mode", "upload"), meta.get("config") or {})
                 sess = Session(d.name, meta["owner"], store, self.settings, cfg, self.settings.device, meta,
-                               on_answer=self.on_answer)
+                               on_answer=self.on_answer, placement=self.placement)
                 self._sessions[d.name] = sess
                 sess.start(restore=True)
                 log.info("session %s found: restoring (%d answers stored)", d.name, sum(sess.counts.values()))
@@ -73,6 +75,7 @@ class SessionManager:
                 s.close()
             except Exception:
                 log.exception("session %s: close failed", s.id)
+        self.placement.close()
 
     # ------------------------------------------------------------------------------------------------ access
 
@@ -111,6 +114,7 @@ class SessionManager:
             raise ApiError(422, "invalid_config", "config: " + validation_message(exc.errors(include_url=False)))
         except ValueError as exc:
             raise ApiError(422, "invalid_config", f"config: {exc}")
+        self.placement.check(cfg, self.settings.device)  # fast: what the cluster can never (or not now) give
         sid = new_token(24)
         with self._lock:
             if len(self._sessions) >= self.settings.max_sessions:
@@ -138,7 +142,7 @@ class SessionManager:
                 raise ApiError(503, "storage_error", f"the session could not be stored ({exc}): the server's data "
                                "directory takes no writes; retry later", headers={"Retry-After": "30"}) from None
             sess = Session(sid, owner, store, self.settings, cfg, self.settings.device, meta,
-                           on_answer=self.on_answer)
+                           on_answer=self.on_answer, placement=self.placement)
             sess.start(restore=False).result()
         except BaseException:
             with self._lock:
