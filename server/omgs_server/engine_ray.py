@@ -26,7 +26,7 @@ import shutil
 import signal
 import tempfile
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +59,10 @@ def _write_folder(d: Path, files: dict[str, bytes]) -> None:
         p.write_bytes(data)
 
 
+# the keys of TrackResult.info that the front puts into a pose answer
+ANSWER_INFO = ("provisional", "pose_source", "device_pose", "device_pose_reason")
+
+
 @dataclass
 class PushResult:
     """What the front needs of a ``TrackResult`` (which holds the new keyframe, with its locks: not sent back)."""
@@ -68,6 +72,7 @@ class PushResult:
     T_wc: np.ndarray | None
     status: Any  # TrackStatus
     is_keyframe: bool
+    info: dict = field(default_factory=dict)  # provisional flag, pose source, device prior verdict (picklable)
 
 
 class EngineActor:
@@ -102,7 +107,8 @@ class EngineActor:
 
     def push(self, frame) -> PushResult:
         r = self.system.push(frame)
-        return PushResult(r.index, r.timestamp, r.T_wc, r.status, r.is_keyframe)
+        info = {k: r.info[k] for k in ANSWER_INFO if k in r.info}  # not the keyframes (locks: not picklable)
+        return PushResult(r.index, r.timestamp, r.T_wc, r.status, r.is_keyframe, info)
 
     def checkpoint(self) -> dict[str, bytes]:
         tmp = Path(tempfile.mkdtemp(prefix="omgs-ckpt-"))

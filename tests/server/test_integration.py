@@ -279,8 +279,8 @@ def test_kill9_restart_reconnect_nothing_acknowledged_is_lost(request, engine, t
         # replayed ones are tracked again from the same state
         restored = _tum_poses(httpx.get(f"{srv.url}/v1/sessions/{sid}/trajectory", headers=srv.headers).text)
         errs = []
-        for a in acked:
-            if a["type"] == "pose" and a["T_wc"] is not None:
+        for a in acked:  # provisional poses (rotation-only, while initialising) are refined later, not restored as sent
+            if a["type"] == "pose" and a["T_wc"] is not None and not a.get("provisional"):
                 T_ack = np.asarray(a["T_wc"], dtype=np.float64).reshape(4, 4)
                 ts = min(restored, key=lambda t: abs(t - a["timestamp"]))
                 assert abs(ts - a["timestamp"]) < 1e-4, (a["seq"], a["timestamp"])
