@@ -11,7 +11,7 @@ import pytest
 
 KEY = "test-key-1"
 OTHER_KEY = "test-key-2"
-AUTH = {"Authorization": f"Bearer {KEY}"}
+AUTH = {"Authorization": f"Bearer {KEY}"}  # pass dict(AUTH) to TestClient.websocket_connect: it adds its own headers
 K320 = {"fx": 260.0, "fy": 260.0, "cx": 159.5, "cy": 119.5, "width": 320, "height": 240}
 
 

@@ -111,7 +111,7 @@ def test_stream_answers_bad_device_poses_with_the_reason_and_tracks_every_frame(
     scaled[0] = 3.0
     poses = {0: _pose((0, 0, 0.0)), 1: _pose((0, 0, 0.01)), 2: [math.nan] * 16, 3: scaled, 4: _pose((0, 0, 5.0)),
              5: _pose((0, 0, 0.03))}
-    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
         assert unpack(ws.receive_bytes())["type"] == "hello"
         for seq in range(6):
             ws.send_bytes(frame_msg(seq, img, device_pose=poses[seq]))

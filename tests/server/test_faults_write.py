@@ -51,7 +51,7 @@ def test_write_errors_answer_storage_error_and_recover(make_client, fake_engine,
     c = make_client()
     sid = _session(c)
     img = jpeg()
-    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
         unpack(ws.receive_bytes())
         ok = _send(ws, range(5), img)
         assert [a["type"] for a in ok] == ["pose"] * 5
@@ -89,7 +89,7 @@ def test_write_errors_in_live_mode(make_client, fake_engine):
     c = make_client()
     sid = _session(c, mode="live")
     img = jpeg()
-    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
         unpack(ws.receive_bytes())
         ws.send_bytes(frame_msg(0, img))
         assert unpack(ws.receive_bytes())["type"] == "pose"
@@ -109,7 +109,7 @@ def test_server_opens_damaged_session_folders_and_says_what_was_found(make_clien
     img = jpeg()
     sids = [_session(c) for _ in range(4)]
     for sid in sids:
-        with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+        with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
             unpack(ws.receive_bytes())
             assert [a["type"] for a in _send(ws, range(7), img)] == ["pose"] * 7
             ws.send_bytes(END)
@@ -152,13 +152,13 @@ def test_server_opens_damaged_session_folders_and_says_what_was_found(make_clien
     assert k["next_seq"] == 7 and "fake.json is missing" in k["recovery"]["checkpoints_skipped"][0]
     assert all(i["state"] == "ready" or i["state"] == "active" for i in infos.values())
     # every acknowledged answer of the intact sessions is resent as stored
-    with c2.websocket_connect(f"/v1/sessions/{sids[2]}/stream", headers=AUTH) as ws:
+    with c2.websocket_connect(f"/v1/sessions/{sids[2]}/stream", headers=dict(AUTH)) as ws:
         assert unpack(ws.receive_bytes())["next_seq"] == 7
         ws.send_bytes(frame_msg(3, img))
         a = unpack(ws.receive_bytes())
         assert a["type"] == "pose" and a["seq"] == 3 and a["T_wc"][3] == pytest.approx(0.03)
     # the flipped session continues from its last good seq
-    with c2.websocket_connect(f"/v1/sessions/{sids[1]}/stream", headers=AUTH) as ws:
+    with c2.websocket_connect(f"/v1/sessions/{sids[1]}/stream", headers=dict(AUTH)) as ws:
         nxt = unpack(ws.receive_bytes())["next_seq"]
         a = _send(ws, range(nxt, 7), img)
         assert [x["type"] for x in a] == ["pose"] * (7 - nxt)
@@ -171,7 +171,7 @@ def test_write_error_on_the_first_frame(make_client, fake_engine):
     sid = r.json()["session_id"]
     img = jpeg()
     k = [260.0, 260.0, 159.5, 119.5]
-    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
         unpack(ws.receive_bytes())
         faults.fail_writes(errno.ENOSPC)
         ws.send_bytes(frame_msg(0, img, intrinsics=k))
@@ -192,7 +192,7 @@ def test_finalized_session_without_a_final_checkpoint_is_refined_again(make_clie
     c = make_client()
     sid = _session(c)
     img = jpeg()
-    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
         unpack(ws.receive_bytes())
         _send(ws, range(4), img)
     assert c.post(f"/v1/sessions/{sid}/finalize", headers=AUTH).json()["state"] == "ready"

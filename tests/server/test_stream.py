@@ -32,7 +32,7 @@ def test_one_pose_per_frame_then_done(make_client):
     c = make_client()
     sid = _session(c)
     img = jpeg()
-    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
         hello = unpack(ws.receive_bytes())
         assert hello["type"] == "hello" and hello["next_seq"] == 0 and hello["mode"] == "upload"
         for seq in range(6):
@@ -71,7 +71,7 @@ def test_bad_messages_get_errors_and_the_session_goes_on(make_client):
     img = jpeg()
     big = jpeg(600, 450, quality=100)
     assert 200_000 < len(big) < 1_000_000
-    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
         unpack(ws.receive_bytes())
         sent = [
             (b"\xc1not msgpack", None, "bad_message"),
@@ -102,7 +102,7 @@ def test_bad_messages_get_errors_and_the_session_goes_on(make_client):
         want[want.index((6, "non_monotonic_seq"))] = (6, "pose")
     assert sorted(got, key=str) == sorted(want, key=str)
     first = {a["seq"]: a for a in answers if a.get("seq") is not None and a.get("code") != "non_monotonic_seq"}
-    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:  # reconnect, resend answered seqs
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:  # reconnect, resend answered seqs
         assert unpack(ws.receive_bytes())["next_seq"] == 12
         ws.send_bytes(frame_msg(6, img))
         ws.send_bytes(frame_msg(8, img))
@@ -114,7 +114,7 @@ def test_bad_messages_get_errors_and_the_session_goes_on(make_client):
 def test_non_monotonic_seq_and_resolution_limit(make_client):
     c = make_client(max_image_side=200)
     sid = _session(c)
-    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
         unpack(ws.receive_bytes())
         ws.send_bytes(frame_msg(5, jpeg(160, 120)))
         ws.send_bytes(frame_msg(3, jpeg(160, 120)))  # below the highest, never answered
@@ -129,7 +129,7 @@ def test_upload_window_bounds_frames_in_flight(make_client, fake_engine):
     fake_engine.track_seconds = 0.05
     c = make_client(upload_window=3, max_fps=1000)
     sid = _session(c)
-    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
         assert unpack(ws.receive_bytes())["window"] == 3
         for seq in range(10):
             ws.send_bytes(frame_msg(seq, jpeg()))
@@ -143,7 +143,7 @@ def test_live_mode_skips_stale_frames_and_says_why(make_client, fake_engine):
     fake_engine.track_seconds = 0.1
     c = make_client(max_fps=1000)
     sid = _session(c, mode="live")
-    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
         assert unpack(ws.receive_bytes())["mode"] == "live"
         for seq in range(12):
             ws.send_bytes(frame_msg(seq, jpeg()))
@@ -160,7 +160,7 @@ def test_live_mode_skips_stale_frames_and_says_why(make_client, fake_engine):
 def test_live_mode_rate_limit(make_client):
     c = make_client(max_fps=5)
     sid = _session(c, mode="live")
-    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
         unpack(ws.receive_bytes())
         for seq in range(10):
             ws.send_bytes(frame_msg(seq, jpeg()))
@@ -173,7 +173,7 @@ def test_live_mode_rate_limit(make_client):
 def test_restart_restores_and_continues(make_client, fake_engine):
     c = make_client(checkpoint_every=4)
     sid = _session(c)
-    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
         unpack(ws.receive_bytes())
         for seq in range(10):
             ws.send_bytes(frame_msg(seq, jpeg()))
@@ -186,7 +186,7 @@ def test_restart_restores_and_continues(make_client, fake_engine):
     while c2.get(f"/v1/sessions/{sid}", headers=AUTH).json()["state"] == "restoring":
         time.sleep(0.05)
     assert fake_engine.restored_frames == [10]  # the end-of-stream checkpoint covers all 10 frames
-    with c2.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+    with c2.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
         assert unpack(ws.receive_bytes())["next_seq"] == 10
         ws.send_bytes(frame_msg(9, jpeg()))  # resend of the last: stored answer
         for seq in range(10, 14):
@@ -203,7 +203,7 @@ def test_restart_restores_and_continues(make_client, fake_engine):
 def test_delete_closes_the_stream(make_client):
     c = make_client()
     sid = _session(c)
-    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
         unpack(ws.receive_bytes())
         assert c.delete(f"/v1/sessions/{sid}", headers=AUTH).status_code == 204
         with pytest.raises(WebSocketDisconnect):
@@ -213,13 +213,13 @@ def test_delete_closes_the_stream(make_client):
 def test_finalized_session_refuses_frames(make_client):
     c = make_client()
     sid = _session(c)
-    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
         unpack(ws.receive_bytes())
         ws.send_bytes(frame_msg(0, jpeg()))
         assert unpack(ws.receive_bytes())["type"] == "pose"
     r = c.post(f"/v1/sessions/{sid}/finalize", headers=AUTH)
     assert r.status_code == 200 and r.json()["state"] == "ready"
-    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
         unpack(ws.receive_bytes())
         ws.send_bytes(frame_msg(1, jpeg()))
         a = unpack(ws.receive_bytes())
@@ -237,13 +237,13 @@ def test_live_frame_dropped_at_disconnect_can_be_sent_again(make_client, fake_en
     fake_engine.track_seconds = 0.3
     c = make_client(max_fps=1000)
     sid = _session(c, mode="live")
-    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
         unpack(ws.receive_bytes())
         for seq in range(3):  # 0 is tracked, 1 goes stale behind 2, 2 waits in the slot
             ws.send_bytes(frame_msg(seq, jpeg()))
         time.sleep(0.1)
     # disconnected while 2 was waiting: never answered, so never stored
-    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
         assert unpack(ws.receive_bytes())["next_seq"] == 2
         ws.send_bytes(frame_msg(2, jpeg()))
         a = unpack(ws.receive_bytes())
@@ -253,7 +253,7 @@ def test_live_frame_dropped_at_disconnect_can_be_sent_again(make_client, fake_en
 def test_restore_replays_the_frames_after_the_checkpoint(make_client, fake_engine, tmp_path):
     c = make_client(checkpoint_every=4, upload_window=1)
     sid = _session(c)
-    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
         unpack(ws.receive_bytes())
         for seq in range(6):  # no `end`: the last checkpoint is the one at frame 4
             ws.send_bytes(frame_msg(seq, jpeg()))
@@ -270,7 +270,7 @@ def test_restore_replays_the_frames_after_the_checkpoint(make_client, fake_engin
 def test_upload_reads_are_paced_to_max_fps(make_client):
     c = make_client(max_fps=20)
     sid = _session(c)
-    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=AUTH) as ws:
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
         unpack(ws.receive_bytes())
         t0 = time.monotonic()
         for seq in range(10):
