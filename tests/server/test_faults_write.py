@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import errno
 import shutil
+import time
 
 import pytest
 
@@ -203,10 +204,12 @@ def test_finalized_session_without_a_final_checkpoint_is_refined_again(make_clie
     assert info["final"] is True
     (ck / "server.json").write_text(json.dumps({**info, "final": False}))  # as if the final one was never written
     c2 = make_client()
-    for _ in range(200):
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # restoring, then finalizing (the refinement run again), then ready
         state = c2.get(f"/v1/sessions/{sid}", headers=AUTH).json()["state"]
-        if state != "restoring":
+        if state not in ("restoring", "finalizing"):
             break
+        time.sleep(0.05)
     assert state == "ready"
     (ck,) = root.glob("ckpt-*")
     assert json.loads((ck / "server.json").read_text())["final"] is True
