@@ -34,6 +34,8 @@ def image_size(data: bytes) -> tuple[int, int]:
             except Exception:  # noqa: BLE001 - a broken EXIF block: the stored layout, as the decoder then keeps it
                 turned = False
             return (h, w) if turned else (w, h)
+    except Image.DecompressionBombError as exc:  # Pillow refuses headers over 2 x its pixel limit (was a 500)
+        raise ImageError("resolution_too_large", f"image header claims too many pixels: {exc}") from None
     except (UnidentifiedImageError, OSError, SyntaxError) as exc:
         raise ImageError("corrupt_image", f"not a decodable JPEG or PNG: {exc}") from None
 

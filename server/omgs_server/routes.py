@@ -112,7 +112,8 @@ async def healthz(request: Request) -> P.Health:
     return P.Health(version=v, device=request.app.state.settings.device, sessions=_manager(request).count())
 
 
-@router.get("/metrics", response_class=PlainTextResponse, tags=["service"], responses={401: _E})
+@router.get("/metrics", response_class=Response, tags=["service"],  # Response: errors documented as JSON
+            responses={200: {"content": {"text/plain": {}}, "description": "Prometheus text exposition"}, 401: _E})
 async def metrics(request: Request, owner: str = Depends(require_owner)) -> Response:
     """Prometheus text exposition."""
     data = await asyncio.to_thread(generate_latest, request.app.state.metrics.registry)
@@ -122,7 +123,8 @@ async def metrics(request: Request, owner: str = Depends(require_owner)) -> Resp
 # ---------------------------------------------------------------------------------------------------- sessions
 
 
-@v1.post("/sessions", status_code=201, response_model=P.SessionInfo, tags=["sessions"], responses={503: _E})
+@v1.post("/sessions", status_code=201, response_model=P.SessionInfo, tags=["sessions"],
+         responses={403: _E, 429: _E, 503: _E})
 async def create_session(request: Request, body: P.SessionCreate,
                          owner: str = Depends(require_owner)) -> P.SessionInfo:
     sess = await asyncio.to_thread(_manager(request).create, owner, body)
@@ -246,7 +248,7 @@ async def export_map(sess: Session = Depends(_session), format: Literal["ply"] =
                         background=BackgroundTask(os.unlink, path))
 
 
-@v1.get("/sessions/{session_id}/trajectory", tags=["map"], response_class=PlainTextResponse,
+@v1.get("/sessions/{session_id}/trajectory", tags=["map"], response_class=Response,
         responses={200: {"content": {"text/plain": {}}, "description": "TUM: timestamp tx ty tz qx qy qz qw"}})
 async def trajectory(sess: Session = Depends(_session), format: Literal["tum"] = Query("tum")) -> PlainTextResponse:
     """One line per frame with a pose, with the latest keyframe corrections."""

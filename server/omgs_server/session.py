@@ -68,6 +68,9 @@ def frame_intrinsics(k: list[float] | None, width: int, height: int, default: P.
     if k is not None:
         if len(k) != 4 or not all(isinstance(v, float) and math.isfinite(v) for v in k):
             raise FrameError("invalid_intrinsics", f"intrinsics must be 4 finite numbers [fx, fy, cx, cy], got {k}")
+        if not (-0.5 <= k[2] <= width - 0.5 and -0.5 <= k[3] <= height - 0.5):
+            raise FrameError("invalid_intrinsics", f"principal point ({k[2]:g}, {k[3]:g}) is outside the "
+                             f"{width}x{height} image")
         try:
             return Intrinsics(k[0], k[1], k[2], k[3], width, height)
         except ValueError as exc:
