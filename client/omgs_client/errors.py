@@ -103,6 +103,9 @@ _BY_CODE: dict[str, type[OmgsError]] = {
     "session_failed": ServerError,
     "internal_error": ServerError,
     "rate_limited": RateLimited,
+    "key_session_limit": RateLimited,
+    "key_storage_limit": RateLimited,
+    "client_too_slow": StreamError,
 }
 
 _BY_STATUS: dict[int, type[OmgsError]] = {

@@ -51,6 +51,13 @@ Modes (chosen at session creation, default ``upload``)
       frame waits, that frame was never answered (nor stored): send it again after reconnecting.
     In both modes answers leave in the order the messages were read (so in seq order for a well-behaved client).
 
+Close codes: 1000 after ``done``; 1001 the session was deleted; 1009 a message over the hard size limit; 4401 the
+API key was revoked while the stream was open; 4429 ``client_too_slow``: more than the server's ``max_outbox``
+answers waited to be sent, or one could not be sent for ``send_timeout`` seconds, because the client does not read
+them (every answer is stored: reconnect and resend the unanswered tail, reading as you go). 4401 and 4429 are fatal
+for the SDK (no reconnect loop). Per-key frame rates: over ``OMGS_KEY_MAX_FPS`` a live frame is answered
+``SkippedAnswer(reason="rate_limit")`` and an upload stream is read more slowly.
+
 Durability: an answer is sent only after the frame (as received) and the answer are stored in the session's data
 directory, so every acknowledged frame survives a crash (kill -9 included) and a restart; the server restores the
 last engine checkpoint and replays the stored frames after it.
@@ -108,6 +115,10 @@ ERROR_CODES = {
     "corrupt_image": "the image bytes are not a decodable JPEG or PNG",
     "non_monotonic_seq": "seq not greater than the highest seen and not an answered seq",
     "frame_rejected": "the engine rejected the frame (its message says why)",
+    # per-key limits (OMGS_KEY_MAX_*)
+    "key_session_limit": "this API key holds its limit of sessions (429)",
+    "key_storage_limit": "this API key's sessions store their limit of bytes (403 / frame error)",
+    "client_too_slow": "the stream's client did not read its answers: closed with code 4429",
 }
 
 

@@ -53,6 +53,11 @@ class Metrics:
                               "of the pose latency is the server: queueing, decoding, storage, sending)",
                               buckets=LATENCY_BUCKETS, registry=self.registry)
         self.streams = Gauge("omgs_streams", "connected WebSocket streams", registry=self.registry)
+        self.slow_clients = Counter("omgs_slow_client_closes", "streams closed 4429: the client did not read its "
+                                    "answers (outbox over OMGS_MAX_OUTBOX or a send blocked OMGS_SEND_TIMEOUT s)",
+                                    registry=self.registry)
+        self.limited = Counter("omgs_key_limit_refusals", "requests and frames refused by a per-key limit",
+                               ["limit"], registry=self.registry)
 
     def watch(self, manager: SessionManager) -> None:
         self.registry.register(_SessionCollector(manager))

@@ -21,6 +21,8 @@ class ServerSettings(BaseSettings):
     data_dir: Path = Path("omgs-data")
     api_keys: str = Field("", description="comma-separated Bearer keys; empty: one is generated (and kept in "
                           "DATA_DIR/api_key)")
+    api_keys_file: Path | None = Field(None, description="a file of Bearer keys, one a line ('#' starts a comment), "
+                                       "re-read when its mtime changes (no restart): removing a line revokes the key")
     auth_disabled: bool = Field(False, description="no auth at all: refused unless the host is a loopback address")
     engine_config: Path | None = Field(None, description="YAML engine config all sessions start from")
 
@@ -36,6 +38,16 @@ class ServerSettings(BaseSettings):
     max_render_pixels: int = Field(2048 * 2048, ge=256)
     max_body_bytes: int = Field(1 << 20, ge=1024, description="REST request bodies over this get 413")
     max_query_chars: int = Field(200, ge=1)
+    max_outbox: int = Field(256, ge=8, description="answers waiting to be sent on one stream; past it the client is "
+                            "too slow and the stream is closed 4429 (client_too_slow)")
+    send_timeout: float = Field(30.0, gt=0, description="a stream whose next answer cannot be sent for this long "
+                                "(the client reads nothing) is closed 4429")
+    key_max_sessions: int = Field(0, ge=0, description="sessions one API key may hold (0: only OMGS_MAX_SESSIONS); "
+                                  "more -> 429 key_session_limit")
+    key_max_bytes: int = Field(0, ge=0, description="bytes one API key's sessions may store on disk (0: no limit); "
+                               "reached -> new sessions 403 and new frames error key_storage_limit")
+    key_max_fps: float = Field(0.0, ge=0, description="frames per second one API key may stream over all its "
+                               "sessions (0: no limit); live: over it -> skipped/rate_limit, upload: reads paced")
     checkpoint_every: int = Field(100, ge=1, description="engine checkpoint every N pushed frames (and at "
                                   "finalize / end of stream)")
     fsync: bool = Field(True, description="fsync the frame log and SQLite on every answer (power-loss safe); "

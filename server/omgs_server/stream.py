@@ -22,13 +22,16 @@ from fastapi import WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse
 from omgs_client import protocol as P
 
-from .auth import websocket_owner
+from .auth import websocket_key
 from .errors import error_body
 from .session import Answer, Session, error_answer, pack, parse_frame
 
 log = logging.getLogger("omgs.server.stream")
 
 _RATE_BURST = 3.0  # live mode token bucket: frames allowed back to back
+#: close code of a stream whose client does not read its answers fast enough (outbox over ``max_outbox``, or one
+#: answer unsendable for ``send_timeout`` s); every answer is stored, a reconnect gets them again
+SLOW_CLIENT_CLOSE = 4429
 
 
 async def _deny(ws: WebSocket, status: int, code: str, message: str) -> None:
@@ -41,7 +44,8 @@ async def _deny(ws: WebSocket, status: int, code: str, message: str) -> None:
 
 async def stream_endpoint(ws: WebSocket, session_id: str) -> None:
     app = ws.app
-    owner = websocket_owner(ws)
+    key = websocket_key(ws)
+    owner = app.state.keys.owner(key)
     if owner is None:
         return await _deny(ws, 401, "unauthorized", "missing or unknown API key: send 'Authorization: Bearer <key>' "
                            "or '?token=<key>'")
@@ -55,7 +59,8 @@ async def stream_endpoint(ws: WebSocket, session_id: str) -> None:
     try:
         await ws.accept()
         sess.websocket = ws
-        conn = _Connection(ws, sess, app.state.settings, app.state.metrics)
+        conn = _Connection(ws, sess, app.state.settings, app.state.metrics, app.state.keys, key,
+                           app.state.manager.limits)
         await conn.run()
     finally:
         sess.websocket = None
@@ -67,8 +72,10 @@ async def stream_endpoint(ws: WebSocket, session_id: str) -> None:
 
 
 class _Connection:
-    def __init__(self, ws: WebSocket, sess: Session, settings, metrics):
+    def __init__(self, ws: WebSocket, sess: Session, settings, metrics, keys=None, key: str | None = None,
+                 limits=None):
         self.ws, self.sess, self.settings, self.metrics = ws, sess, settings, metrics
+        self.keys, self.key, self.limits = keys, key, limits
         self.loop = asyncio.get_running_loop()
         self.outbox: asyncio.Queue = asyncio.Queue()
         self.inflight: set[int] = set()
@@ -82,14 +89,41 @@ class _Connection:
         self.last_token = time.monotonic()
         self.next_read = 0.0
         self.drain_task: asyncio.Task | None = None
+        self.too_slow = asyncio.Event()  # set once the client is too slow: reading and sending stop
+        self.too_slow_reason = ""
 
     # ------------------------------------------------------------------------------------------------ sending
 
     def _queue(self, item: Any, seq: int | None = None, window: bool = False) -> None:
-        """Queue an answer (an Answer, or a future of one) in order."""
+        """Queue an answer (an Answer, or a future of one) in order; past ``max_outbox`` waiting answers the client
+        is too slow and the stream ends (the answer is still produced and stored)."""
         if seq is not None:
             self.inflight.add(seq)
         self.outbox.put_nowait((item, seq, window))
+        if item is not None and self.outbox.qsize() > self.settings.max_outbox:
+            self._too_slow(f"client_too_slow: over {self.settings.max_outbox} answers wait to be sent")
+
+    def _too_slow(self, reason: str) -> None:
+        if not self.too_slow.is_set():
+            log.warning("session %s: %s; closing the stream (%d)", self.sess.id, reason, SLOW_CLIENT_CLOSE)
+            self.too_slow_reason = reason
+            self.too_slow.set()
+            self.metrics.slow_clients.inc()
+
+    async def _send(self, data: bytes) -> None:
+        """Send one answer unless the client is too slow: a send blocked (by TCP backpressure) past
+        ``send_timeout``, or interrupted by the outbox bound, ends the sending for this connection."""
+        send = asyncio.ensure_future(self.ws.send_bytes(data))
+        stop = asyncio.ensure_future(self.too_slow.wait())
+        done, _ = await asyncio.wait({send, stop}, timeout=self.settings.send_timeout,
+                                     return_when=asyncio.FIRST_COMPLETED)
+        stop.cancel()
+        if send not in done:
+            send.cancel()
+            self._too_slow(f"client_too_slow: an answer waited {self.settings.send_timeout:g} s to be sent")
+            self.closed = True
+        elif send.exception() is not None:
+            self.closed = True
 
     def _queue_thread(self, fn, *args, seq: int | None = None) -> None:
         self._queue(asyncio.ensure_future(asyncio.to_thread(fn, *args)), seq)
@@ -109,11 +143,8 @@ class _Connection:
                     self.inflight.discard(seq)
                 if window:
                     self.window.release()
-            if not self.closed:
-                try:
-                    await self.ws.send_bytes(ans.data)
-                except Exception:
-                    self.closed = True
+            if not self.closed and not self.too_slow.is_set():
+                await self._send(ans.data)
             self.metrics.answer(ans)
 
     # ------------------------------------------------------------------------------------------------ live mode
@@ -163,19 +194,61 @@ class _Connection:
         tracker = asyncio.create_task(self._tracker()) if sess.mode == "live" else None
         self.metrics.streams.inc()
         ended = False
+        reader = asyncio.ensure_future(self._read_loop())
+        stop = asyncio.ensure_future(self.too_slow.wait())
         try:
-            ended = await self._read_loop()
+            await asyncio.wait({reader, stop}, return_when=asyncio.FIRST_COMPLETED)
+            if not reader.done():  # too slow: stop reading, answer what was read, close with the code
+                reader.cancel()
+            try:
+                ended = await reader
+            except (WebSocketDisconnect, asyncio.CancelledError):
+                if not self.too_slow.is_set():
+                    raise
         except WebSocketDisconnect:
             pass
         finally:
+            stop.cancel()
+            if not reader.done():
+                reader.cancel()
             self.metrics.streams.dec()
             # shielded: even if this handler is cancelled, in-flight frames are answered before the lock goes
             self.drain_task = asyncio.ensure_future(self._drain(sender, tracker, ended))
             await asyncio.shield(self.drain_task)
+        if self.too_slow.is_set():
+            await self._close_slow()
+            return
         if ended and not self.closed:
             await self.ws.send_bytes(pack(sess.done_message()))
             sess.submit(sess.checkpoint)
             await self.ws.close(code=1000)
+
+    async def _close_slow(self) -> None:
+        """Close with :data:`SLOW_CLIENT_CLOSE`. A client that reads nothing keeps the socket's buffers full, so the
+        close frame cannot be sent through ASGI (uvicorn waits for the buffer to drain); then it is written to
+        uvicorn's transport directly (queued behind the answers already buffered) and the connection closed."""
+        self.closed = True
+        reason = self.too_slow_reason[:120]
+        try:
+            await asyncio.wait_for(self.ws.close(code=SLOW_CLIENT_CLOSE, reason=reason), 1.0)
+            return
+        except Exception:  # noqa: BLE001 - timed out (buffers full) or the socket is gone
+            pass
+        proto = getattr(getattr(self.ws, "_send", None), "__self__", None)  # uvicorn's protocol, when it is uvicorn
+        conn, transport = getattr(proto, "conn", None), getattr(proto, "transport", None)
+        if conn is None or transport is None or transport.is_closing() or getattr(proto, "close_sent", True):
+            return
+        try:
+            conn.send_close(SLOW_CLIENT_CLOSE, reason)
+            transport.write(b"".join(conn.data_to_send()))
+            proto.close_sent = True
+            if getattr(proto, "read_paused", False):  # keep reading (and dropping) what the client sends: closing
+                proto.read_paused = False  # with unread input would reset the connection, losing the close frame
+                transport.resume_reading()
+            # uvicorn closes on the client's close frame; a peer that never reads is cut after this grace
+            proto.close_timer = self.loop.call_later(4 * self.settings.send_timeout, transport.abort)
+        except Exception:  # noqa: BLE001 - best effort: the stream is over either way
+            log.debug("session %s: direct close failed", self.sess.id, exc_info=True)
 
     async def _drain(self, sender: asyncio.Task, tracker: asyncio.Task | None, ended: bool) -> None:
         sess = self.sess
@@ -235,6 +308,26 @@ class _Connection:
             if frame is None:
                 self._queue_thread(sess.reject, seq, "bad_message", problem, received, seq=seq)
                 continue
+            if self.keys is not None and self.keys.owner(self.key) != sess.owner:  # the key was revoked
+                await self.ws.close(code=4401, reason="unauthorized: the API key was revoked")
+                self.closed = True
+                return False
+            if self.limits is not None:
+                if self.limits.settings.key_max_bytes and await asyncio.to_thread(self.limits.over_storage,
+                                                                                  sess.owner):
+                    self.metrics.limited.labels("storage").inc()
+                    self._queue_thread(sess.reject, seq, "key_storage_limit",
+                                       self.limits.storage_message(sess.owner), received, seq=seq)
+                    continue
+                if sess.mode == "live" and self.limits.take_frame(sess.owner, received) > 0:
+                    self.metrics.limited.labels("fps").inc()
+                    self._queue_thread(sess.skip, seq, "rate_limit", received, seq=seq)
+                    continue
+                if sess.mode == "upload":
+                    wait = self.limits.wait_frame(sess.owner)
+                    if wait > 0:
+                        self.metrics.limited.labels("fps").inc()
+                        await asyncio.sleep(wait)
             if sess.mode == "live":
                 self._live_frame(seq, data, received, frame)
                 continue

@@ -27,7 +27,9 @@ def stream_url(server: str, session_id: str) -> str:
 FATAL_CLOSE = {1002: ("protocol_error", None), 1003: ("bad_message", None), 1007: ("bad_message", None),
                1008: ("unauthorized", 401), 1009: ("message_too_large", 413),
                4400: ("invalid_request", 400), 4401: ("unauthorized", 401), 4403: ("unauthorized", 403),
-               4404: ("session_not_found", 404), 4413: ("message_too_large", 413), 4422: ("invalid_request", 422)}
+               4404: ("session_not_found", 404), 4413: ("message_too_large", 413), 4422: ("invalid_request", 422),
+               # the client read its answers too slowly: reconnecting at once would only repeat it
+               4429: ("client_too_slow", 429)}
 
 
 def close_error(code: int, reason: str | None) -> OmgsError:
