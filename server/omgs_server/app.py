@@ -31,8 +31,8 @@ def resolve_keys(settings: ServerSettings) -> tuple[KeyRing, str | None]:
                                "OMGS_API_KEYS or bind to 127.0.0.1")
         return KeyRing([], disabled=True), None
     keys = settings.key_list()
-    if keys:
-        return KeyRing(keys), None
+    if keys or settings.api_keys_file is not None:
+        return KeyRing(keys, keys_file=settings.api_keys_file), None
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     key, _ = load_or_generate_key(settings.data_dir)
     return KeyRing([key]), key

@@ -1,10 +1,18 @@
-"""Bearer API keys. A session belongs to the key that created it (stored as a SHA-256 digest, never the key)."""
+"""Bearer API keys. A session belongs to the key that created it (stored as a SHA-256 digest, never the key).
+
+Keys come from ``OMGS_API_KEYS`` and from ``OMGS_API_KEYS_FILE`` (one a line); the file is re-read when its mtime
+changes, so a key added or removed there takes effect without a restart (a removed key's open streams are closed
+4401 at their next frame). Keys are compared in constant time and never logged: a ``?token=`` is cut from the
+request's query string before the access log sees it."""
 
 from __future__ import annotations
 
 import hashlib
 import hmac
+import logging
 import os
+import threading
+import time
 from pathlib import Path
 
 from fastapi import Depends, Request, WebSocket
@@ -13,29 +21,88 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from .errors import ApiError
 from .tokens import new_token
 
+log = logging.getLogger("omgs.server.auth")
+
 
 def key_digest(key: str) -> str:
     return hashlib.sha256(key.encode()).hexdigest()
 
 
-class KeyRing:
-    """The accepted keys. ``owner(key)`` -> the digest that scopes sessions; None when the key is not accepted."""
+def read_keys_file(path: Path) -> list[str]:
+    """The keys of a keys file: one a line, blank lines and ``#`` comments ignored."""
+    out = []
+    for line in path.read_text().splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line:
+            out.append(line)
+    return out
 
-    def __init__(self, keys: list[str], disabled: bool = False):
+
+class KeyRing:
+    """The accepted keys. ``owner(key)`` -> the digest that scopes sessions; None when the key is not accepted.
+
+    With ``keys_file`` the file's keys are accepted too; its mtime is checked at most every ``recheck`` seconds and
+    the file re-read when it changed. A file that is missing accepts none of its keys (revoking by deleting it); one
+    that cannot be read keeps the last keys read (logged)."""
+
+    def __init__(self, keys: list[str], disabled: bool = False, keys_file: Path | None = None,
+                 recheck: float = 0.5):
         self.disabled = disabled
-        self._digests = [key_digest(k) for k in keys]
+        self._fixed = [key_digest(k) for k in keys]
+        self._file = Path(keys_file) if keys_file else None
+        self._file_digests: list[str] = []
+        self._mtime: int | None = None
+        self._checked = -1e9
+        self._recheck = recheck
+        self._lock = threading.Lock()
+        if self._file is not None:
+            self._reload(force=True)
+
+    @property
+    def _digests(self) -> list[str]:
+        return self._fixed + self._file_digests
+
+    def _reload(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if self._file is None or (not force and now - self._checked < self._recheck):
+            return
+        with self._lock:
+            self._checked = now
+            try:
+                mtime = self._file.stat().st_mtime_ns
+            except FileNotFoundError:
+                if self._file_digests:
+                    log.warning("keys file %s is gone: its keys are no longer accepted", self._file)
+                self._file_digests, self._mtime = [], None
+                return
+            except OSError as exc:
+                log.warning("keys file %s: %s (keeping the keys read before)", self._file, exc)
+                return
+            if mtime == self._mtime:
+                return
+            try:
+                digests = [key_digest(k) for k in read_keys_file(self._file)]
+            except (OSError, UnicodeDecodeError) as exc:
+                log.warning("keys file %s unreadable: %s (keeping the keys read before)", self._file, exc)
+                return
+            self._file_digests, self._mtime = digests, mtime
+            log.info("keys file %s read: %d key(s)", self._file, len(digests))  # counts only, never keys
 
     def owner(self, key: str | None) -> str | None:
         if self.disabled:
             return "anonymous"
         if not key:
             return None
+        self._reload()
         d = key_digest(key)
         ok = None
         for known in self._digests:  # compare against every key, constant time each
             if hmac.compare_digest(known, d):
                 ok = d
         return ok
+
+    def empty(self) -> bool:
+        return not self.disabled and not self._fixed and self._file is None
 
 
 def load_or_generate_key(data_dir: Path) -> tuple[str, bool]:
@@ -76,6 +143,19 @@ def require_owner(request: Request, creds: HTTPAuthorizationCredentials | None =
     return owner
 
 
+def websocket_key(ws: WebSocket) -> str | None:
+    """The key a stream request carries (header, else ``?token=``); the token is cut from the scope's query string
+    so that no access log line shows it."""
+    key = _bearer(ws.headers.get("authorization")) or ws.query_params.get("token")
+    qs = ws.scope.get("query_string") or b""
+    if b"token=" in qs:
+        from urllib.parse import parse_qsl, urlencode
+
+        kept = [(k, v) for k, v in parse_qsl(qs.decode("latin-1"), keep_blank_values=True) if k != "token"]
+        ws.scope["query_string"] = (urlencode(kept) + ("&" if kept else "") + "token=[redacted]").encode()
+    return key
+
+
 def websocket_owner(ws: WebSocket) -> str | None:
     ring: KeyRing = ws.app.state.keys
-    return ring.owner(_bearer(ws.headers.get("authorization")) or ws.query_params.get("token"))
+    return ring.owner(websocket_key(ws))

@@ -13,6 +13,7 @@ from pydantic import ValidationError
 from omgs_engine.config import OmgsConfig, load_config
 
 from .errors import ApiError, validation_message
+from .limits import KeyLimits
 from .session import Session
 from .settings import ServerSettings
 from .store import SESSION_ID_RE, SessionStore, session_dir
@@ -28,6 +29,8 @@ class SessionManager:
         self.base_cfg = load_config(settings.engine_config) if settings.engine_config else OmgsConfig()
         self._sessions: dict[str, Session] = {}
         self._lock = threading.Lock()
+        self._creating: dict[str, str] = {}  # session id -> owner, while its creation runs
+        self.limits = KeyLimits(settings, self.owned)
 
     # ------------------------------------------------------------------------------------------------ life
 
@@ -99,12 +102,17 @@ class SessionManager:
         except ValueError as exc:
             raise ApiError(422, "invalid_config", f"config: {exc}")
         sid = new_token(24)
-        with self._lock:
+        self.limits.check_new_session(owner, len(self.owned(owner)))
+        with self._lock:  # the count again under the lock, creations in progress included
+            held = sum(1 for k, s in self._sessions.items()
+                       if (s.owner if s is not None else self._creating.get(k)) == owner)
+            self.limits.check_new_session(owner, held, storage=False)
             if len(self._sessions) >= self.settings.max_sessions:
                 raise ApiError(503, "too_many_sessions", f"the server holds {len(self._sessions)} sessions, its "
                                f"limit (OMGS_MAX_SESSIONS={self.settings.max_sessions}); delete one or retry later",
                                headers={"Retry-After": "30"})
             self._sessions[sid] = None  # type: ignore[assignment]  # reserve the place
+            self._creating[sid] = owner
         try:
             store = SessionStore(session_dir(self.data_dir, sid), fsync=self.settings.fsync, create=True)
             meta = {"name": body.name, "mode": body.mode, "created_at": time.time(),
@@ -117,9 +125,11 @@ class SessionManager:
         except BaseException:
             with self._lock:
                 self._sessions.pop(sid, None)
+                self._creating.pop(sid, None)
             raise
         with self._lock:
             self._sessions[sid] = sess
+            self._creating.pop(sid, None)
         if sess.state == "failed":
             self.delete(sess)
             raise ApiError(500, "session_failed", sess.error or "engine failed to start")
@@ -130,6 +140,7 @@ class SessionManager:
         with self._lock:
             self._sessions.pop(sess.id, None)
         sess.close(remove=True)
+        self.limits.forget(sess.owner)
 
 
 #: engine config keys that name files or folders on the server: never taken from a request
