@@ -277,7 +277,7 @@ class StreamHarness:
         if not isinstance(obj, dict) or obj.get("type") != "frame":
             return None
         seq = obj.get("seq")
-        if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
+        if isinstance(seq, bool) or not isinstance(seq, int) or not 0 <= seq <= SEQ_MAX:
             return None
         return seq
 
@@ -416,7 +416,7 @@ def main(argv: list[str] | None = None) -> int:
 
     system.SlamSystem = FakeSlamSystem
     with tempfile.TemporaryDirectory(prefix="omgs-fuzz-stream-") as tmp:
-        s = ServerSettings(data_dir=Path(tmp) / "data", api_keys="fuzz-key", fsync=False, max_fps=100000,
+        s = ServerSettings(data_dir=Path(tmp) / "data", api_keys="fuzz-key", fsync=False, max_fps=100000, max_sessions=256,
                            **LIMITS)
         with TestClient(create_app(s)) as c:
             res = run_cases(c, {"Authorization": "Bearer fuzz-key"}, c.app.state.manager, cases=args.cases,

@@ -147,6 +147,131 @@ async def _run(url: str, key: str, args, jpgs, K, pid: int | None) -> dict:
     return stats
 
 
+# ---------------------------------------------------------------------------------------------------- --matrix
+
+MATRIX_LIVE = (1, 2, 4)  # live sessions at --fps, each configuration with MATRIX_UPLOAD upload sessions beside
+MATRIX_UPLOAD = 2
+
+
+def _start_server(tmp: Path, key: str, sessions: int):
+    port = _free_port()
+    exe = Path(sys.executable).with_name("omgs-server")
+    cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "omgs_server.cli"]
+    log = open(tmp / "server.log", "wb")
+    proc = subprocess.Popen(cmd + ["--host", "127.0.0.1", "--port", str(port), "--device", "cpu",
+                                   "--data-dir", str(tmp / "data"), "--log-level", "warning"],
+                            env={**os.environ, "OMGS_API_KEYS": key, "OMGS_MAX_SESSIONS": str(max(8, sessions))},
+                            stdout=log, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    for _ in range(600):
+        try:
+            if httpx.get(url + "/healthz", timeout=1).status_code == 200:
+                return proc, url
+        except httpx.HTTPError:
+            time.sleep(0.2)
+    proc.kill()
+    raise RuntimeError("server did not start")
+
+
+def _percentile(x: list[float], q: float) -> float | None:
+    return round(float(np.percentile(np.array(x) * 1000.0, q)), 1) if x else None
+
+
+async def _matrix_run(url: str, key: str, args, jpgs, K, live: int, upload: int, pid: int) -> dict:
+    """One configuration: ``live`` live sessions at --fps and ``upload`` upload sessions at once, for --seconds."""
+    t0 = time.perf_counter()
+    rss: list[tuple[float, float]] = []
+    queues: list[dict] = []
+
+    def per_session_stats():
+        return {"sent": 0, "pose": 0, "skipped": 0, "error": 0, "latency": [], "error_codes": [], "done": [],
+                "send_seconds": []}
+
+    async def sample():
+        async with httpx.AsyncClient(base_url=url, headers={"Authorization": f"Bearer {key}"}, timeout=30) as http:
+            while True:
+                r = _rss_mb(pid)
+                if r is not None:
+                    rss.append((round(time.perf_counter() - t0, 1), round(r, 1)))
+                try:
+                    infos = (await http.get("/v1/sessions")).json()["sessions"]
+                    queues.append({"t": round(time.perf_counter() - t0, 1),
+                                   "depths": [i.get("queue_depths", {}) for i in infos]})
+                except (httpx.HTTPError, ValueError, KeyError):
+                    pass
+                await asyncio.sleep(1.0)
+
+    runs = [("live", per_session_stats()) for _ in range(live)] + \
+           [("upload", per_session_stats()) for _ in range(upload)]
+    sampler = asyncio.create_task(sample())
+    try:
+        await asyncio.gather(*[_session(url, key, argparse.Namespace(**{**vars(args), "mode": mode}), jpgs, K, st)
+                               for mode, st in runs])
+    finally:
+        sampler.cancel()
+    sessions = []
+    for mode, st in runs:
+        sessions.append({"mode": mode, "sent": st["sent"], "answered": st["pose"] + st["skipped"] + st["error"],
+                         "pose": st["pose"], "skipped": st["skipped"], "errors": st["error"],
+                         "error_codes": sorted(set(st["error_codes"])),
+                         "pose_latency_ms_p50": _percentile(st["latency"], 50),
+                         "pose_latency_ms_p99": _percentile(st["latency"], 99),
+                         "seconds": round(max(st["send_seconds"]) if st["send_seconds"] else 0.0, 1)})
+    vals = [r for _, r in rss]
+    half = vals[len(vals) // 2:] if vals else []
+    return {"live_sessions": live, "upload_sessions": upload, "fps": args.fps, "seconds": args.seconds,
+            "sessions": sessions, "rss_mb": rss, "rss_mb_max": max(vals) if vals else None,
+            "rss_mb_second_half_growth": round(half[-1] - half[0], 1) if len(half) > 1 else None,
+            "queue_depths": queues, "max_queue_depths": {k: max((d.get(k, 0) for q in queues for d in q["depths"]),
+                                                                default=0)
+                                                         for k in ("mapping", "semantics")}}
+
+
+def run_matrix(args) -> int:
+    """``--matrix``: 1, 2 and 4 live sessions at --fps, each with 2 upload sessions beside, --seconds each, one
+    fresh server per configuration; per session frames answered, p50 / p99 pose latency, skipped; server RSS and
+    engine queue depths sampled every second. JSON to --out."""
+    import platform
+    from datetime import datetime, timezone
+
+    jpgs, K = _frames(args.unique_frames, args.width, args.height, args.quality)
+    key = "load-test-key"
+    configs = []
+    for live in MATRIX_LIVE:
+        with tempfile.TemporaryDirectory(prefix="omgs-matrix-") as tmp:
+            proc, url = _start_server(Path(tmp), key, live + MATRIX_UPLOAD)
+            try:
+                print(f"matrix: {live} live + {MATRIX_UPLOAD} upload sessions, {args.fps:g} fps, {args.seconds:g} s",
+                      flush=True)
+                cfg = asyncio.run(_matrix_run(url, key, args, jpgs, K, live, MATRIX_UPLOAD, proc.pid))
+            finally:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+        configs.append(cfg)
+        for srow in cfg["sessions"]:
+            print(f"  {srow['mode']:6s} sent {srow['sent']:5d} answered {srow['answered']:5d} pose {srow['pose']:5d} "
+                  f"skipped {srow['skipped']:5d} errors {srow['errors']:3d} p50 {srow['pose_latency_ms_p50']} ms "
+                  f"p99 {srow['pose_latency_ms_p99']} ms", flush=True)
+        print(f"  server RSS max {cfg['rss_mb_max']} MiB, growth over the second half "
+              f"{cfg['rss_mb_second_half_growth']} MiB; max queue depths {cfg['max_queue_depths']}", flush=True)
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                cwd=Path(__file__).resolve().parents[1]).stdout.strip()
+    except OSError:
+        commit = "unknown"
+    out = {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "commit": commit,
+           "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} CPUs",
+           "command": "python scripts/load_test.py " + " ".join(sys.argv[1:]), "notes": args.notes,
+           "frame": f"{args.width}x{args.height} JPEG q{args.quality}, synthetic scene", "configs": configs}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--url", help="a running server (default: start one)")
@@ -161,7 +286,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--unique-frames", type=int, default=90, help="synthetic frames rendered (played ping-pong)")
     p.add_argument("--config", default=None, help="engine config overrides for each session, JSON")
     p.add_argument("--keep", action="store_true", help="do not delete the sessions at the end")
+    p.add_argument("--matrix", action="store_true", help="1, 2 and 4 live sessions plus 2 upload sessions, "
+                   "--seconds each; JSON to --out (see run_matrix)")
+    p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "benchmarks" / "results"
+                                        / "load_matrix.json"), help="--matrix: where the JSON goes")
+    p.add_argument("--notes", default="", help="--matrix: a note kept in the JSON (e.g. what else ran)")
     args = p.parse_args(argv)
+    if args.matrix:
+        return run_matrix(args)
 
     print(f"rendering {args.unique_frames} synthetic {args.width}x{args.height} frames ...", flush=True)
     jpgs, K = _frames(args.unique_frames, args.width, args.height, args.quality)

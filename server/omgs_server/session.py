@@ -60,6 +60,7 @@ def error_answer(seq: int | None, code: str, message: str) -> Answer:
     return Answer(seq, "error", pack(P.ErrorAnswer(seq=seq, code=code, message=message)))
 
 
+SEQ_MAX = 2**62  # FrameMessage.seq's upper bound
 ASPECT_TOLERANCE = 0.02  # a resize that rounds one side (1296x968 -> 320x239) stays well inside
 
 
@@ -358,8 +359,8 @@ def parse_frame(obj: Any) -> tuple[P.FrameMessage | None, int | None, str | None
     """(message, seq, error) of a decoded client message that claims to be a frame. ``seq`` is set whenever the
     message carries a usable one (so its error can consume it)."""
     seq = obj.get("seq") if isinstance(obj, dict) else None
-    if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
-        seq = None
+    if isinstance(seq, bool) or not isinstance(seq, int) or not 0 <= seq <= SEQ_MAX:
+        seq = None  # above the contract's range it cannot be stored (was a 64-bit overflow in the log)
     try:
         return P.FrameMessage.model_validate(obj), seq, None
     except ValidationError as exc:

@@ -34,7 +34,7 @@ def images(fz):
 
 
 def test_stream_fuzz(make_client, fz, images, capsys):
-    c = make_client(max_fps=100000, **fz.LIMITS)
+    c = make_client(max_fps=100000, max_sessions=256, **fz.LIMITS)
     res = fz.run_cases(c, AUTH, c.app.state.manager, cases=CASES, seed=0, images=images)
     with capsys.disabled():
         print(f"\nstream fuzz: {res['cases']} cases, {res['frames_acknowledged']} good frames acknowledged, "
