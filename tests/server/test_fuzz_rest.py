@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-EXAMPLES = 6  # per operation and mode: ~130 cases, ~60 s on 2 shared cores
+EXAMPLES = 15  # per operation and mode: ~300 cases, ~45 s on 2 shared cores
 
 
 def _fuzz_module():
