@@ -181,7 +181,9 @@ def fuzz(url: str, key: str, sid: str, *, examples: int, seed: int = 0, modes=("
                 run()
             except hypothesis.errors.Unsatisfiable:  # nothing to vary (e.g. no parameter to make invalid)
                 pass
-            except (Exception, BaseExceptionGroup) as exc:  # noqa: BLE001 - the (shrunk) failure, reported
+            except BaseException as exc:  # noqa: BLE001 - the (shrunk) failure (an exception group), reported
+                if isinstance(exc, (KeyboardInterrupt, SystemExit)):
+                    raise
                 result["failures"].append({"operation": label, "mode": mode, "message": f"{type(exc).__name__}: "
                                                                                        f"{exc}"})
             result["per_operation"][f"{label} [{mode}]"] = count["n"]
