@@ -32,6 +32,7 @@ _RATE_BURST = 3.0  # live mode token bucket: frames allowed back to back
 #: close code of a stream whose client does not read its answers fast enough (outbox over ``max_outbox``, or one
 #: answer unsendable for ``send_timeout`` s); every answer is stored, a reconnect gets them again
 SLOW_CLIENT_CLOSE = 4429
+_SEND_BLOCKED_S = 1.0  # a send to a client that reads returns at once (the socket buffers take it)
 
 
 async def _deny(ws: WebSocket, status: int, code: str, message: str) -> None:
@@ -91,6 +92,7 @@ class _Connection:
         self.drain_task: asyncio.Task | None = None
         self.too_slow = asyncio.Event()  # set once the client is too slow: reading and sending stop
         self.too_slow_reason = ""
+        self.send_started: float | None = None  # when the send in progress began (None: not sending)
 
     # ------------------------------------------------------------------------------------------------ sending
 
@@ -100,7 +102,10 @@ class _Connection:
         if seq is not None:
             self.inflight.add(seq)
         self.outbox.put_nowait((item, seq, window))
-        if item is not None and self.outbox.qsize() > self.settings.max_outbox:
+        # the client's fault only while a send is blocked (TCP backpressure): answers queued behind a frame the
+        # engine is still tracking are the engine's delay, not the client's
+        blocked = self.send_started is not None and time.monotonic() - self.send_started > _SEND_BLOCKED_S
+        if item is not None and blocked and self.outbox.qsize() > self.settings.max_outbox:
             self._too_slow(f"client_too_slow: over {self.settings.max_outbox} answers wait to be sent")
 
     def _too_slow(self, reason: str) -> None:
@@ -115,9 +120,13 @@ class _Connection:
         ``send_timeout``, or interrupted by the outbox bound, ends the sending for this connection."""
         send = asyncio.ensure_future(self.ws.send_bytes(data))
         stop = asyncio.ensure_future(self.too_slow.wait())
-        done, _ = await asyncio.wait({send, stop}, timeout=self.settings.send_timeout,
-                                     return_when=asyncio.FIRST_COMPLETED)
-        stop.cancel()
+        self.send_started = time.monotonic()
+        try:
+            done, _ = await asyncio.wait({send, stop}, timeout=self.settings.send_timeout,
+                                         return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            self.send_started = None
+            stop.cancel()
         if send not in done:
             send.cancel()
             self._too_slow(f"client_too_slow: an answer waited {self.settings.send_timeout:g} s to be sent")
@@ -223,6 +232,17 @@ class _Connection:
             sess.submit(sess.checkpoint)
             await self.ws.close(code=1000)
 
+    async def _outbox_room(self) -> None:
+        """The outbox is over ``max_outbox``: stop reading (the client's messages wait in TCP) until half of it is
+        sent. A sender blocked by the client meanwhile means the client is too slow (the stream ends); a sender
+        waiting for the engine (a slow frame, answers queued behind it) only delays reading."""
+        s = self.settings
+        while self.outbox.qsize() > s.max_outbox // 2:
+            if self.send_started is not None and time.monotonic() - self.send_started > _SEND_BLOCKED_S:
+                self._too_slow(f"client_too_slow: over {s.max_outbox} answers wait to be sent")
+                await self.too_slow.wait()  # the reader is cancelled
+            await asyncio.sleep(0.05)
+
     async def _close_slow(self) -> None:
         """Close with :data:`SLOW_CLIENT_CLOSE`. A client that reads nothing keeps the socket's buffers full, so the
         close frame cannot be sent through ASGI (uvicorn waits for the buffer to drain); then it is written to
@@ -272,6 +292,8 @@ class _Connection:
             if sess.deleted:
                 await self.ws.close(code=1001, reason="session deleted")
                 return False
+            if self.outbox.qsize() > s.max_outbox:
+                await self._outbox_room()
             msg = await self.ws.receive()
             if msg["type"] == "websocket.disconnect":
                 self.closed = True
