@@ -16,6 +16,7 @@ from omgs_engine.config import OmgsConfig, load_config
 from . import faults
 from .errors import ApiError, validation_message
 from .placement import make_placement
+from .limits import KeyLimits
 from .session import Session
 from .settings import ServerSettings
 from .store import DELETED_PREFIX, SESSION_ID_RE, SessionStore, StorageError, session_dir
@@ -33,6 +34,8 @@ class SessionManager:
         self._lock = threading.Lock()
         self.on_answer = None  # called on a session's worker thread with (session id, Answer) after each pose
         self.placement = make_placement(settings)  # where engines run: this process or a Ray cluster
+        self._creating: dict[str, str] = {}  # session id -> owner, while its creation runs
+        self.limits = KeyLimits(settings, self.owned)
 
     # ------------------------------------------------------------------------------------------------ life
 
@@ -116,12 +119,17 @@ class SessionManager:
             raise ApiError(422, "invalid_config", f"config: {exc}")
         self.placement.check(cfg, self.settings.device)  # fast: what the cluster can never (or not now) give
         sid = new_token(24)
-        with self._lock:
+        self.limits.check_new_session(owner, len(self.owned(owner)))
+        with self._lock:  # the count again under the lock, creations in progress included
+            held = sum(1 for k, s in self._sessions.items()
+                       if (s.owner if s is not None else self._creating.get(k)) == owner)
+            self.limits.check_new_session(owner, held, storage=False)
             if len(self._sessions) >= self.settings.max_sessions:
                 raise ApiError(503, "too_many_sessions", f"the server holds {len(self._sessions)} sessions, its "
                                f"limit (OMGS_MAX_SESSIONS={self.settings.max_sessions}); delete one or retry later",
                                headers={"Retry-After": "30"})
             self._sessions[sid] = None  # type: ignore[assignment]  # reserve the place
+            self._creating[sid] = owner
         store = None
         try:
             try:
@@ -147,9 +155,11 @@ class SessionManager:
         except BaseException:
             with self._lock:
                 self._sessions.pop(sid, None)
+                self._creating.pop(sid, None)
             raise
         with self._lock:
             self._sessions[sid] = sess
+            self._creating.pop(sid, None)
         if sess.state == "failed":
             self.delete(sess)
             raise ApiError(500, "session_failed", sess.error or "engine failed to start")
@@ -167,6 +177,7 @@ class SessionManager:
         with self._lock:
             self._sessions.pop(sess.id, None)
         sess.close(remove=True)
+        self.limits.forget(sess.owner)
 
 
 #: engine config keys that name files or folders on the server: never taken from a request

@@ -78,6 +78,7 @@ def storage_error_answer(seq: int | None, exc: BaseException, received: float | 
     return ans
 
 
+SEQ_MAX = 2**62  # FrameMessage.seq's upper bound
 ASPECT_TOLERANCE = 0.02  # a resize that rounds one side (1296x968 -> 320x239) stays well inside
 
 
@@ -86,6 +87,9 @@ def frame_intrinsics(k: list[float] | None, width: int, height: int, default: P.
     if k is not None:
         if len(k) != 4 or not all(isinstance(v, float) and math.isfinite(v) for v in k):
             raise FrameError("invalid_intrinsics", f"intrinsics must be 4 finite numbers [fx, fy, cx, cy], got {k}")
+        if not (-0.5 <= k[2] <= width - 0.5 and -0.5 <= k[3] <= height - 0.5):
+            raise FrameError("invalid_intrinsics", f"principal point ({k[2]:g}, {k[3]:g}) is outside the "
+                             f"{width}x{height} image")
         try:
             return Intrinsics(k[0], k[1], k[2], k[3], width, height)
         except ValueError as exc:
@@ -567,8 +571,8 @@ def parse_frame(obj: Any) -> tuple[P.FrameMessage | None, int | None, str | None
     """(message, seq, error) of a decoded client message that claims to be a frame. ``seq`` is set whenever the
     message carries a usable one (so its error can consume it)."""
     seq = obj.get("seq") if isinstance(obj, dict) else None
-    if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
-        seq = None
+    if isinstance(seq, bool) or not isinstance(seq, int) or not 0 <= seq <= SEQ_MAX:
+        seq = None  # above the contract's range it cannot be stored (was a 64-bit overflow in the log)
     try:
         return P.FrameMessage.model_validate(obj), seq, None
     except ValidationError as exc:
