@@ -39,7 +39,6 @@ def run_offline(data: str, out: str | Path, cfg: OmgsConfig, *, size: tuple[int,
                 max_frames: int | None = None, stride: int = 1, progress: bool = True) -> dict:
     """Run the system over a dataset spec and write every output into ``out``; return the metrics dict."""
     from .datasets import open_dataset
-    from .eval.images import psnr, ssim
     from .eval.trajectory import ate, write_tum
     from .system import SlamSystem
 
@@ -93,6 +92,7 @@ def run_offline(data: str, out: str | Path, cfg: OmgsConfig, *, size: tuple[int,
                                          gs=system.num_gaussians)
             track_time = time.perf_counter() - t0
             logger.info("streamed %d frames in %.1f s; finishing", len(dataset), track_time)
+            lag_at_end = system.map_lag()  # how far the map was behind when the last frame was tracked
             final = system.finish()
             total_time = time.perf_counter() - t0
 
@@ -122,30 +122,15 @@ def run_offline(data: str, out: str | Path, cfg: OmgsConfig, *, size: tuple[int,
                 res = ate(ts, poses, gt[0], gt[1], align="sim3")
                 metrics.update({k: v for k, v in res.to_dict().items() if not isinstance(v, (list, np.ndarray))})
             # held-out views: rendered from the estimated pose (the map lives in the estimate's frame)
-            ps, ss = [], []
-            import cv2
-
-            names = dataset.frame_names()
-            for frame in heldout:
-                T = pose_of.get(frame.index)
-                if T is None:
-                    continue
-                img = system.render(T, dataset.intrinsics, "rgb")
-                ref = frame.image
-                ps.append(psnr(img.astype(np.float32) / 255, ref.astype(np.float32) / 255))
-                ss.append(ssim(img.astype(np.float32) / 255, ref.astype(np.float32) / 255))
-                cv2.imwrite(str(out / "renders" / names[frame.index]), img[:, :, ::-1])
-                cv2.imwrite(str(out / "compare" / names[frame.index]),
-                            np.concatenate([ref, img], axis=1)[:, :, ::-1])
-            metrics["heldout_views"] = len(ps)
-            metrics["psnr"] = float(np.mean(ps)) if ps else None
-            metrics["ssim"] = float(np.mean(ss)) if ss else None
+            metrics.update(heldout_images(system, dataset, heldout, pose_of, out, cfg.weights_root()))
             if label_ids:
                 metrics.update(heldout_segmentation(system, dataset, heldout, pose_of, sorted(label_ids),
                                                     out / "labels"))
             status = system.status()
             metrics["timings_ms"] = status["timings_ms"]
             metrics["dropped"] = status["dropped"]
+            metrics["map_lag_end_of_stream"] = lag_at_end
+            metrics["map_lag"] = status["map_lag"]
             metrics["peak_rss_mb"] = peak_rss_mb()
             (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=float))
             logger.info("metrics: %s", json.dumps({k: metrics[k] for k in ("frames", "keyframes", "gaussians",
@@ -156,6 +141,38 @@ def run_offline(data: str, out: str | Path, cfg: OmgsConfig, *, size: tuple[int,
     finally:
         root.removeHandler(handler)
         handler.close()
+
+
+def heldout_images(system, dataset, heldout: list, pose_of: dict, out: Path, weights_dir=None) -> dict:
+    """Render every held-out view from its estimated pose into ``out/renders`` (and ``out/compare``) and score it with
+    :func:`omgs_engine.eval.images.score_view`, the code ``omgs eval --renders`` uses: ``psnr`` / ``ssim`` over whole
+    frames (the old protocol, kept for comparison) and ``psnr_valid`` / ``ssim_valid`` over the pixels the undistorted
+    frame covers; LPIPS where its weights are present; ``heldout_per_view`` lists each view's figures."""
+    import cv2
+
+    from .eval.images import load_lpips, score_view, summarise_views, undistortion_valid_mask
+
+    lp, why = load_lpips(weights_dir)
+    valid = undistortion_valid_mask(dataset.native_intrinsics, dataset.intrinsics)
+    names = dataset.frame_names()
+    per_view = []
+    for frame in heldout:
+        T = pose_of.get(frame.index)
+        if T is None:
+            continue
+        img = system.render(T, dataset.intrinsics, "rgb")
+        ref = frame.image
+        m = score_view(img.astype(np.float32) / 255, ref.astype(np.float32) / 255, valid, lp)
+        per_view.append({"frame": frame.index, "name": names[frame.index], **{k: round(v, 4) for k, v in m.items()}})
+        cv2.imwrite(str(out / "renders" / names[frame.index]), img[:, :, ::-1])
+        cv2.imwrite(str(out / "compare" / names[frame.index]), np.concatenate([ref, img], axis=1)[:, :, ::-1])
+    s = summarise_views(per_view)
+    res = {"heldout_views": len(per_view), "psnr": s.get("psnr"), "ssim": s.get("ssim"),
+           "psnr_valid": s.get("psnr_valid"), "ssim_valid": s.get("ssim_valid"), "lpips": s.get("lpips"),
+           "lpips_valid": s.get("lpips_valid"), "valid_fraction": float(valid.mean()), "heldout_per_view": per_view}
+    if lp is None:
+        res["lpips_unavailable"] = why
+    return res
 
 
 def heldout_segmentation(system, dataset, heldout: list, pose_of: dict, class_ids: list[int], labels_dir: Path) -> dict:
@@ -202,7 +219,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, args.overrides)
     metrics = run_offline(args.data, args.out, cfg, size=parse_size(args.size) if args.size else None, max_frames=args.max_frames,
                           stride=args.stride, progress=not args.no_progress)
-    keys = ["frames", "frames_with_pose", "keyframes", "gaussians", "ate_rmse_m", "psnr", "ssim", "fps",
+    keys = ["frames", "frames_with_pose", "keyframes", "gaussians", "ate_rmse_m", "psnr", "ssim", "psnr_valid",
+            "ssim_valid", "fps",
             "peak_rss_mb"]
     summary = {k: metrics.get(k) for k in keys}
     if metrics.get("frames_unreadable"):

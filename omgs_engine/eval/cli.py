@@ -68,14 +68,16 @@ def _weights_dir() -> str:
 
 
 def image_metrics(ds, renders_dir: Path, weights_dir: str | None = None) -> dict:
-    """PSNR / SSIM / LPIPS of every render named like a dataset frame."""
+    """PSNR / SSIM / LPIPS of every render named like a dataset frame, under both protocols (see
+    :func:`omgs_engine.eval.images.score_view`): whole frames (``psnr``, ``ssim``, ``lpips``) and only the pixels the
+    undistorted frame covers (``psnr_valid``, ...). ``per_view`` lists each render's figures."""
     from ..camera import resize_image
     from ..datasets.io import read_image_rgb
-    from .images import load_lpips, psnr, ssim
+    from .images import load_lpips, score_view, summarise_views, undistortion_valid_mask
 
     lp, why = load_lpips(weights_dir)
     names = ds.frame_names()
-    ps, ss, ls, used = [], [], [], []
+    per_view, masks = [], {}
     for i, name in enumerate(names):
         path = renders_dir / name
         if not path.is_file():
@@ -85,15 +87,16 @@ def image_metrics(ds, renders_dir: Path, weights_dir: str | None = None) -> dict
         if gt.shape != render.shape:
             gt = resize_image(gt, render.shape[1], render.shape[0], "area")
         gt = gt.astype(np.float64) / 255
-        ps.append(psnr(render, gt))
-        ss.append(ssim(render, gt))
-        if lp is not None:
-            ls.append(lp(render, gt))
-        used.append(name)
-    if not used:
+        key = render.shape[:2]
+        if key not in masks:
+            masks[key] = undistortion_valid_mask(ds.native_intrinsics, ds.intrinsics.scaled(key[1], key[0]))
+        per_view.append({"name": name, **score_view(render, gt, masks[key], lp)})
+    if not per_view:
         raise ValueError(f"no render in {renders_dir} is named like a frame of {ds.name} (e.g. {names[0]})")
-    out = {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss)), "n_images": len(used),
-           "lpips": float(np.mean(ls)) if lp is not None else None}
+    summary = summarise_views(per_view)
+    out = {"psnr": summary["psnr"], "ssim": summary["ssim"], "psnr_valid": summary["psnr_valid"],
+           "ssim_valid": summary["ssim_valid"], "n_images": len(per_view),
+           "lpips": summary.get("lpips"), "lpips_valid": summary.get("lpips_valid"), "per_view": per_view}
     if lp is None:
         out["lpips_unavailable"] = why
     return out

@@ -138,3 +138,81 @@ def load_lpips(weights_dir: str | Path | None, device: str = "cpu") -> tuple[Lpi
         return None, f"LPIPS weights are missing the entry {exc}"
     except Exception as exc:  # a corrupt or foreign file: say so, never crash an evaluation report
         return None, f"cannot load LPIPS weights from {root}: {exc}"
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# held-out scoring: one function for ``omgs run``, ``omgs eval --renders`` and the mapping bench
+
+
+def undistortion_valid_mask(native, target=None, min_coverage: float = 0.999):
+    """[H, W] bool of the pixels of the undistorted frame that the camera's sensor covers.
+
+    ``native``: the camera as recorded (an :class:`omgs_engine.camera.Intrinsics` with its distortion); ``target``:
+    the intrinsics of the frames as yielded (undistorted, maybe resized; default ``native.undistorted()``). The sensor
+    is remapped exactly as the datasets remap images (OpenCV ``initUndistortRectifyMap``, bilinear, zero border), area-
+    resized to ``target``, and a pixel is valid when at least ``min_coverage`` of it comes from the sensor (the
+    border pixels half blended with the black fill are invalid too). Without distortion every pixel is valid.
+    """
+    from ..camera import Undistorter, resize_image
+
+    tgt = target if target is not None else native.undistorted()
+    if not native.has_distortion:
+        return np.ones((tgt.height, tgt.width), bool)
+    ones = np.full((native.height, native.width, 3), 255, np.uint8)
+    cover = Undistorter(native)(ones, "linear").astype(np.float32)
+    if (tgt.width, tgt.height) != (native.width, native.height):
+        cover = resize_image(cover, tgt.width, tgt.height, "area")
+    return cover[:, :, 0] >= 255.0 * min_coverage
+
+
+def masked_psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    """PSNR over the pixels where ``mask`` [H, W] is true (same formula as :func:`psnr`)."""
+    a, b = _check_pair(a, b)
+    mask = np.asarray(mask, bool)
+    if mask.shape != a.shape[:2] or not mask.any():
+        raise ValueError(f"mask must be a non-empty [H, W] = {a.shape[:2]} bool array, got {mask.shape}")
+    mse = float(np.mean((a[mask] - b[mask]) ** 2))
+    return float("inf") if mse == 0 else float(10.0 * np.log10(1.0 / mse))
+
+
+def masked_ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    """SSIM as :func:`ssim`, its per-pixel map averaged over ``mask`` only (windows may reach past the mask)."""
+    from skimage.metrics import structural_similarity
+
+    a, b = _check_pair(a, b)
+    mask = np.asarray(mask, bool)
+    if mask.shape != a.shape[:2] or not mask.any():
+        raise ValueError(f"mask must be a non-empty [H, W] = {a.shape[:2]} bool array, got {mask.shape}")
+    _, smap = structural_similarity(a, b, channel_axis=2, data_range=1.0, gaussian_weights=True, sigma=1.5,
+                                    use_sample_covariance=False, full=True)
+    return float(smap[mask].mean())
+
+
+def score_view(render: np.ndarray, reference: np.ndarray, valid: np.ndarray | None = None,
+               lpips: Lpips | None = None) -> dict:
+    """Metrics of one rendered view against its reference (float [0, 1] [H, W, 3] images).
+
+    Both protocols: ``psnr`` / ``ssim`` (/ ``lpips``) over the whole frame (the old protocol), ``psnr_valid`` /
+    ``ssim_valid`` over the ``valid`` pixels only (what the undistorted frame covers; equal to the whole-frame figures
+    when ``valid`` is None). LPIPS is over the whole frame with invalid pixels of the render set to the reference's.
+    """
+    out = {"psnr": psnr(render, reference), "ssim": ssim(render, reference)}
+    if valid is None or bool(np.all(valid)):
+        out["psnr_valid"], out["ssim_valid"] = out["psnr"], out["ssim"]
+    else:
+        out["psnr_valid"] = masked_psnr(render, reference, valid)
+        out["ssim_valid"] = masked_ssim(render, reference, valid)
+    if lpips is not None:
+        out["lpips"] = lpips(render, reference)
+        masked = render if valid is None else np.where(np.asarray(valid, bool)[..., None], render, reference)
+        out["lpips_valid"] = lpips(masked, reference)
+    return out
+
+
+def summarise_views(per_view: list[dict]) -> dict:
+    """Means of :func:`score_view` results (keys present in every view), ``views`` their count."""
+    if not per_view:
+        return {"views": 0}
+    keys = [k for k in ("psnr", "ssim", "psnr_valid", "ssim_valid", "lpips", "lpips_valid")
+            if all(k in v for v in per_view)]
+    return {"views": len(per_view), **{k: float(np.mean([v[k] for v in per_view])) for k in keys}}
