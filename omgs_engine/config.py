@@ -192,6 +192,10 @@ class MappingConfig(_Cfg):
                              "no holes to fill")
     fill_max_hole_px: float = Field(160.0, gt=0, description="pixels farther than this (at 320 px width) from a real "
                                     "point stay empty")
+    mask_no_data: bool = Field(True, description="pixels without camera data (the black fill undistortion leaves "
+                               "around a frame, found as black regions touching the image border) seed no Gaussians "
+                               "and are left out of the photometric loss; without it the map learned black borders "
+                               "that other views then saw inside the frame")
     confidence_threshold: float = Field(0.0, ge=0, description="pointmap pixels with confidence <= this are dropped")
     voxel_size: float = Field(0.0, ge=0, description="de-duplication voxel; 0 = from pixel footprint")
     pixel_stride: int = Field(1, ge=1, description="keep one pointmap pixel in stride x stride (at least the "

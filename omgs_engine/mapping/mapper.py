@@ -47,6 +47,35 @@ class MapView:
     T_wc: np.ndarray  # [4, 4]
     intrinsics: Intrinsics
     frame_index: int = -1
+    valid: Tensor | None = None  # [H, W] bool: pixels the camera saw (None: all); the loss ignores the others
+
+
+def no_data_mask(image: np.ndarray, level: int = 2) -> np.ndarray:
+    """[H, W] bool of the pixels that hold no camera data: the black fill undistortion leaves around a frame.
+
+    A pixel is no-data when all its channels are <= ``level`` and its dark region touches the image border (so a
+    black object inside the view is kept), grown by one pixel (the border pixels half blended with the fill). This is
+    a heuristic for frames that arrive already undistorted without a mask; a frame whose very border is truly black
+    loses that strip from the loss and from the map's seeding, nothing else.
+    """
+    from scipy import ndimage
+
+    dark = image.max(axis=2) <= level
+    if not dark.any():
+        return dark
+    lab, n = ndimage.label(dark)
+    edge = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+    edge = edge[edge > 0]
+    if len(edge) == 0:
+        return np.zeros_like(dark)
+    return ndimage.binary_dilation(np.isin(lab, edge), iterations=1)
+
+
+def _valid_at(valid: np.ndarray, width: int, height: int) -> np.ndarray:
+    """A valid-pixel mask resized to ``width`` x ``height``: valid where every source pixel under it is valid."""
+    if valid.shape == (height, width):
+        return valid
+    return resize_image(valid.astype(np.float32), width, height, "area") >= 0.999
 
 
 @runtime_checkable
@@ -111,9 +140,29 @@ class Mapper:
                                                  "name": f"exposure{view.id}"})
         return view
 
-    def add_keyframe(self, kf: Keyframe) -> MapView:
-        """Lift the keyframe's pointmap into Gaussians (one per pixel at the map resolution) and register its view."""
+    def _valid_mask(self, image: np.ndarray, valid: np.ndarray | None) -> np.ndarray | None:
+        """The view's valid pixels at its own resolution: given, or :func:`no_data_mask` (``mask_no_data``)."""
+        if valid is not None:
+            valid = np.asarray(valid, bool)
+            if valid.shape != image.shape[:2]:
+                raise ValueError(f"valid mask is {valid.shape}, image {image.shape[:2]}")
+            return valid
+        if not self.cfg.mask_no_data:
+            return None
+        return ~no_data_mask(image)
+
+    def _view_mask(self, valid: np.ndarray | None, intr: Intrinsics) -> Tensor | None:
+        if valid is None or bool(valid.all()):
+            return None
+        return torch.as_tensor(_valid_at(valid, intr.width, intr.height), device=self.device)
+
+    def add_keyframe(self, kf: Keyframe, valid: np.ndarray | None = None) -> MapView:
+        """Lift the keyframe's pointmap into Gaussians (one per pixel at the map resolution) and register its view.
+
+        ``valid`` [H, W] bool (the keyframe's image size): the pixels the camera saw; default :func:`no_data_mask`.
+        No Gaussian is seeded outside them and the photometric loss ignores them."""
         img, intr = _to_map_resolution(kf.image, kf.intrinsics, self.cfg.map_resolution)
+        seen = self._valid_mask(kf.image, valid)
         T = np.asarray(kf.T_wc, dtype=np.float64)
         if T.shape != (4, 4) or not np.isfinite(T).all():
             raise ValueError(f"keyframe {kf.id}: T_wc must be a finite 4x4 matrix")
@@ -126,6 +175,9 @@ class Mapper:
         if self.cfg.fill_holes:  # sparse pointmaps: interpolate depth into holes (low confidence), see depth_fill
             points, confidence = fill_pointmap(points, confidence, kf.intrinsics,
                                                max_hole_px=self.cfg.fill_max_hole_px * kf.intrinsics.width / 320)
+        if seen is not None:
+            pv = _valid_at(seen, w, h)
+            confidence = np.where(pv, confidence, 0.0).astype(np.float32)
         pts = points[::stride, ::stride].reshape(-1, 3).astype(np.float64)
         col = kf.image[::stride, ::stride].reshape(-1, 3).astype(np.float32) / 255.0
         conf = confidence[::stride, ::stride].reshape(-1)
@@ -138,19 +190,22 @@ class Mapper:
                                     init_opacity=self.cfg.init_opacity, init_scale=self.cfg.init_scale,
                                     optimizer=self._optimizer)
         view = MapView(kf.id, "keyframe", torch.as_tensor(img, device=self.device).float() / 255.0, T, intr,
-                       kf.frame_index)
+                       kf.frame_index, self._view_mask(seen, intr))
         if kf.id not in self.views:
             self.keyframe_order.append(kf.id)
         return self._register(view)
 
-    def add_mapping_frame(self, frame_index: int, image: np.ndarray, T_wc, intrinsics: Intrinsics) -> MapView:
+    def add_mapping_frame(self, frame_index: int, image: np.ndarray, T_wc, intrinsics: Intrinsics,
+                          valid: np.ndarray | None = None) -> MapView:
         """A non-keyframe training view (no new Gaussians); its id is ``-(frame_index + 1)``."""
         img, intr = _to_map_resolution(image, intrinsics, self.cfg.map_resolution)
+        valid = self._valid_mask(image, valid)
         T = np.asarray(T_wc, dtype=np.float64)
         if T.shape != (4, 4) or not np.isfinite(T).all():
             raise ValueError("T_wc must be a finite 4x4 matrix")
         image_t = torch.as_tensor(img, device=self.device).float() / 255.0
-        view = MapView(mapping_view_id(frame_index), "mapping", image_t, T, intr, int(frame_index))
+        view = MapView(mapping_view_id(frame_index), "mapping", image_t, T, intr, int(frame_index),
+                       self._view_mask(valid, intr))
         return self._register(view)
 
     def update_pose(self, view_id: int, T_wc) -> None:
@@ -205,6 +260,19 @@ class Mapper:
             out.color = torch.exp(e[0]) * out.color + e[1]
         return out
 
+    @torch.no_grad()
+    def exposure_at(self, frame_index: int) -> tuple[float, float]:
+        """(a, b) of exposure(c) = exp(a) c + b for a frame that is not a training view: linear in the frame index
+        between the nearest training views before and after it (the first keyframe counts as (0, 0)); the nearest
+        one's outside their range. A model of the camera's auto-exposure from the training views only."""
+        known = sorted((v.frame_index, self.exposure[v.id].detach().cpu().numpy() if v.id in self.exposure
+                        else np.zeros(2)) for v in self.views.values() if v.frame_index >= 0)
+        if not known:
+            return 0.0, 0.0
+        idx = np.array([k for k, _ in known], dtype=np.float64)
+        ab = np.stack([e for _, e in known])
+        return float(np.interp(frame_index, idx, ab[:, 0])), float(np.interp(frame_index, idx, ab[:, 1]))
+
     def _screen_sizes(self) -> Tensor:
         """[N] largest on-screen radius / image long side of each Gaussian since the last prune (reset on growth)."""
         if self._max_screen is None or self._max_screen.shape[0] != len(self.gmap):
@@ -217,7 +285,7 @@ class Mapper:
         out = self.render_view(view, features=want_features)
         if self.densify_enabled and out.means2d is not None:
             out.means2d.retain_grad()
-        loss = rgb_loss(out.color, view.image, self.cfg.ssim_lambda)
+        loss = rgb_loss(out.color, view.image, self.cfg.ssim_lambda, view.valid)
         if self.cfg.isotropic_weight > 0:
             vis = out.radii > 0
             loss = loss + self.cfg.isotropic_weight * isotropic_loss(self.gmap.scales[vis])
@@ -291,6 +359,8 @@ class Mapper:
         tensors = {f"map.{k}": t for k, t in self.gmap.tensors().items()}
         for v in self.views.values():
             tensors[f"image.{v.id}"] = (v.image.detach().cpu() * 255.0).round().to(torch.uint8)
+            if v.valid is not None:
+                tensors[f"valid.{v.id}"] = v.valid.detach().cpu().to(torch.uint8)
         for vid, p in self.exposure.items():
             tensors[f"exposure.{vid}"] = p.detach().cpu().clone()
         return {"tensors": tensors, "meta": {"map": self.gmap.metadata(), "views": views,
@@ -309,6 +379,8 @@ class Mapper:
             img = tensors[f"image.{v['id']}"].to(self.device).float() / 255.0
             view = MapView(int(v["id"]), v["kind"], img, np.asarray(v["T_wc"], dtype=np.float64),
                            Intrinsics.from_dict(v["intrinsics"]), int(v.get("frame_index", -1)))
+            if f"valid.{v['id']}" in tensors:
+                view.valid = tensors[f"valid.{v['id']}"].to(self.device).bool()
             self.views[view.id] = view
             key = f"exposure.{view.id}"
             if key in tensors:
