@@ -191,6 +191,10 @@ class SlamSystem:
         self.counters = {"frames_received": 0, "frames_tracked": 0, "frames_rejected": 0, "keyframes": 0,
                          "mapping_frames": 0, "mapping_iterations": 0}
         self.dropped = {"mapping_frames": 0, "semantic_keyframes": 0}
+        # map lag: when each keyframe was made, inserted into the map, and the mapper iteration it was inserted at
+        self._kf_made: dict[int, float] = {}
+        self._kf_inserted: dict[int, tuple[float, int]] = {}
+        self._insert_latency_max = 0.0
         self._last_status: TrackStatus | None = None
         self._frames_since_map = 0
         self._state = "initializing"
@@ -324,6 +328,7 @@ class SlamSystem:
                 self._map_jobs.append(job)
                 if job.kind == "keyframe":
                     self.counters["keyframes"] += 1
+                    self._kf_made[job.keyframe.id] = time.monotonic()
                     if self._semantics is not None:
                         if len(self._sem_jobs) >= self.cfg.system.semantic_queue:
                             self._sem_jobs.popleft()
@@ -352,8 +357,18 @@ class SlamSystem:
             self._busy[which] = False
             self._cv.notify_all()
 
-    def _apply_map_jobs(self, jobs: list[_MapJob]) -> int:
-        """Insert keyframes / mapping frames and move keyframes; return how many new views arrived."""
+    def _apply_map_jobs(self, jobs: list[_MapJob], block: bool = True) -> int:
+        """Insert keyframes / mapping frames and move keyframes, in order; return how many new views arrived.
+
+        With ``block=False`` the jobs from the first keyframe whose pointmap is still being built onwards go back to
+        the front of the queue (the worker optimises meanwhile and inserts it as soon as it is ready)."""
+        if not block:
+            for i, job in enumerate(jobs):
+                if job.kind == "keyframe" and not job.keyframe.pointmap_ready:
+                    with self._cv:
+                        self._map_jobs.extendleft(reversed(jobs[i:]))
+                    jobs = jobs[:i]
+                    break
         new_views = 0
         for job in jobs:  # a pointmap still being built by the frontend is waited for here, not under the lock
             if job.kind == "keyframe":
@@ -367,6 +382,11 @@ class SlamSystem:
                 elif job.kind == "keyframe":
                     with self.timings.time("map_insert"):
                         self._mapper.add_keyframe(job.keyframe)
+                    now = time.monotonic()
+                    with self._cv:
+                        self._kf_inserted[job.keyframe.id] = (now, self._mapper.iteration)
+                        made = self._kf_made.get(job.keyframe.id, now)
+                        self._insert_latency_max = max(self._insert_latency_max, now - made)
                     new_views += 1
                 else:
                     self._mapper.add_mapping_frame(job.frame_index, job.image, job.T_wc, job.intrinsics)
@@ -375,11 +395,35 @@ class SlamSystem:
                     new_views += 1
         return new_views
 
+    def _insert_pending(self) -> int:
+        """Between mapping iterations: insert what arrived meanwhile (keyframes whose pointmap is ready)."""
+        with self._cv:
+            if not self._map_jobs:
+                return 0
+            jobs = list(self._map_jobs)
+            self._map_jobs.clear()
+        return self._apply_map_jobs(jobs, block=False)
+
+    def map_lag(self) -> dict[str, Any]:
+        """How far the map is behind the frontend: keyframes made / inserted (their Gaussians are in the map) /
+        optimised (``iterations_per_keyframe`` mapping iterations since insertion), seconds since the oldest keyframe
+        not yet in the map was made (0 when all are in), and the largest insertion delay so far."""
+        with self._cv:
+            now = time.monotonic()
+            waiting = [t for k, t in self._kf_made.items() if k not in self._kf_inserted]
+            it, need = self._mapper.iteration, self.cfg.mapping.iterations_per_keyframe
+            return {"keyframes_made": len(self._kf_made), "keyframes_inserted": len(self._kf_inserted),
+                    "keyframes_optimised": sum(1 for _, i in self._kf_inserted.values() if it - i >= need),
+                    "seconds_behind": round(now - min(waiting), 3) if waiting else 0.0,
+                    "max_insert_delay_s": round(self._insert_latency_max, 3)}
+
     def _optimize(self, iterations: int) -> None:
         """Run mapping iterations one at a time so readers can take snapshots in between."""
         for _ in range(iterations):
             if self._stop:
                 return
+            if not self.cfg.system.synchronous:
+                self._insert_pending()  # a keyframe made meanwhile enters the map now, not after this batch
             with self._map_lock, self.timings.time("mapping_iteration"):
                 self._mapper.optimize(1)
             with self._cv:
@@ -431,7 +475,9 @@ class SlamSystem:
 
     def _mapping_loop(self) -> None:
         def body(jobs):
-            if self._apply_map_jobs(jobs):
+            # block on a pending pointmap only when there is nothing to optimise meanwhile
+            n = self._apply_map_jobs(jobs, block=len(self._gmap) == 0)
+            if n or len(self._gmap):
                 self._optimize(self.cfg.mapping.iterations_per_keyframe)
 
         self._worker("mapping", body)
@@ -493,6 +539,7 @@ class SlamSystem:
             "timings_ms": self.timings.summary(),
             "queue_depths": queues,
             "dropped": dropped,
+            "map_lag": self.map_lag(),
             "worker_errors": errors,
             "backends": self.backends(),
             "text_queries": {"available": reason is None, "reason": reason},
