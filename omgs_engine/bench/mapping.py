@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -100,6 +101,7 @@ def build_map(data: str, size: tuple[int, int], frames: int, keyframe_every: int
         if mapping_every > 0 and since_kf % mapping_every == 0:
             mapper.add_mapping_frame(frame.index, frame.image, frame.gt_T_wc, frame.intrinsics)
         else:
+            frame.native_intrinsics = ds.native_intrinsics  # for the valid-pixel mask of the evaluation
             held_out.append(frame)
     t_online = time.perf_counter() - t0
     fin = mapper.final_refine()
@@ -126,7 +128,10 @@ def evaluate(mapper: Mapper, held_out: list[Frame], save_dir: str | None = None)
     out_dir = Path(save_dir) if save_dir else None
     if out_dir:
         out_dir.mkdir(parents=True, exist_ok=True)
-    psnrs, ssims, covered, coverage, per_view = [], [], [], [], []
+    from ..eval.images import masked_psnr, undistortion_valid_mask
+
+    psnrs, ssims, covered, coverage, per_view, valid_psnrs = [], [], [], [], [], []
+    masks: dict = {}
     with torch.no_grad():
         for frame in held_out:
             img = torch.as_tensor(frame.image).float() / 255.0
@@ -141,7 +146,13 @@ def evaluate(mapper: Mapper, held_out: list[Frame], save_dir: str | None = None)
             if bool(seen.any()):
                 mse = float(((pred - img)[seen] ** 2).mean())
                 covered.append(-10.0 * np.log10(max(mse, 1e-12)))
-            per_view.append({"frame": frame.index, "psnr": round(psnrs[-1], 2)})
+            native = getattr(frame, "native_intrinsics", None)
+            key = (frame.intrinsics.width, frame.intrinsics.height)
+            if key not in masks:
+                masks[key] = None if native is None else undistortion_valid_mask(native, frame.intrinsics)
+            m = masks[key]
+            valid_psnrs.append(psnrs[-1] if m is None else masked_psnr(pred.numpy(), img.numpy(), m))
+            per_view.append({"frame": frame.index, "psnr": round(psnrs[-1], 2), "psnr_valid": round(valid_psnrs[-1], 2)})
             if out_dir:
                 for name, a in (("render", pred), ("gt", img), ("err", ((pred - img).abs() * 4).clamp(0, 1))):
                     _save_png(out_dir / f"{frame.index:04d}_{name}.png", a.numpy())
@@ -155,6 +166,7 @@ def evaluate(mapper: Mapper, held_out: list[Frame], save_dir: str | None = None)
     r = lambda x, k=2: round(float(x), k)
     return {
         "psnr": r(np.mean(psnrs)) if psnrs else None, "ssim": r(np.mean(ssims), 4) if ssims else None,
+        "psnr_valid": r(np.mean(valid_psnrs)) if valid_psnrs else None,
         "psnr_min": r(np.min(psnrs)) if psnrs else None, "psnr_covered": r(np.mean(covered)) if covered else None,
         "coverage": r(np.mean(coverage), 4) if coverage else None,
         "psnr_train": r(np.mean(train)) if train else None, "per_view": per_view,
@@ -194,15 +206,61 @@ def main(argv: list[str] | None = None) -> int:
                    help="mapping config override, e.g. --set iterations_per_keyframe=50")
     p.add_argument("--save-dir", default=None, help="write render / GT / error PNGs of every view here")
     p.add_argument("--verbose", action="store_true")
+    p.add_argument("--ladder", action="store_true",
+                   help="the map-fidelity ladder (omgs_engine.bench.fidelity): resolution cap, GT / frontend poses x "
+                        "GT / frontend depth on the held-out views of omgs run; --size defaults to the data's own, "
+                        "--set takes full config keys (e.g. mapping.final_iterations=300)")
+    p.add_argument("--rungs", default=None, help="ladder: comma-separated subset of the rungs")
+    p.add_argument("--json-out", default=None, help="also write the JSON (with date, commit, machine, command) here")
     args = p.parse_args(argv)
+    log = (lambda m: print(m, file=sys.stderr, flush=True)) if args.verbose else None
+    if args.ladder:
+        from .fidelity import RUNGS, ladder
+
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        size = None if args.size == p.get_default("size") else tuple(int(x) for x in args.size.lower().split("x"))
+        cfg = apply_overrides(OmgsConfig(), args.set)
+        rungs = tuple(args.rungs.split(",")) if args.rungs else RUNGS
+        result = ladder(args.data, cfg, args.frames, size, rungs, log)
+        _emit(result, args.json_out, argv)
+        return 0
     w, h = (int(x) for x in args.size.lower().split("x"))
     cfg = apply_overrides(OmgsConfig(), [f"mapping.{s}" for s in args.set]).mapping
     if not any(s.startswith("map_resolution=") for s in args.set):
         cfg = cfg.model_copy(update={"map_resolution": max(w, h)})
-    log = (lambda m: print(m, file=sys.stderr, flush=True)) if args.verbose else None
-    print(json.dumps(run(args.data, (w, h), args.frames, args.keyframe_every, args.mapping_every, cfg,
-                         args.threads, log, not args.no_fill_holes, args.save_dir)))
+    result = run(args.data, (w, h), args.frames, args.keyframe_every, args.mapping_every, cfg, args.threads, log,
+                 not args.no_fill_holes, args.save_dir)
+    _emit(result, args.json_out, argv)
     return 0
+
+
+def provenance(argv: list[str] | None = None) -> dict:
+    """date, commit, machine and command of a benchmark result."""
+    import datetime
+    import platform
+    import subprocess
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                check=False).stdout.strip() or None
+    except OSError:
+        commit = None
+    cmd = "python -m omgs_engine.bench.mapping " + " ".join(sys.argv[1:] if argv is None else argv)
+    return {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), "commit": commit,
+            "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} cores, torch threads "
+                       f"{torch.get_num_threads()}", "command": cmd}
+
+
+def _emit(result: dict, path: str | None, argv: list[str] | None) -> None:
+    result = {**provenance(argv), **result}
+    text = json.dumps(result, default=float)
+    print(text)
+    if path:
+        from pathlib import Path
+
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(result, indent=1, default=float))
 
 
 if __name__ == "__main__":
