@@ -660,6 +660,10 @@ class SlamSystem:
                 self._cv.notify_all()
         self.wait_idle()
         self._raise_worker_errors()
+        # the mapping frames take the frontend's final poses (its end-of-stream adjustment moved every frame)
+        poses = {i: T for i, _, T in self.trajectory()}
+        with self._map_lock:
+            self._mapper.set_mapping_poses(poses)
         with self._map_lock, self.timings.time("final_refine"):
             stats = self._mapper.final_refine(iterations)
         self._state = "ready"

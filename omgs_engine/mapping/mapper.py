@@ -48,6 +48,15 @@ class MapView:
     intrinsics: Intrinsics
     frame_index: int = -1
     valid: Tensor | None = None  # [H, W] bool: pixels the camera saw (None: all); the loss ignores the others
+    anchor: int | None = None  # mapping frames: the keyframe they move with (the latest one when they came)
+
+
+def _rigid(T: np.ndarray) -> np.ndarray:
+    """A Sim(3) [4, 4] with its scale taken out of the rotation block (the camera centre is kept)."""
+    out = np.array(T, dtype=np.float64)
+    s = float(np.cbrt(np.linalg.det(out[:3, :3])))
+    out[:3, :3] /= s
+    return out
 
 
 def no_data_mask(image: np.ndarray, level: int = 2) -> np.ndarray:
@@ -205,7 +214,7 @@ class Mapper:
             raise ValueError("T_wc must be a finite 4x4 matrix")
         image_t = torch.as_tensor(img, device=self.device).float() / 255.0
         view = MapView(mapping_view_id(frame_index), "mapping", image_t, T, intr, int(frame_index),
-                       self._view_mask(valid, intr))
+                       self._view_mask(valid, intr), self.keyframe_order[-1] if self.keyframe_order else None)
         return self._register(view)
 
     def update_pose(self, view_id: int, T_wc) -> None:
@@ -218,7 +227,27 @@ class Mapper:
         view = self.views[view_id]
         if view.kind == "keyframe":
             self.gmap.reanchor_keyframe(view_id, view.T_wc, T_new)
+            # the mapping frames tracked against this keyframe move with it (as the frontend's frames do), so their
+            # images keep pointing at the Gaussians they were taken of
+            D = T_new @ np.linalg.inv(view.T_wc)
+            for m in self.views.values():
+                if m.kind == "mapping" and m.anchor == view_id:
+                    m.T_wc = _rigid(D @ m.T_wc)
         view.T_wc = T_new
+
+    def set_mapping_poses(self, poses: dict[int, np.ndarray]) -> int:
+        """Set the mapping frames' poses from {frame index: T_wc} (e.g. the frontend's final trajectory); returns
+        how many moved. Keyframes move with :meth:`update_pose` only (their Gaussians move with them)."""
+        n = 0
+        for v in self.views.values():
+            T = poses.get(v.frame_index) if v.kind == "mapping" else None
+            if T is not None:
+                T = np.asarray(T, dtype=np.float64)
+                if T.shape != (4, 4) or not np.isfinite(T).all():
+                    raise ValueError(f"mapping frame {v.frame_index}: T_wc must be a finite 4x4 matrix")
+                v.T_wc = _rigid(T)
+                n += 1
+        return n
 
     def add_loss(self, loss: ExtraLoss) -> None:
         if not isinstance(loss, ExtraLoss):
@@ -355,7 +384,7 @@ class Mapper:
         views = []
         for v in self.views.values():
             views.append({"id": v.id, "kind": v.kind, "T_wc": v.T_wc.tolist(), "intrinsics": v.intrinsics.to_dict(),
-                          "frame_index": v.frame_index})
+                          "frame_index": v.frame_index, "anchor": v.anchor})
         tensors = {f"map.{k}": t for k, t in self.gmap.tensors().items()}
         for v in self.views.values():
             tensors[f"image.{v.id}"] = (v.image.detach().cpu() * 255.0).round().to(torch.uint8)
@@ -379,6 +408,7 @@ class Mapper:
             img = tensors[f"image.{v['id']}"].to(self.device).float() / 255.0
             view = MapView(int(v["id"]), v["kind"], img, np.asarray(v["T_wc"], dtype=np.float64),
                            Intrinsics.from_dict(v["intrinsics"]), int(v.get("frame_index", -1)))
+            view.anchor = v.get("anchor")
             if f"valid.{v['id']}" in tensors:
                 view.valid = tensors[f"valid.{v['id']}"].to(self.device).bool()
             self.views[view.id] = view
