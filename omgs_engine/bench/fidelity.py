@@ -256,3 +256,90 @@ def ladder(data: str, cfg: OmgsConfig, frames: int | None = None, size: tuple[in
             "ate_rmse_m": fe["ate_rmse_m"], "frontend_s": round(fe["frontend_s"], 1),
             "map_resolution": cfg.mapping.map_resolution, "iterations_per_keyframe": cfg.mapping.iterations_per_keyframe,
             "final_iterations": cfg.mapping.final_iterations, "rows": rows}
+
+
+def _warp_psnr(ds, valid: np.ndarray, a: int, b: int, T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """Frame a's sensor depth and colours forward-warped into frame b with the given poses -> (PSNR of a's colours
+    against b's image at the warped points, the same after a per-channel affine colour fit: exposure taken out).
+    Over the points that land on valid pixels of both; no occlusion test."""
+    from scipy.ndimage import map_coordinates
+
+    K = ds.intrinsics
+    fa, fb = ds[a], ds[b]
+    v, u = np.nonzero((fa.depth > 0) & valid)
+    z = fa.depth[v, u].astype(np.float64)
+    X = np.stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z], 1)
+    T = np.linalg.inv(T_b) @ T_a
+    Xb = X @ T[:3, :3].T + T[:3, 3]
+    front = Xb[:, 2] > 1e-3
+    ub = K.fx * Xb[:, 0] / np.where(front, Xb[:, 2], 1) + K.cx
+    vb = K.fy * Xb[:, 1] / np.where(front, Xb[:, 2], 1) + K.cy
+    ok = front & (ub > 0) & (vb > 0) & (ub < K.width - 1) & (vb < K.height - 1)
+    ok[ok] &= valid[np.round(vb[ok]).astype(int), np.round(ub[ok]).astype(int)]
+    ca = fa.image[v[ok], u[ok]].astype(np.float64) / 255
+    cb = np.stack([map_coordinates(fb.image[:, :, c].astype(np.float64), [vb[ok], ub[ok]], order=1)
+                   for c in range(3)], 1) / 255
+    fit = np.stack([np.polyval(np.polyfit(cb[:, c], ca[:, c], 1), cb[:, c]) for c in range(3)], 1)
+    return float(-10 * np.log10(np.mean((ca - cb) ** 2))), float(-10 * np.log10(np.mean((ca - fit) ** 2)))
+
+
+def warp_consistency(data: str, cfg: OmgsConfig, frames: int | None = None, size: tuple[int, int] | None = None,
+                     gaps: tuple[int, ...] = (1, 4), every: int = 8, log=None) -> dict:
+    """How well the poses register the real frames, independent of any map: sensor depth of frame a warped into
+    frame a + gap with the GT poses and with the frontend's (Sim(3)-aligned) poses. The better pose set gives the
+    higher PSNR; the colour-fitted figure shows what the camera's exposure changes cost between the two frames."""
+    fe = stream_frontend(data, cfg, frames, size, log)
+    ds = fe["dataset"]
+    s, R, t = fe["align"]
+    valid = undistortion_valid_mask(ds.native_intrinsics, ds.intrinsics)
+    rows = []
+    for a in range(0, len(ds), every):
+        for gap in gaps:
+            b = a + gap
+            if b >= len(ds) or a not in fe["poses"] or b not in fe["poses"] or ds[a].gt_T_wc is None \
+                    or ds[b].gt_T_wc is None or ds[a].depth is None:
+                continue
+            g, g_fit = _warp_psnr(ds, valid, a, b, ds[a].gt_T_wc, ds[b].gt_T_wc)
+            Fa, Fb = align_pose(fe["poses"][a], s, R, t)[0], align_pose(fe["poses"][b], s, R, t)[0]
+            f, f_fit = _warp_psnr(ds, valid, a, b, Fa, Fb)
+            rows.append({"a": a, "b": b, "gt": round(g, 2), "gt_colour_fit": round(g_fit, 2),
+                         "frontend": round(f, 2), "frontend_colour_fit": round(f_fit, 2)})
+    summary = {}
+    for gap in gaps:
+        sel = [r for r in rows if r["b"] - r["a"] == gap]
+        if sel:
+            summary[f"gap{gap}"] = {k: round(float(np.mean([r[k] for r in sel])), 2)
+                                    for k in ("gt", "gt_colour_fit", "frontend", "frontend_colour_fit")}
+            summary[f"gap{gap}"]["pairs"] = len(sel)
+    return {"data": data, "size": f"{ds.intrinsics.width}x{ds.intrinsics.height}", "frames": len(ds),
+            "ate_rmse_m": fe["ate_rmse_m"], "summary": summary, "pairs": rows}
+
+
+def lag_trace(data: str, cfg: OmgsConfig, frames: int | None = None, every: int = 5) -> dict:
+    """Stream the frames through a threaded :class:`SlamSystem` as fast as tracking allows (as ``omgs run`` does)
+    and record, every ``every`` frames, how far the map is behind: keyframes made, in the map, Gaussians, mapping
+    queue, mapping iterations so far, and the frontend's keyframes whose pointmap is ready."""
+    from ..datasets import open_dataset
+    from ..system import SlamSystem
+
+    ds = open_dataset(data, max_frames=frames)
+    system = SlamSystem(cfg, device="cpu")
+    t0 = time.perf_counter()
+    rows = []
+    try:
+        for i in range(len(ds)):
+            system.push(ds[i])
+            if i % every:
+                continue
+            st = system.status()
+            kfs = system.keyframes()
+            rows.append({"frame": i, "s": round(time.perf_counter() - t0, 1), "keyframes": st["keyframes"],
+                         "in_map": st["map_lag"]["keyframes_inserted"], "gaussians": st["gaussians"],
+                         "queue": st["queue_depths"]["mapping"], "iterations": st["mapping_iterations"],
+                         "pointmaps_ready": sum(k.pointmap_ready for k in kfs)})
+        end = system.map_lag()
+        timings = system.status()["timings_ms"]
+    finally:
+        system.close()
+    return {"data": data, "frames": len(ds), "worker_nice": cfg.system.worker_nice, "rows": rows,
+            "end_of_stream": end, "timings_ms": timings}

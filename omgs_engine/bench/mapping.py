@@ -211,9 +211,27 @@ def main(argv: list[str] | None = None) -> int:
                         "GT / frontend depth on the held-out views of omgs run; --size defaults to the data's own, "
                         "--set takes full config keys (e.g. mapping.final_iterations=300)")
     p.add_argument("--rungs", default=None, help="ladder: comma-separated subset of the rungs")
+    p.add_argument("--lag", action="store_true",
+                   help="map lag during a threaded stream (omgs_engine.bench.fidelity.lag_trace); --set takes full "
+                        "config keys")
+    p.add_argument("--warp", action="store_true",
+                   help="pose consistency without a map (omgs_engine.bench.fidelity.warp_consistency): sensor depth "
+                        "warped between frames with GT and with the frontend's poses")
     p.add_argument("--json-out", default=None, help="also write the JSON (with date, commit, machine, command) here")
     args = p.parse_args(argv)
     log = (lambda m: print(m, file=sys.stderr, flush=True)) if args.verbose else None
+    if args.lag:
+        from .fidelity import lag_trace
+
+        _emit(lag_trace(args.data, apply_overrides(OmgsConfig(), args.set), args.frames), args.json_out, argv)
+        return 0
+    if args.warp:
+        from .fidelity import warp_consistency
+
+        size = None if args.size == p.get_default("size") else tuple(int(x) for x in args.size.lower().split("x"))
+        _emit(warp_consistency(args.data, apply_overrides(OmgsConfig(), args.set), args.frames, size, log=log),
+              args.json_out, argv)
+        return 0
     if args.ladder:
         from .fidelity import RUNGS, ladder
 
