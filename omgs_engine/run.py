@@ -155,7 +155,7 @@ def heldout_images(system, dataset, heldout: list, pose_of: dict, out: Path, wei
     lp, why = load_lpips(weights_dir)
     valid = undistortion_valid_mask(dataset.native_intrinsics, dataset.intrinsics)
     names = dataset.frame_names()
-    per_view = []
+    per_view, scores = [], []
     for frame in heldout:
         T = pose_of.get(frame.index)
         if T is None:
@@ -163,10 +163,11 @@ def heldout_images(system, dataset, heldout: list, pose_of: dict, out: Path, wei
         img = system.render(T, dataset.intrinsics, "rgb")
         ref = frame.image
         m = score_view(img.astype(np.float32) / 255, ref.astype(np.float32) / 255, valid, lp)
+        scores.append(m)  # the means are over the unrounded figures (omgs eval --renders gives the same)
         per_view.append({"frame": frame.index, "name": names[frame.index], **{k: round(v, 4) for k, v in m.items()}})
         cv2.imwrite(str(out / "renders" / names[frame.index]), img[:, :, ::-1])
         cv2.imwrite(str(out / "compare" / names[frame.index]), np.concatenate([ref, img], axis=1)[:, :, ::-1])
-    s = summarise_views(per_view)
+    s = summarise_views(scores)
     res = {"heldout_views": len(per_view), "psnr": s.get("psnr"), "ssim": s.get("ssim"),
            "psnr_valid": s.get("psnr_valid"), "ssim_valid": s.get("ssim_valid"), "lpips": s.get("lpips"),
            "lpips_valid": s.get("lpips_valid"), "valid_fraction": float(valid.mean()), "heldout_per_view": per_view}
