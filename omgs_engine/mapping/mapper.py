@@ -72,7 +72,7 @@ def no_data_mask(image: np.ndarray, level: int = 2) -> np.ndarray:
     dark = image.max(axis=2) <= level
     if not dark.any():
         return dark
-    lab, n = ndimage.label(dark)
+    lab, _ = ndimage.label(dark)
     edge = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
     edge = edge[edge > 0]
     if len(edge) == 0:
