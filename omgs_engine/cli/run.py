@@ -30,7 +30,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, args.overrides)
     metrics = run_offline(args.data, args.out, cfg, size=parse_size(args.size) if args.size else None, max_frames=args.max_frames,
                           stride=args.stride, progress=not args.no_progress)
-    keys = ["frames", "frames_with_pose", "keyframes", "gaussians", "ate_rmse_m", "psnr", "ssim", "fps",
+    keys = ["frames", "frames_with_pose", "keyframes", "gaussians", "ate_rmse_m", "psnr", "ssim", "psnr_valid",
+            "ssim_valid", "fps",
             "peak_rss_mb"]
     summary = {k: metrics.get(k) for k in keys}
     if metrics.get("frames_unreadable"):

@@ -66,6 +66,10 @@ class SlamSystem(Workers, Readers, Checkpoints):
         self.counters = {"frames_received": 0, "frames_tracked": 0, "frames_rejected": 0, "keyframes": 0,
                          "mapping_frames": 0, "mapping_iterations": 0}
         self.dropped = {"mapping_frames": 0, "semantic_keyframes": 0}
+        # map lag: when each keyframe was made, inserted into the map, and the mapper iteration it was inserted at
+        self._kf_made: dict[int, float] = {}
+        self._kf_inserted: dict[int, tuple[float, int]] = {}
+        self._insert_latency_max = 0.0
         self._last_status: TrackStatus | None = None
         self._frames_since_map = 0
         self._state = "initializing"
@@ -201,6 +205,7 @@ class SlamSystem(Workers, Readers, Checkpoints):
                 self._map_jobs.append(job)
                 if job.kind == "keyframe":
                     self.counters["keyframes"] += 1
+                    self._kf_made[job.keyframe.id] = time.monotonic()
                     if self._semantics is not None:
                         if len(self._sem_jobs) >= self.cfg.system.semantic_queue:
                             self._sem_jobs.popleft()
@@ -226,6 +231,7 @@ class SlamSystem(Workers, Readers, Checkpoints):
             "timings_ms": self.timings.summary(),
             "queue_depths": queues,
             "dropped": dropped,
+            "map_lag": self.map_lag(),
             "worker_errors": errors,
             "backends": self.backends(),
             "text_queries": {"available": reason is None, "reason": reason},
@@ -254,6 +260,10 @@ class SlamSystem(Workers, Readers, Checkpoints):
                 self._cv.notify_all()
         self.wait_idle()
         self._raise_worker_errors()
+        # the mapping frames take the frontend's final poses (its end-of-stream adjustment moved every frame)
+        poses = {i: T for i, _, T in self.trajectory()}
+        with self._map_lock:
+            self._mapper.set_mapping_poses(poses)
         budget = self.cfg.mapping.final_seconds
         t0 = time.monotonic()
 
