@@ -215,6 +215,13 @@ class MappingConfig(_Cfg):
     lr_colors: float = Field(0.01, description="3DGS uses 0.0025 over 30k iterations; CPU budgets are far smaller")
     lr_features: float = Field(0.01, description="3DGS-style 0.0025 is too slow for CPU iteration budgets")
     lr_exposure: float = 0.001
+    lr_pose: float = Field(0.0, ge=0, description="pose refinement: Adam learning rate of each training view's se(3) "
+                           "correction (rotation in radians, translation in units of the first keyframe's median "
+                           "depth), fitted by the photometric loss as in MonoGS; the first keyframe is fixed (the "
+                           "gauge). The frontend's poses are kept; the correction lives in the map's views only, so "
+                           "held-out views keep their tracked poses. 0 (default) turns it off: at 0.002 (about "
+                           "MonoGS's 0.003 rad / 0.001 m) it cost 0.5 dB held-out on the TUM fr1 ladder and gained "
+                           "0.07 dB with GT poses (docs/notes/2026-12-19-map-fidelity.md)")
     densify: DensifyConfig = DensifyConfig()
 
 
@@ -285,9 +292,13 @@ class SystemConfig(_Cfg):
     mapping_queue: int = Field(8, ge=1, description="bounded queue of mapping jobs; see SlamSystem for the policy")
     semantic_queue: int = Field(64, ge=1, description="bounded queue of keyframes awaiting segmentation/encoding")
     threads: int = Field(0, ge=0, description="torch intra-op threads; 0 = leave as is")
-    worker_nice: int = Field(10, ge=0, le=19, description="the mapping and semantic worker threads and the classical "
-                             "frontend's pointmap thread run this much nicer than the process (Linux, per thread), so "
-                             "tracking wins the cores; 0 = same priority")
+    worker_nice: int = Field(10, ge=0, le=19, description="the map optimisation and semantic worker threads run this "
+                             "much nicer than the process (Linux, per thread), so tracking wins the cores; 0 = same "
+                             "priority")
+    insert_nice: int = Field(0, ge=0, le=19, description="the same for what a keyframe needs to enter the map: the "
+                             "classical frontend's pointmap thread and the map insertion thread. 0 (the process "
+                             "priority): a keyframe's Gaussians are in the map within a second on busy cores, while "
+                             "optimisation waits (at worker_nice 10 they waited for the stream's end)")
     track_long_side: int | None = Field(320, ge=32, description="classical frontend: frames are downscaled to this "
                                         "long side before tracking (None keeps the input size); the MASt3R frontend "
                                         "resizes to its own network input")

@@ -176,6 +176,18 @@ class FinalRefinement(BaseModel):
     done: bool = False
 
 
+class MapLag(BaseModel):
+    """How far the map is behind the tracker: keyframes made, inserted (their Gaussians are in the map, so renders
+    and queries see them) and optimised (``mapping.iterations_per_keyframe`` mapping iterations since insertion)."""
+
+    keyframes_made: int
+    keyframes_inserted: int
+    keyframes_optimised: int
+    seconds_behind: float = Field(description="seconds since the oldest keyframe not yet in the map was made (0: all "
+                                  "are in)")
+    max_insert_delay_s: float = Field(description="the longest a keyframe waited to enter the map so far")
+
+
 class SessionInfo(BaseModel):
     """A session's description and status (``POST``/``GET /v1/sessions/{id}``, ``finalize``)."""
 
@@ -203,6 +215,8 @@ class SessionInfo(BaseModel):
                                      "smallest masks) .. S - 1 (coarsest, the largest)")
     final_refinement: FinalRefinement | None = Field(None, description="progress of the final refinement, once "
                                                      "finalize has started it")
+    map_lag: MapLag | None = Field(None, description="how far the map is behind the tracker (None before the "
+                                   "engine starts)")
 
 
 class SessionList(BaseModel):
@@ -429,6 +443,7 @@ __all__ = [
     "SessionCreate",
     "SessionInfo",
     "FinalRefinement",
+    "MapLag",
     "SessionList",
     "SessionState",
     "SkippedAnswer",

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from ..camera import Intrinsics, resize_image
-from ..config import OmgsConfig
+from ..config import OmgsConfig, apply_overrides
 from ..eval.images import score_view, summarise_views, undistortion_valid_mask
 from ..mapping.mapper import Mapper
 from ..tracking.base import Keyframe
@@ -232,21 +232,27 @@ def ladder(data: str, cfg: OmgsConfig, frames: int | None = None, size: tuple[in
     fe = stream_frontend(data, cfg, frames, size, log)
     ds = fe["dataset"]
     rows = {}
-    for rung in rungs:
+    base_cfg = cfg
+    for rung_spec in rungs:
         t0 = time.perf_counter()
+        # "RUNG@KEY=VALUE;KEY=VALUE": the rung with config overrides (before / after a change in one run)
+        rung, _, overrides = rung_spec.partition("@")
+        cfg = apply_overrides(base_cfg, [o for o in overrides.split(";") if o]) if overrides else base_cfg
+        if rung not in RUNGS:
+            raise ValueError(f"unknown rung {rung!r}; rungs: {', '.join(RUNGS)} (each may carry @KEY=VALUE;...)")
         if rung == "resolution":
             _, held = rung_inputs(fe, "gt", "gt")
             summary, per_view = resolution_rung(ds, held, cfg.mapping.map_resolution)
-            rows[rung] = {**summary, "per_view": per_view}
+            rows[rung_spec] = {**summary, "per_view": per_view}
         else:
             pose, depth = {"gt_pose_gt_depth": ("gt", "gt"), "gt_pose_frontend_depth": ("gt", "frontend"),
                            "frontend_pose_gt_depth": ("frontend", "gt"), "frontend": ("frontend", "frontend")}[rung]
             views, held = rung_inputs(fe, pose, depth)
             mapper, info = map_views(views, cfg)
             summary, per_view = score_heldout(_render_map(mapper), ds, held, mapper.exposure_at)
-            rows[rung] = {**summary, "gaussians": len(mapper.gmap), **info, "per_view": per_view}
+            rows[rung_spec] = {**summary, "gaussians": len(mapper.gmap), **info, "per_view": per_view}
         if log:
-            log(f"{rung}: psnr {rows[rung].get('psnr'):.2f} / valid {rows[rung].get('psnr_valid'):.2f} "
+            log(f"{rung_spec}: psnr {rows[rung_spec].get('psnr'):.2f} / valid {rows[rung_spec].get('psnr_valid'):.2f} "
                 f"({time.perf_counter() - t0:.0f} s)")
     roles = fe["roles"]
     return {"data": data, "size": f"{ds.intrinsics.width}x{ds.intrinsics.height}", "frames": len(ds),
@@ -254,8 +260,9 @@ def ladder(data: str, cfg: OmgsConfig, frames: int | None = None, size: tuple[in
             "mapping_frames": sum(r == "mapping" for r in roles.values()),
             "heldout": sorted(i for i, r in roles.items() if r == "heldout"),
             "ate_rmse_m": fe["ate_rmse_m"], "frontend_s": round(fe["frontend_s"], 1),
-            "map_resolution": cfg.mapping.map_resolution, "iterations_per_keyframe": cfg.mapping.iterations_per_keyframe,
-            "final_iterations": cfg.mapping.final_iterations, "rows": rows}
+            "map_resolution": base_cfg.mapping.map_resolution,
+            "iterations_per_keyframe": base_cfg.mapping.iterations_per_keyframe,
+            "final_iterations": base_cfg.mapping.final_iterations, "rows": rows}
 
 
 def _warp_psnr(ds, valid: np.ndarray, a: int, b: int, T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:

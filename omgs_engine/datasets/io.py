@@ -27,6 +27,34 @@ def nearest_within(t_ref: np.ndarray, t_query: np.ndarray, max_dt: float) -> np.
     return np.where(np.abs(t_ref[j] - t_query) <= max_dt, j, -1)
 
 
+def interpolate_poses(t_ref: np.ndarray, T_ref: np.ndarray, t_query: np.ndarray, max_dt: float) -> list:
+    """Poses [4, 4] at the query times from sorted reference poses: rotation by spherical linear interpolation and
+    translation linearly between the two samples around each query time when both are within ``max_dt`` of it; the
+    nearest sample within ``max_dt`` at the ends of the reference; None where none is that near. -> [Q] list."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    t_ref = np.asarray(t_ref, dtype=np.float64)
+    t_query = np.asarray(t_query, dtype=np.float64)
+    near = nearest_within(t_ref, t_query, max_dt)
+    out: list[np.ndarray | None] = [None if j < 0 else np.array(T_ref[j], dtype=np.float64) for j in near]
+    if len(t_ref) < 2:
+        return out
+    hi = np.searchsorted(t_ref, t_query)
+    for q, (t, h) in enumerate(zip(t_query, hi)):
+        if h <= 0 or h >= len(t_ref) or t_ref[h] == t_ref[h - 1]:
+            continue
+        t0, t1 = t_ref[h - 1], t_ref[h]
+        if t - t0 > max_dt or t1 - t > max_dt:
+            continue
+        w = (t - t0) / (t1 - t0)
+        rots = Rotation.from_matrix(np.stack([T_ref[h - 1][:3, :3], T_ref[h][:3, :3]]))
+        T = np.eye(4)
+        T[:3, :3] = Slerp([0.0, 1.0], rots)([w]).as_matrix()[0]
+        T[:3, 3] = (1 - w) * T_ref[h - 1][:3, 3] + w * T_ref[h][:3, 3]
+        out[q] = T
+    return out
+
+
 def _imread(path: Path, flag: int) -> np.ndarray:
     """cv2.imread with FileNotFoundError / ValueError naming the file."""
     import cv2

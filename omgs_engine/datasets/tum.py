@@ -1,8 +1,10 @@
 """TUM RGB-D reader (also reads what :func:`omgs_engine.datasets.synthetic.write_tum` writes).
 
 Layout: ``rgb.txt`` (``timestamp rgb/NAME.png``), optional ``depth.txt`` and ``groundtruth.txt`` (``timestamp tx ty tz
-qx qy qz qw``). Depth and GT are associated to each RGB frame by nearest timestamp within ``max_dt`` (0.02 s; depth
-one-to-one). Intrinsics come from ``intrinsics.yaml`` beside the data (keys width, height, fx, fy, cx, cy, distortion
+qx qy qz qw``). Depth is associated to each RGB frame by nearest timestamp within ``max_dt`` (0.02 s, one-to-one);
+the GT pose is interpolated to the RGB timestamp between the two GT samples around it (slerp / linear, both within
+``max_dt``; the nearest within ``max_dt`` at the ends): the fr1 motion-capture poses come at 100 Hz and a camera turning
+fast moves by pixels in the 5 ms the nearest sample can be away. Intrinsics come from ``intrinsics.yaml`` beside the data (keys width, height, fx, fy, cx, cy, distortion
 [k1 k2 p1 p2 k3], depth_scale) or else the benchmark's published freiburg1/2/3 calibration chosen by folder name.
 Optional ``labels/`` and ``instances/`` (uint16 PNG named like the RGB file, 65535 = unlabelled) and ``classes.json``
 (``{"class_names": [...]}`` or a plain list) give semantic labels.
@@ -19,7 +21,7 @@ from ..camera import Intrinsics
 from ..io.tum import associate, read_tum
 from .base import Dataset, RawFrame
 from .io import (
-    nearest_within,
+    interpolate_poses,
     read_class_names,
     read_image_rgb,
     read_intrinsics_yaml,
@@ -74,9 +76,7 @@ class TumDataset(Dataset):
         self._poses: list[np.ndarray | None] = [None] * n
         if (root / "groundtruth.txt").is_file():
             g_t, g_T = read_tum(root / "groundtruth.txt")
-            for i, j in enumerate(nearest_within(g_t, self._rgb_t, max_dt)):
-                if j >= 0:
-                    self._poses[i] = g_T[j]
+            self._poses = interpolate_poses(g_t, g_T, self._rgb_t, max_dt)
         self._labels_dir = root / "labels" if (root / "labels").is_dir() else None
         self._instances_dir = root / "instances" if (root / "instances").is_dir() else None
         self.class_names = read_class_names(root / "classes.json")

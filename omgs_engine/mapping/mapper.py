@@ -33,6 +33,7 @@ from ..keyframe import Keyframe
 from .densify import DensityControl
 from .depth_fill import fill_pointmap
 from .gaussians import GaussianMap
+from ..lie import se3_exp, se3_exp_t
 from .losses import isotropic_loss, psnr, rgb_loss
 from .render import RenderOutput
 
@@ -49,6 +50,14 @@ class MapView:
     frame_index: int = -1
     valid: Tensor | None = None  # [H, W] bool: pixels the camera saw (None: all); the loss ignores the others
     anchor: int | None = None  # mapping frames: the keyframe they move with (the latest one when they came)
+    #: pose refinement: the photometric correction in the camera frame, T_wc @ correction is the pose the view is
+    #: rendered with (the frontend's T_wc is kept apart, so a bundle adjustment that moves it keeps the correction)
+    correction: np.ndarray | None = None
+    pose_delta: torch.nn.Parameter | None = None  # [6] (rho, phi) of the step being fitted, folded in after each step
+
+    def pose(self) -> np.ndarray:
+        """The pose the view is rendered and fitted with."""
+        return self.T_wc if self.correction is None else self.T_wc @ self.correction
 
 
 def _rigid(T: np.ndarray) -> np.ndarray:
@@ -131,10 +140,14 @@ class Mapper:
         self.rng = random.Random(seed)
         self._optimizer: torch.optim.Optimizer | None = None
         self._max_screen: Tensor | None = None
+        self._pose_scale: float | None = None  # the first keyframe's median depth: the unit of pose translations
 
     # ---------------------------------------------------------------------------------------------------------------
     # views
     def _register(self, view: MapView) -> MapView:
+        old = self.views.get(view.id)
+        if old is not None and view.correction is None:  # a view added again keeps its pose correction
+            view.correction, view.pose_delta = old.correction, old.pose_delta
         self.views[view.id] = view
         # the first keyframe has no exposure parameters: its image fixes the colour gauge of the map. Otherwise the
         # map colours and every view's (a, b) share a free global scale / offset that drifts (measured: a = -0.017 on
@@ -147,6 +160,14 @@ class Mapper:
             if self._optimizer is not None:
                 self._optimizer.add_param_group({"params": [p], "lr": self.cfg.lr_exposure,
                                                  "name": f"exposure{view.id}"})
+        # pose refinement (MonoGS): every training view but the first keyframe (the gauge) gets a pose correction
+        if self.cfg.lr_pose > 0 and view.pose_delta is None and not anchor:
+            if view.correction is None:
+                view.correction = np.eye(4)
+            view.pose_delta = torch.nn.Parameter(torch.zeros(6, device=self.device))
+            if self._optimizer is not None:
+                self._optimizer.add_param_group({"params": [view.pose_delta], "lr": self.cfg.lr_pose,
+                                                 "name": f"pose{view.id}"})
         return view
 
     def _valid_mask(self, image: np.ndarray, valid: np.ndarray | None) -> np.ndarray | None:
@@ -187,6 +208,9 @@ class Mapper:
         if seen is not None:
             pv = _valid_at(seen, w, h)
             confidence = np.where(pv, confidence, 0.0).astype(np.float32)
+        if self._pose_scale is None:
+            z = points[..., 2][(confidence > 0) & np.isfinite(points[..., 2]) & (points[..., 2] > 0)]
+            self._pose_scale = float(np.median(z)) if z.size else 1.0
         pts = points[::stride, ::stride].reshape(-1, 3).astype(np.float64)
         col = kf.image[::stride, ::stride].reshape(-1, 3).astype(np.float32) / 255.0
         conf = confidence[::stride, ::stride].reshape(-1)
@@ -266,6 +290,9 @@ class Mapper:
             groups = self.gmap.optimizer_param_groups(self.cfg)
             for vid, p in self.exposure.items():
                 groups.append({"params": [p], "lr": self.cfg.lr_exposure, "name": f"exposure{vid}"})
+            for v in self.views.values():
+                if v.pose_delta is not None:
+                    groups.append({"params": [v.pose_delta], "lr": self.cfg.lr_pose, "name": f"pose{v.id}"})
             for loss in self.extra_losses:
                 params = list(loss.parameters())
                 if params:
@@ -282,8 +309,28 @@ class Mapper:
         mapping = [v.id for v in self.views.values() if v.kind == "mapping" and v.frame_index >= oldest]
         return [self.views[i] for i in chosen + mapping]
 
+    def _fitted_pose(self, view: MapView):
+        """The view's pose for a training step: a tensor with the gradient of its pose delta under refinement."""
+        if view.pose_delta is None or not torch.is_grad_enabled():
+            return view.pose()
+        d = view.pose_delta
+        scale = self._pose_scale or 1.0
+        step = se3_exp_t(torch.cat([d[:3] * scale, d[3:]]).double())
+        return torch.as_tensor(view.pose(), dtype=torch.float64, device=self.device) @ step
+
+    @torch.no_grad()
+    def _fold_pose(self, view: MapView) -> None:
+        """Move the fitted step into the view's correction and start the next one from zero."""
+        d = view.pose_delta
+        if d is None or not bool(d.any()):
+            return
+        xi = d.detach().cpu().double().numpy()
+        xi[:3] *= self._pose_scale or 1.0
+        view.correction = view.correction @ se3_exp(xi)
+        d.zero_()
+
     def render_view(self, view: MapView, *, features: bool = True, exposure: bool = True) -> RenderOutput:
-        out = self.gmap.render(view.T_wc, view.intrinsics, features=features)
+        out = self.gmap.render(self._fitted_pose(view), view.intrinsics, features=features)
         if exposure and view.id in self.exposure:
             e = self.exposure[view.id]
             out.color = torch.exp(e[0]) * out.color + e[1]
@@ -323,6 +370,7 @@ class Mapper:
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        self._fold_pose(view)
         self.iteration += 1
         with torch.no_grad():
             sizes = self._screen_sizes()
@@ -394,7 +442,8 @@ class Mapper:
         views = []
         for v in self.views.values():
             views.append({"id": v.id, "kind": v.kind, "T_wc": v.T_wc.tolist(), "intrinsics": v.intrinsics.to_dict(),
-                          "frame_index": v.frame_index, "anchor": v.anchor})
+                          "frame_index": v.frame_index, "anchor": v.anchor,
+                          "correction": None if v.correction is None else v.correction.tolist()})
         tensors = {f"map.{k}": t for k, t in self.gmap.tensors().items()}
         for v in self.views.values():
             tensors[f"image.{v.id}"] = (v.image.detach().cpu() * 255.0).round().to(torch.uint8)
@@ -404,7 +453,8 @@ class Mapper:
             tensors[f"exposure.{vid}"] = p.detach().cpu().clone()
         return {"tensors": tensors, "meta": {"map": self.gmap.metadata(), "views": views,
                                              "keyframe_order": list(self.keyframe_order), "iteration": self.iteration,
-                                             "densify_enabled": self.densify_enabled}}
+                                             "densify_enabled": self.densify_enabled,
+                                             "pose_scale": self._pose_scale}}
 
     def load_state_dict(self, state: dict) -> None:
         tensors, meta = state["tensors"], state["meta"]
@@ -419,6 +469,8 @@ class Mapper:
             view = MapView(int(v["id"]), v["kind"], img, np.asarray(v["T_wc"], dtype=np.float64),
                            Intrinsics.from_dict(v["intrinsics"]), int(v.get("frame_index", -1)))
             view.anchor = v.get("anchor")
+            if v.get("correction") is not None:
+                view.correction = np.asarray(v["correction"], dtype=np.float64)
             if f"valid.{v['id']}" in tensors:
                 view.valid = tensors[f"valid.{v['id']}"].to(self.device).bool()
             self.views[view.id] = view
@@ -426,5 +478,8 @@ class Mapper:
             if key in tensors:
                 self.exposure[view.id] = torch.nn.Parameter(tensors[key].to(self.device).clone())
         self.keyframe_order = [int(k) for k in meta["keyframe_order"]]
+        self._pose_scale = meta.get("pose_scale")
+        for view in list(self.views.values()):
+            self._register(view)  # pose deltas (and nothing else: the exposures are loaded) for the restored views
         self.iteration = int(meta.get("iteration", 0))
         self.densify_enabled = bool(meta.get("densify_enabled", self.densify_enabled))

@@ -9,8 +9,11 @@ Queue policy when the workers fall behind (both queues are bounded by ``system.m
 ``system.semantic_queue``):
 
 - mapping: keyframes are never dropped (they are the map). When the queue is full a new *mapping frame* is dropped and
-  counted (``dropped.mapping_frames``); the worker drains every pending job before optimising, so a backlog of
-  keyframes shares one optimisation budget instead of blocking tracking.
+  counted (``dropped.mapping_frames``). An insertion thread at the process priority (``system.insert_nice``) puts
+  each keyframe's Gaussians into the map as soon as its pointmap is ready; a niced optimisation thread
+  (``system.worker_nice``) runs ``mapping.iterations_per_keyframe`` iterations after the latest new view, one at a
+  time, so a backlog of keyframes shares one optimisation budget and never delays insertion by more than one
+  iteration. ``status()["map_lag"]`` says how far the map is behind.
 - semantics: when full, the oldest keyframe waiting for segmentation is skipped and counted
   (``dropped.semantic_keyframes``); its Gaussians still get features through the neighbouring keyframes' losses.
 

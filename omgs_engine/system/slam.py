@@ -60,7 +60,8 @@ class SlamSystem(Workers, Readers, Checkpoints):
         self._cv = threading.Condition()  # guards the two job queues and the counters below
         self._map_jobs: collections.deque[_MapJob] = collections.deque()
         self._sem_jobs: collections.deque[Keyframe] = collections.deque()
-        self._busy = {"mapping": False, "semantics": False}
+        self._busy = {"insert": False, "mapping": False, "semantics": False}
+        self._to_optimise = 0  # mapping iterations the optimisation thread still owes the views inserted last
         self._stop = False
         self.worker_errors: list[str] = []
         self.counters = {"frames_received": 0, "frames_tracked": 0, "frames_rejected": 0, "keyframes": 0,
@@ -77,7 +78,8 @@ class SlamSystem(Workers, Readers, Checkpoints):
         self.final_refinement: dict[str, Any] | None = None
         self._threads: list[threading.Thread] = []
         if not self.cfg.system.synchronous:
-            self._threads = [threading.Thread(target=self._mapping_loop, name="omgs-mapping", daemon=True)]
+            self._threads = [threading.Thread(target=self._insert_loop, name="omgs-insert", daemon=True),
+                             threading.Thread(target=self._mapping_loop, name="omgs-mapping", daemon=True)]
             if self._semantics is not None:
                 self._threads.append(threading.Thread(target=self._semantic_loop, name="omgs-semantics", daemon=True))
             for t in self._threads:

@@ -39,7 +39,7 @@ class Workers:
 
     def _take(self, which: str) -> list:
         """Block until jobs arrive (or stop); return all pending jobs of a queue and mark the worker busy."""
-        q = self._map_jobs if which == "mapping" else self._sem_jobs
+        q = self._map_jobs if which == "insert" else self._sem_jobs
         with self._cv:
             while not q and not self._stop:
                 self._cv.wait(timeout=0.5)
@@ -53,18 +53,8 @@ class Workers:
             self._busy[which] = False
             self._cv.notify_all()
 
-    def _apply_map_jobs(self, jobs: list[_MapJob], block: bool = True) -> int:
-        """Insert keyframes / mapping frames and move keyframes, in order; return how many new views arrived.
-
-        With ``block=False`` the jobs from the first keyframe whose pointmap is still being built onwards go back to
-        the front of the queue (the worker optimises meanwhile and inserts it as soon as it is ready)."""
-        if not block:
-            for i, job in enumerate(jobs):
-                if job.kind == "keyframe" and not job.keyframe.pointmap_ready:
-                    with self._cv:
-                        self._map_jobs.extendleft(reversed(jobs[i:]))
-                    jobs = jobs[:i]
-                    break
+    def _apply_map_jobs(self, jobs: list[_MapJob]) -> int:
+        """Insert keyframes / mapping frames and move keyframes, in order; return how many new views arrived."""
         new_views = 0
         for job in jobs:  # a pointmap still being built by the frontend is waited for here, not under the lock
             if job.kind == "keyframe":
@@ -91,15 +81,6 @@ class Workers:
                     new_views += 1
         return new_views
 
-    def _insert_pending(self) -> int:
-        """Between mapping iterations: insert what arrived meanwhile (keyframes whose pointmap is ready)."""
-        with self._cv:
-            if not self._map_jobs:
-                return 0
-            jobs = list(self._map_jobs)
-            self._map_jobs.clear()
-        return self._apply_map_jobs(jobs, block=False)
-
     def map_lag(self) -> dict[str, Any]:
         """How far the map is behind the frontend: keyframes made / inserted (their Gaussians are in the map) /
         optimised (``iterations_per_keyframe`` mapping iterations since insertion), seconds since the oldest keyframe
@@ -118,8 +99,6 @@ class Workers:
         for _ in range(iterations):
             if self._stop:
                 return
-            if not self.cfg.system.synchronous:
-                self._insert_pending()  # a keyframe made meanwhile enters the map now, not after this batch
             with self._map_lock, self.timings.time("mapping_iteration"):
                 self._mapper.optimize(1)
             with self._cv:
@@ -159,24 +138,60 @@ class Workers:
             try:
                 body(jobs)
             except Exception as exc:  # noqa: BLE001  reported in status, re-raised by finish(); the worker stops
-                msg = f"{which} worker failed: {type(exc).__name__}: {exc}"
-                log.error("%s\n%s", msg, traceback.format_exc())
-                with self._cv:
-                    self.worker_errors.append(msg)
-                    self._busy[which] = False
-                    self._cv.notify_all()
+                self._worker_failed(which, exc)
                 return
             finally:
                 self._done(which)
 
-    def _mapping_loop(self) -> None:
-        def body(jobs):
-            # block on a pending pointmap only when there is nothing to optimise meanwhile
-            n = self._apply_map_jobs(jobs, block=len(self._gmap) == 0)
-            if n or len(self._gmap):
-                self._optimize(self.cfg.mapping.iterations_per_keyframe)
+    def _worker_failed(self, which: str, exc: Exception) -> None:
+        msg = f"{which} worker failed: {type(exc).__name__}: {exc}"
+        log.error("%s\n%s", msg, traceback.format_exc())
+        with self._cv:
+            self.worker_errors.append(msg)
+            self._busy[which] = False
+            self._cv.notify_all()
 
-        self._worker("mapping", body)
+    def _insert_loop(self) -> None:
+        """The insertion thread (``system.insert_nice``, the process priority by default): keyframes, mapping frames
+        and pose moves enter the map as they come, each keyframe as soon as its pointmap is ready; each new view
+        gives the optimisation thread ``iterations_per_keyframe`` iterations to run (a backlog shares one budget)."""
+        lower_thread_priority(self.cfg.system.insert_nice)
+        while True:
+            jobs = self._take("insert")
+            if not jobs:
+                if self._stop:
+                    return
+                continue
+            try:
+                n = self._apply_map_jobs(jobs)
+                with self._cv:
+                    if n:
+                        self._to_optimise = self.cfg.mapping.iterations_per_keyframe
+            except Exception as exc:  # noqa: BLE001  reported in status, re-raised by finish(); the thread stops
+                self._worker_failed("insert", exc)
+                return
+            finally:
+                self._done("insert")
+
+    def _mapping_loop(self) -> None:
+        """The optimisation thread (``system.worker_nice``): runs the iterations the insertion thread asked for, one
+        at a time (a view inserted meanwhile resets the budget to ``iterations_per_keyframe``)."""
+        lower_thread_priority(self.cfg.system.worker_nice)
+        while True:
+            with self._cv:
+                while self._to_optimise <= 0 and not self._stop:
+                    self._cv.wait(timeout=0.5)
+                if self._stop:
+                    return
+                self._to_optimise -= 1
+                self._busy["mapping"] = True
+            try:
+                self._optimize(1)
+            except Exception as exc:  # noqa: BLE001
+                self._worker_failed("mapping", exc)
+                return
+            finally:
+                self._done("mapping")
 
     def _semantic_loop(self) -> None:
         def body(kfs):
@@ -193,7 +208,8 @@ class Workers:
             self._run_pending_mapping()
             return True
         with self._cv:
-            while (self._map_jobs or self._sem_jobs or any(self._busy.values())) and not self.worker_errors:
+            while (self._map_jobs or self._sem_jobs or self._to_optimise > 0 or any(self._busy.values())) \
+                    and not self.worker_errors:
                 remaining = None if deadline is None else deadline - time.monotonic()
                 if remaining is not None and remaining <= 0:
                     return False

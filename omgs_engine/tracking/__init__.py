@@ -27,7 +27,7 @@ def make_frontend(cfg: OmgsConfig, intrinsics: Intrinsics, device: str = "cpu") 
     if cfg.tracking.frontend == "classical":
         from .classical.frontend import ClassicalFrontend
 
-        return ClassicalFrontend(cfg.tracking.classical, intrinsics, background_nice=cfg.system.worker_nice)
+        return ClassicalFrontend(cfg.tracking.classical, intrinsics, background_nice=cfg.system.insert_nice)
     if cfg.tracking.frontend == "mast3r":
         from .mast3r.frontend import Mast3rFrontend
 

@@ -343,7 +343,8 @@ class Session:
             queue_depths={k: int(v) for k, v in st.get("queue_depths", {}).items()},
             worker_errors=list(st.get("worker_errors", [])), backends=dict(st.get("backends", {})),
             text_queries=dict(st.get("text_queries", {})), error=self.error,
-            final_refinement=st.get("final_refinement"), scale_levels=self.cfg.semantics.scale_levels)
+            final_refinement=st.get("final_refinement"), scale_levels=self.cfg.semantics.scale_levels,
+            map_lag=st.get("map_lag"))
 
     def done_message(self) -> P.DoneMessage:
         i = self.info()

@@ -21,8 +21,13 @@ def test_shared_sequence(tum_rpy_path):
     assert f.image.shape == (480, 640, 3) and f.depth.dtype == np.float32
     assert 0.3 < np.median(f.depth[f.depth > 0]) < 5.0
     gt_t, gt_T = read_tum(tum_rpy_path / "groundtruth.txt")
-    j = np.abs(gt_t - f.timestamp).argmin()
-    np.testing.assert_allclose(f.gt_T_wc, gt_T[j])
+    # the GT pose is interpolated to the RGB timestamp between the two GT samples around it
+    h = int(np.searchsorted(gt_t, f.timestamp))
+    w = (f.timestamp - gt_t[h - 1]) / (gt_t[h] - gt_t[h - 1])
+    assert 0 < w < 1
+    np.testing.assert_allclose(f.gt_T_wc[:3, 3], (1 - w) * gt_T[h - 1][:3, 3] + w * gt_T[h][:3, 3], atol=1e-9)
+    for T in (gt_T[h - 1], gt_T[h]):  # a rotation between the two samples'
+        assert abs(np.trace(T[:3, :3].T @ f.gt_T_wc[:3, :3]) - 3) < abs(np.trace(gt_T[h - 1][:3, :3].T @ gt_T[h][:3, :3]) - 3) + 1e-12
     t, T = ds.gt_trajectory()
     assert len(t) == 200 and T.shape == (200, 4, 4)
     assert ds.frame_names()[0] == "1305031229.528748.png"
@@ -86,3 +91,23 @@ def test_errors_name_the_file(tmp_path):
     (root / "rgb.txt").write_text("100.0 rgb/missing.png\n")
     with pytest.raises(FileNotFoundError, match="missing.png"):
         open_dataset(f"tum:{root}")[0]
+
+
+def test_gt_poses_are_interpolated_to_the_rgb_timestamps():
+    from scipy.spatial.transform import Rotation
+
+    from omgs_engine.datasets.io import interpolate_poses
+
+    t_ref = np.array([0.0, 0.01, 0.02, 0.5])
+    T_ref = np.stack([np.eye(4)] * 4)
+    for i, (ang, x) in enumerate([(0.0, 0.0), (10.0, 1.0), (20.0, 2.0), (30.0, 3.0)]):
+        T_ref[i][:3, :3] = Rotation.from_euler("z", ang, degrees=True).as_matrix()
+        T_ref[i][:3, 3] = [x, 0, 0]
+    out = interpolate_poses(t_ref, T_ref, np.array([0.0025, 0.015, 0.03, 0.51, 0.3, -0.01]), max_dt=0.02)
+    ang = [None if T is None else Rotation.from_matrix(T[:3, :3]).as_euler("xyz", degrees=True)[2] for T in out]
+    assert ang[0] == pytest.approx(2.5) and out[0][0, 3] == pytest.approx(0.25)
+    assert ang[1] == pytest.approx(15.0) and out[1][0, 3] == pytest.approx(1.5)
+    assert ang[2] == pytest.approx(20.0)  # past the gap's start: the nearest sample within max_dt
+    assert ang[3] == pytest.approx(30.0)  # after the last sample: the nearest
+    assert out[4] is None  # a gap: no sample within max_dt
+    assert ang[5] == pytest.approx(0.0)  # before the first sample, within max_dt

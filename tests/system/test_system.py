@@ -151,11 +151,14 @@ def test_workers_run_nicer_than_the_process():
         base = os.getpriority(os.PRIO_PROCESS, 0)
         deadline = time.monotonic() + 10
         seen = {}
-        while time.monotonic() < deadline and len(seen) < 2:
+        while time.monotonic() < deadline and len(seen) < 3:
             for t in threading.enumerate():
                 if t.name.startswith("omgs-") and t.native_id is not None:
                     seen[t.name] = os.getpriority(os.PRIO_PROCESS, t.native_id)
             time.sleep(0.05)
-        assert len(seen) >= 2 and all(v == min(19, base + 5) for v in seen.values()), seen
+        # optimisation and semantics yield to tracking; map insertion keeps the process priority (system.insert_nice)
+        assert seen.get("omgs-insert") == base, seen
+        workers = {k: v for k, v in seen.items() if k != "omgs-insert"}
+        assert len(workers) >= 2 and all(v == min(19, base + 5) for v in workers.values()), seen
     finally:
         system.close()
