@@ -322,19 +322,30 @@ def warp_consistency(data: str, cfg: OmgsConfig, frames: int | None = None, size
             "ate_rmse_m": fe["ate_rmse_m"], "summary": summary, "pairs": rows}
 
 
-def lag_trace(data: str, cfg: OmgsConfig, frames: int | None = None, every: int = 5) -> dict:
-    """Stream the frames through a threaded :class:`SlamSystem` as fast as tracking allows (as ``omgs run`` does)
-    and record, every ``every`` frames, how far the map is behind: keyframes made, in the map, Gaussians, mapping
-    queue, mapping iterations so far, and the frontend's keyframes whose pointmap is ready."""
+def lag_trace(data: str, cfg: OmgsConfig, frames: int | None = None, every: int = 5, fps: float | None = None,
+              size: tuple[int, int] | None = None) -> dict:
+    """Stream the frames through a threaded :class:`SlamSystem` and record, every ``every`` frames, how far the map
+    is behind: keyframes made, in the map, Gaussians, mapping queue, mapping iterations so far, and the frontend's
+    keyframes whose pointmap is ready; at the end each keyframe's insertion delay (made -> its Gaussians in the map).
+    ``fps=None``: as fast as tracking allows (as ``omgs run`` does); ``fps=30``: paced like a live camera, a frame
+    more than one frame period late is skipped (as a live session skips frames it cannot track in time)."""
     from ..datasets import open_dataset
     from ..system import SlamSystem
 
-    ds = open_dataset(data, max_frames=frames)
+    ds = open_dataset(data, size=size, max_frames=frames)
     system = SlamSystem(cfg, device="cpu")
     t0 = time.perf_counter()
-    rows = []
+    rows, skipped = [], 0
     try:
         for i in range(len(ds)):
+            if fps:
+                due = t0 + i / fps
+                now = time.perf_counter()
+                if now > due + 1.0 / fps:
+                    skipped += 1
+                    continue
+                if now < due:
+                    time.sleep(due - now)
             system.push(ds[i])
             if i % every:
                 continue
@@ -343,10 +354,24 @@ def lag_trace(data: str, cfg: OmgsConfig, frames: int | None = None, every: int 
             rows.append({"frame": i, "s": round(time.perf_counter() - t0, 1), "keyframes": st["keyframes"],
                          "in_map": st["map_lag"]["keyframes_inserted"], "gaussians": st["gaussians"],
                          "queue": st["queue_depths"]["mapping"], "iterations": st["mapping_iterations"],
+                         "seconds_behind": st["map_lag"]["seconds_behind"],
                          "pointmaps_ready": sum(k.pointmap_ready for k in kfs)})
+        stream_s = time.perf_counter() - t0
         end = system.map_lag()
+        with system._cv:  # each keyframe's insertion delay (made -> in the map); None: not in at the stream's end
+            delays = {k: (None if k not in system._kf_inserted else round(system._kf_inserted[k][0] - t, 3))
+                      for k, t in system._kf_made.items()}
         timings = system.status()["timings_ms"]
     finally:
-        system.close()
-    return {"data": data, "frames": len(ds), "worker_nice": cfg.system.worker_nice, "rows": rows,
-            "end_of_stream": end, "timings_ms": timings}
+        try:
+            system.close()
+        except RuntimeError as exc:  # a niced worker still inside a long job (e.g. a keyframe's segmentation)
+            close_error = str(exc)
+        else:
+            close_error = None
+    done = [d for d in delays.values() if d is not None]
+    return {"data": data, "frames": len(ds), "size": f"{ds.intrinsics.width}x{ds.intrinsics.height}", "fps": fps,
+            "frames_skipped": skipped, "stream_s": round(stream_s, 1), "worker_nice": cfg.system.worker_nice,
+            "insert_nice": cfg.system.insert_nice, "rows": rows, "end_of_stream": end, "insert_delay_s": delays,
+            "insert_delay_max_s": max(done) if done else None,
+            "keyframes_within_1s": sum(d <= 1.0 for d in done), "timings_ms": timings, "close_error": close_error}

@@ -74,6 +74,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lag", action="store_true",
                    help="map lag during a threaded stream (omgs_engine.bench.fidelity.lag_trace); --set takes full "
                         "config keys")
+    p.add_argument("--fps", type=float, default=None,
+                   help="lag: pace the stream like a live camera at this rate (late frames are skipped); default: "
+                        "as fast as tracking goes")
     p.add_argument("--warp", action="store_true",
                    help="pose consistency without a map (omgs_engine.bench.fidelity.warp_consistency): sensor depth "
                         "warped between frames with GT and with the frontend's poses")
@@ -84,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.lag:
         from ..bench.fidelity import lag_trace
 
-        _emit(lag_trace(args.data, apply_overrides(OmgsConfig(), args.set), args.frames), args.json_out, argv)
+        _emit(lag_trace(args.data, apply_overrides(OmgsConfig(), args.set), args.frames, fps=args.fps,
+                        size=own_size), args.json_out, argv)
         return 0
     if args.warp:
         from ..bench.fidelity import warp_consistency

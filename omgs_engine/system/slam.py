@@ -62,6 +62,7 @@ class SlamSystem(Workers, Readers, Checkpoints):
         self._sem_jobs: collections.deque[Keyframe] = collections.deque()
         self._busy = {"insert": False, "mapping": False, "semantics": False}
         self._to_optimise = 0  # mapping iterations the optimisation thread still owes the views inserted last
+        self._inserting = 0  # insertions waiting for (or holding) the map lock: optimisation waits for them
         self._stop = False
         self.worker_errors: list[str] = []
         self.counters = {"frames_received": 0, "frames_tracked": 0, "frames_rejected": 0, "keyframes": 0,

@@ -54,12 +54,25 @@ class Workers:
             self._cv.notify_all()
 
     def _apply_map_jobs(self, jobs: list[_MapJob]) -> int:
-        """Insert keyframes / mapping frames and move keyframes, in order; return how many new views arrived."""
+        """Insert keyframes / mapping frames and move keyframes, in order; return how many new views arrived. Each
+        job goes in on its own, so a keyframe is in the map as soon as its own pointmap is ready."""
         new_views = 0
-        for job in jobs:  # a pointmap still being built by the frontend is waited for here, not under the lock
-            if job.kind == "keyframe":
+        for job in jobs:
+            if job.kind == "keyframe":  # a pointmap still being built by the frontend is waited for here, unlocked
                 with self.timings.time("pointmap_wait"):
                     _ = job.keyframe.points
+            with self._cv:
+                self._inserting += 1  # the optimisation thread lets insertion have the map lock first
+            try:
+                new_views += self._insert_jobs([job])
+            finally:
+                with self._cv:
+                    self._inserting -= 1
+                    self._cv.notify_all()
+        return new_views
+
+    def _insert_jobs(self, jobs: list[_MapJob]) -> int:
+        new_views = 0
         with self._map_lock:
             for job in jobs:
                 if job.kind == "pose":
@@ -97,6 +110,9 @@ class Workers:
     def _optimize(self, iterations: int) -> None:
         """Run mapping iterations one at a time so readers can take snapshots in between."""
         for _ in range(iterations):
+            with self._cv:  # a lock is not fair: without this the optimiser takes it back at once, iteration after
+                while self._inserting and not self._stop:  # iteration, and a keyframe waits for many of them
+                    self._cv.wait(timeout=0.05)
             if self._stop:
                 return
             with self._map_lock, self.timings.time("mapping_iteration"):

@@ -199,3 +199,32 @@ def test_gt_poses_and_depth_reach_the_bench_psnr():
 # measured 25.73 dB over the valid pixels (16.27 dB over whole frames) on 9 held-out views with exactly this setting
 # (2026-12-19, after the no-data mask); the floor leaves 1 dB for platform differences
 GT_FLOOR_DB = 24.7
+
+
+def test_pose_refinement_corrects_wrong_training_poses():
+    """mapping.lr_pose: a keyframe whose pose is off by about a degree is pulled back by the photometric loss (the
+    first keyframe stays fixed: the gauge); with lr_pose=0 the error stays."""
+    from omgs_engine.bench.mapping import keyframe_from_frame
+    from omgs_engine.datasets import open_dataset
+    from omgs_engine.lie import inv_pose, se3_exp, so3_log
+
+    ds = open_dataset("synthetic:0?aa=3", size=(80, 60), max_frames=9)
+    errors = {}
+    for lr in (0.0, 0.002):
+        torch.manual_seed(0)
+        cfg = OmgsConfig().mapping.model_copy(update={"map_resolution": 80, "iterations_per_keyframe": 30,
+                                                      "final_iterations": 60, "lr_pose": lr})
+        m = Mapper(cfg, feature_dim=0)
+        rng = np.random.default_rng(0)
+        for i in range(0, 9, 2):
+            f = ds[i]
+            m.add_keyframe(keyframe_from_frame(i, f, True))  # Gaussians seeded at the true pose
+            if i:  # then the view's pose is made wrong, as a frontend's error would be
+                m.views[i].T_wc = f.gt_T_wc @ se3_exp(np.r_[rng.normal(0, 0.005, 3), rng.normal(0, np.radians(1), 3)])
+            m.optimize()
+        m.final_refine()
+        assert m.views[0].pose_delta is None and m.views[0].correction is None  # the gauge
+        errors[lr] = np.mean([np.degrees(np.linalg.norm(so3_log((inv_pose(ds[i].gt_T_wc) @ m.views[i].pose())[:3, :3])))
+                              for i in range(2, 9, 2)])
+    assert errors[0.0] > 0.8  # nothing moves the poses without refinement
+    assert errors[0.002] < 0.4 * errors[0.0], errors
