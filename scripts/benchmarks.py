@@ -149,7 +149,8 @@ SERVER_COLS = (Col("poses", "pose"), Col("of", "sent"), Col("skipped", "skipped"
                Col("server RSS peak MiB", "server_rss_peak_mib", ".0f"))
 SYSTEM_COLS = (Col("frames with pose", "frames_with_pose"), Col("of", "frames"), Col("keyframes", "keyframes"),
                Col("ATE RMSE cm", "ate_rmse_m", ".2f", 100.0), Col("held-out PSNR dB", "psnr", ".1f"),
-               Col("SSIM", "ssim", ".3f"), Col("Gaussians", "gaussians"), Col("fps streaming", "fps_streaming", ".1f"),
+               Col("SSIM", "ssim", ".3f"), Col("PSNR dB, valid pixels", "psnr_valid", ".2f"),
+               Col("SSIM, valid pixels", "ssim_valid", ".3f"), Col("Gaussians", "gaussians"), Col("fps streaming", "fps_streaming", ".1f"),
                Col("wall s", "wall_s", ".0f"), Col("peak RSS MB", "peak_rss_mb", ".0f"))
 MAPPING_COLS = (Col("size", "size"), Col("keyframes", "keyframes"), Col("held-out views", "held_out"),
                 Col("PSNR dB", "psnr", ".2f"), Col("worst view dB", "psnr_min", ".2f"), Col("SSIM", "ssim", ".3f"),
@@ -209,7 +210,9 @@ BENCHES: list[Bench] = [
     Bench("run_tum", "system", "TUM fr1/rpy, 200 frames, CPU defaults",
           f"omgs run --data {TUM} --out {{tmp}}/rpy --no-progress", SYSTEM_COLS,
           output="file:{tmp}/rpy/metrics.json", cost="expensive", note="about 6 min on 2 cores",
-          headlines=(Headline("whole system offline, TUM fr1/rpy: ATE RMSE", "ate_rmse_m", ".2f", 100.0, " cm"),)),
+          headlines=(Headline("whole system offline, TUM fr1/rpy: ATE RMSE", "ate_rmse_m", ".2f", 100.0, " cm"),
+                     Headline("whole system offline, TUM fr1/rpy: held-out PSNR over valid pixels", "psnr_valid",
+                              ".2f", unit=" dB", target=">= 22 dB"))),
 ]
 
 
