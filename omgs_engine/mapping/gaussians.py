@@ -268,6 +268,16 @@ class GaussianMap(nn.Module):
 
     # ---------------------------------------------------------------------------------------------------------------
     # copies and persistence
+    def shared(self) -> GaussianMap:
+        """A map holding the same parameter objects (gradients reach them), not the attributes: an insertion or a
+        prune that replaces this map's parameters leaves it as it was. For a mapping step outside the map lock."""
+        out = GaussianMap(self.feature_dim, self.device)
+        for name in PARAM_NAMES:
+            setattr(out, name, getattr(self, name))
+        out.keyframe_ids = self.keyframe_ids
+        out.spatial_scale, out.renderer = self.spatial_scale, self.renderer
+        return out
+
     def snapshot(self) -> GaussianMap:
         """A detached copy (no gradients, no optimiser) for readers while mapping goes on."""
         out = GaussianMap(self.feature_dim, self.device)

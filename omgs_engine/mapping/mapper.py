@@ -141,6 +141,11 @@ class Mapper:
         self._optimizer: torch.optim.Optimizer | None = None
         self._max_screen: Tensor | None = None
         self._pose_scale: float | None = None  # the first keyframe's median depth: the unit of pose translations
+        #: bumped by every change of the map's parameters from outside a step but appends (re-anchoring, restore):
+        #: a step computed outside the map lock is dropped when it changed meanwhile (see step_unlocked); appends
+        #: (a keyframe's new Gaussians) are counted apart: the step's gradients still hold for the rows it saw
+        self.version = 0
+        self.appended = 0
 
     # ---------------------------------------------------------------------------------------------------------------
     # views
@@ -222,6 +227,7 @@ class Mapper:
                                     voxel_size=self.cfg.voxel_size or None,
                                     init_opacity=self.cfg.init_opacity, init_scale=self.cfg.init_scale,
                                     optimizer=self._optimizer)
+        self.appended += 1
         view = MapView(kf.id, "keyframe", torch.as_tensor(img, device=self.device).float() / 255.0, T, intr,
                        kf.frame_index, self._view_mask(seen, intr))
         if kf.id not in self.views:
@@ -250,6 +256,7 @@ class Mapper:
             raise ValueError("T_wc must be a finite 4x4 matrix")
         view = self.views[view_id]
         if view.kind == "keyframe":
+            self.version += 1
             self.gmap.reanchor_keyframe(view_id, view.T_wc, T_new)
             # the mapping frames tracked against this keyframe move with it (as the frontend's frames do), so their
             # images keep pointing at the Gaussians they were taken of
@@ -380,6 +387,70 @@ class Mapper:
             self.density.accumulate(out, view.intrinsics.width, view.intrinsics.height)
         return float(loss.detach()), psnr(out.color.detach(), view.image)
 
+    def step_unlocked(self, lock) -> bool | None:
+        """One mapping iteration over the current window whose forward and backward pass run outside ``lock`` (the
+        system's map lock), so insertion, renders and queries never wait for them: the view and the map's parameter
+        objects are taken under the lock, the gradients computed without it, and the Adam step (with the schedules
+        of :meth:`_run`) applied under it, or dropped when an insertion, a re-anchoring or a restore changed the map
+        meanwhile. True: a step was made; False: dropped; None: nothing to optimise."""
+        with lock:
+            views = self._window()
+            if not views or len(self.gmap) == 0:
+                return None
+            view = views[self.rng.randrange(len(views))]
+            version, appended, gm, opt = self.version, self.appended, self.gmap.shared(), self.optimizer
+            opt.zero_grad(set_to_none=True)
+            want_features = any(True for _ in self.extra_losses)
+            pose = self._fitted_pose(view)
+        try:
+            out = gm.render(pose, view.intrinsics, features=want_features)
+            if view.id in self.exposure:
+                e = self.exposure[view.id]
+                out.color = torch.exp(e[0]) * out.color + e[1]
+            if self.densify_enabled and out.means2d is not None:
+                out.means2d.retain_grad()
+            loss = rgb_loss(out.color, view.image, self.cfg.ssim_lambda, view.valid)
+            if self.cfg.isotropic_weight > 0:
+                loss = loss + self.cfg.isotropic_weight * isotropic_loss(gm.scales[out.radii > 0])
+            for extra in self.extra_losses:
+                loss = loss + extra(out, view, gm)
+            loss.backward()
+        except RuntimeError:
+            with lock:
+                if self.version != version:  # re-anchored in place during the backward pass
+                    opt.zero_grad(set_to_none=True)
+                    return False
+            raise
+        with lock:
+            if self.version != version or self.views.get(view.id) is not view:
+                opt.zero_grad(set_to_none=True)
+                return False
+            grown = self.appended != appended
+            if grown:  # Gaussians were appended meanwhile: the step's gradients go to the rows it saw, zeros after
+                from .gaussians import PARAM_NAMES
+
+                for name in PARAM_NAMES:
+                    old, new = getattr(gm, name), getattr(self.gmap, name)
+                    if new is not old and old.grad is not None:
+                        pad = old.grad.new_zeros((new.shape[0] - old.shape[0],) + tuple(old.shape[1:]))
+                        new.grad = torch.cat([old.grad, pad])
+            opt.step()
+            self._fold_pose(view)
+            self.iteration += 1
+            with torch.no_grad():
+                sizes = self._screen_sizes()
+                r = out.radii.reshape(-1).to(sizes.dtype) / max(view.intrinsics.width, view.intrinsics.height)
+                n = r.shape[0]
+                torch.maximum(sizes[:n], r, out=sizes[:n])
+            if self.densify_enabled:
+                if not grown:  # the densification statistics are per Gaussian of the map as it is now
+                    self.density.accumulate(out, view.intrinsics.width, view.intrinsics.height)
+                if self.iteration % self.cfg.densify.interval == 0:
+                    self.density.step(self.gmap, self._optimizer, self.cfg.prune_opacity)
+            if self.iteration % self.cfg.prune_interval == 0:
+                self.prune()
+        return True
+
     def _run(self, views: list[MapView], iterations: int, final: bool = False, seconds: float | None = None,
              progress: Callable[[int, int], None] | None = None) -> dict:
         """``iterations`` steps, or fewer when ``seconds`` (a time budget) runs out first; ``progress(done,
@@ -479,6 +550,7 @@ class Mapper:
                 self.exposure[view.id] = torch.nn.Parameter(tensors[key].to(self.device).clone())
         self.keyframe_order = [int(k) for k in meta["keyframe_order"]]
         self._pose_scale = meta.get("pose_scale")
+        self.version += 1
         for view in list(self.views.values()):
             self._register(view)  # pose deltas (and nothing else: the exposures are loaded) for the restored views
         self.iteration = int(meta.get("iteration", 0))

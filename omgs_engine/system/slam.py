@@ -66,7 +66,7 @@ class SlamSystem(Workers, Readers, Checkpoints):
         self._stop = False
         self.worker_errors: list[str] = []
         self.counters = {"frames_received": 0, "frames_tracked": 0, "frames_rejected": 0, "keyframes": 0,
-                         "mapping_frames": 0, "mapping_iterations": 0}
+                         "mapping_frames": 0, "mapping_iterations": 0, "mapping_steps_dropped": 0}
         self.dropped = {"mapping_frames": 0, "semantic_keyframes": 0}
         # map lag: when each keyframe was made, inserted into the map, and the mapper iteration it was inserted at
         self._kf_made: dict[int, float] = {}

@@ -115,6 +115,15 @@ class Workers:
                     self._cv.wait(timeout=0.05)
             if self._stop:
                 return
+            if not self.cfg.system.synchronous:  # forward and backward outside the map lock (Mapper.step_unlocked)
+                with self.timings.time("mapping_iteration"):
+                    made = self._mapper.step_unlocked(self._map_lock)
+                with self._cv:
+                    if made:
+                        self.counters["mapping_iterations"] += 1
+                    elif made is False:
+                        self.counters["mapping_steps_dropped"] += 1  # the map changed under it
+                continue
             with self._map_lock, self.timings.time("mapping_iteration"):
                 self._mapper.optimize(1)
             with self._cv:

@@ -228,3 +228,45 @@ def test_pose_refinement_corrects_wrong_training_poses():
                               for i in range(2, 9, 2)])
     assert errors[0.0] > 0.8  # nothing moves the poses without refinement
     assert errors[0.002] < 0.4 * errors[0.0], errors
+
+
+class _LockThatActs:
+    """A lock that runs ``action`` when it is taken for the ``at``-th time: what another thread did while a step ran
+    outside the lock."""
+
+    def __init__(self, at: int, action):
+        self.n, self.at, self.action = 0, at, action
+
+    def __enter__(self):
+        self.n += 1
+        if self.n == self.at:
+            self.action()
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def test_a_step_outside_the_map_lock_survives_an_insertion_and_drops_on_a_reanchoring():
+    """Mapper.step_unlocked (the threaded system's mapping step): a keyframe inserted while the gradients were being
+    computed keeps the step for the Gaussians it saw (the new ones are left as seeded); a keyframe moved meanwhile
+    (its Gaussians re-anchored in place) drops the step."""
+    cfg = OmgsConfig().mapping.model_copy(update={"map_resolution": 80, "fill_holes": False})
+    m = Mapper(cfg, feature_dim=0)
+    m.add_keyframe(_keyframe_with_border(0))
+    n0 = len(m.gmap)
+    before = m.gmap.colors.detach().clone()
+    kf1 = _keyframe_with_border(1)
+    kf1.T_wc[:3, 3] = [0.05, 0.0, 0.0]
+    assert m.step_unlocked(_LockThatActs(2, lambda: m.add_keyframe(kf1))) is True  # inserted before the commit
+    assert len(m.gmap) > n0 and m.iteration == 1
+    assert not torch.equal(m.gmap.colors[:n0].detach(), before)  # the step moved the Gaussians it saw
+    seeded = Mapper(cfg, feature_dim=0)
+    seeded.add_keyframe(_keyframe_with_border(0))
+    seeded.add_keyframe(kf1)
+    assert torch.allclose(m.gmap.colors[n0:].detach(), seeded.gmap.colors[len(seeded.gmap) - (len(m.gmap) - n0):])
+    T = np.eye(4)
+    T[:3, 3] = [0.0, 0.1, 0.0]
+    assert m.step_unlocked(_LockThatActs(2, lambda: m.update_pose(1, T))) is False  # re-anchored: dropped
+    assert m.iteration == 1
+    assert Mapper(cfg, feature_dim=0).step_unlocked(_LockThatActs(0, lambda: None)) is None  # an empty map
