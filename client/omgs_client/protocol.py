@@ -201,6 +201,18 @@ class FinalRefinement(BaseModel):
     done: bool = False
 
 
+class MapLag(BaseModel):
+    """How far the map is behind the tracker: keyframes made, inserted (their Gaussians are in the map, so renders
+    and queries see them) and optimised (``mapping.iterations_per_keyframe`` mapping iterations since insertion)."""
+
+    keyframes_made: int
+    keyframes_inserted: int
+    keyframes_optimised: int
+    seconds_behind: float = Field(description="seconds since the oldest keyframe not yet in the map was made (0: all "
+                                  "are in)")
+    max_insert_delay_s: float = Field(description="the longest a keyframe waited to enter the map so far")
+
+
 class SessionInfo(BaseModel):
     """A session's description and status (``POST``/``GET /v1/sessions/{id}``, ``finalize``)."""
 
@@ -237,6 +249,8 @@ class SessionInfo(BaseModel):
     recovery: dict[str, Any] | None = Field(None, description="what opening the session's storage found and "
                                             "repaired after a crash or damage: problems, answers_lost, frames_lost, "
                                             "seqs_lost [first, last], checkpoints_skipped; None if it was whole")
+    map_lag: MapLag | None = Field(None, description="how far the map is behind the tracker (None before the "
+                                   "engine starts)")
 
 
 class SessionList(BaseModel):
@@ -508,6 +522,7 @@ __all__ = [
     "SessionCreate",
     "SessionInfo",
     "FinalRefinement",
+    "MapLag",
     "SessionList",
     "SessionState",
     "SkippedAnswer",

@@ -98,6 +98,7 @@ def build_map(data: str, size: tuple[int, int], frames: int, keyframe_every: int
         if mapping_every > 0 and since_kf % mapping_every == 0:
             mapper.add_mapping_frame(frame.index, frame.image, frame.gt_T_wc, frame.intrinsics)
         else:
+            frame.native_intrinsics = ds.native_intrinsics  # for the valid-pixel mask of the evaluation
             held_out.append(frame)
     t_online = time.perf_counter() - t0
     fin = mapper.final_refine()
@@ -124,7 +125,10 @@ def evaluate(mapper: Mapper, held_out: list[Frame], save_dir: str | None = None)
     out_dir = Path(save_dir) if save_dir else None
     if out_dir:
         out_dir.mkdir(parents=True, exist_ok=True)
-    psnrs, ssims, covered, coverage, per_view = [], [], [], [], []
+    from ..eval.images import masked_psnr, undistortion_valid_mask
+
+    psnrs, ssims, covered, coverage, per_view, valid_psnrs = [], [], [], [], [], []
+    masks: dict = {}
     with torch.no_grad():
         for frame in held_out:
             img = torch.as_tensor(frame.image).float() / 255.0
@@ -139,7 +143,13 @@ def evaluate(mapper: Mapper, held_out: list[Frame], save_dir: str | None = None)
             if bool(seen.any()):
                 mse = float(((pred - img)[seen] ** 2).mean())
                 covered.append(-10.0 * np.log10(max(mse, 1e-12)))
-            per_view.append({"frame": frame.index, "psnr": round(psnrs[-1], 2)})
+            native = getattr(frame, "native_intrinsics", None)
+            key = (frame.intrinsics.width, frame.intrinsics.height)
+            if key not in masks:
+                masks[key] = None if native is None else undistortion_valid_mask(native, frame.intrinsics)
+            m = masks[key]
+            valid_psnrs.append(psnrs[-1] if m is None else masked_psnr(pred.numpy(), img.numpy(), m))
+            per_view.append({"frame": frame.index, "psnr": round(psnrs[-1], 2), "psnr_valid": round(valid_psnrs[-1], 2)})
             if out_dir:
                 for name, a in (("render", pred), ("gt", img), ("err", ((pred - img).abs() * 4).clamp(0, 1))):
                     _save_png(out_dir / f"{frame.index:04d}_{name}.png", a.numpy())
@@ -153,6 +163,7 @@ def evaluate(mapper: Mapper, held_out: list[Frame], save_dir: str | None = None)
     r = lambda x, k=2: round(float(x), k)
     return {
         "psnr": r(np.mean(psnrs)) if psnrs else None, "ssim": r(np.mean(ssims), 4) if ssims else None,
+        "psnr_valid": r(np.mean(valid_psnrs)) if valid_psnrs else None,
         "psnr_min": r(np.min(psnrs)) if psnrs else None, "psnr_covered": r(np.mean(covered)) if covered else None,
         "coverage": r(np.mean(coverage), 4) if coverage else None,
         "psnr_train": r(np.mean(train)) if train else None, "per_view": per_view,

@@ -33,6 +33,7 @@ from ..keyframe import Keyframe
 from .densify import DensityControl
 from .depth_fill import fill_pointmap
 from .gaussians import GaussianMap
+from ..lie import se3_exp, se3_exp_t
 from .losses import isotropic_loss, psnr, rgb_loss
 from .render import RenderOutput
 
@@ -47,6 +48,52 @@ class MapView:
     T_wc: np.ndarray  # [4, 4]
     intrinsics: Intrinsics
     frame_index: int = -1
+    valid: Tensor | None = None  # [H, W] bool: pixels the camera saw (None: all); the loss ignores the others
+    anchor: int | None = None  # mapping frames: the keyframe they move with (the latest one when they came)
+    #: pose refinement: the photometric correction in the camera frame, T_wc @ correction is the pose the view is
+    #: rendered with (the frontend's T_wc is kept apart, so a bundle adjustment that moves it keeps the correction)
+    correction: np.ndarray | None = None
+    pose_delta: torch.nn.Parameter | None = None  # [6] (rho, phi) of the step being fitted, folded in after each step
+
+    def pose(self) -> np.ndarray:
+        """The pose the view is rendered and fitted with."""
+        return self.T_wc if self.correction is None else self.T_wc @ self.correction
+
+
+def _rigid(T: np.ndarray) -> np.ndarray:
+    """A Sim(3) [4, 4] with its scale taken out of the rotation block (the camera centre is kept)."""
+    out = np.array(T, dtype=np.float64)
+    s = float(np.cbrt(np.linalg.det(out[:3, :3])))
+    out[:3, :3] /= s
+    return out
+
+
+def no_data_mask(image: np.ndarray, level: int = 2) -> np.ndarray:
+    """[H, W] bool of the pixels that hold no camera data: the black fill undistortion leaves around a frame.
+
+    A pixel is no-data when all its channels are <= ``level`` and its dark region touches the image border (so a
+    black object inside the view is kept), grown by one pixel (the border pixels half blended with the fill). This is
+    a heuristic for frames that arrive already undistorted without a mask; a frame whose very border is truly black
+    loses that strip from the loss and from the map's seeding, nothing else.
+    """
+    from scipy import ndimage
+
+    dark = image.max(axis=2) <= level
+    if not dark.any():
+        return dark
+    lab, _ = ndimage.label(dark)
+    edge = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+    edge = edge[edge > 0]
+    if len(edge) == 0:
+        return np.zeros_like(dark)
+    return ndimage.binary_dilation(np.isin(lab, edge), iterations=1)
+
+
+def _valid_at(valid: np.ndarray, width: int, height: int) -> np.ndarray:
+    """A valid-pixel mask resized to ``width`` x ``height``: valid where every source pixel under it is valid."""
+    if valid.shape == (height, width):
+        return valid
+    return resize_image(valid.astype(np.float32), width, height, "area") >= 0.999
 
 
 @runtime_checkable
@@ -93,10 +140,19 @@ class Mapper:
         self.rng = random.Random(seed)
         self._optimizer: torch.optim.Optimizer | None = None
         self._max_screen: Tensor | None = None
+        self._pose_scale: float | None = None  # the first keyframe's median depth: the unit of pose translations
+        #: bumped by every change of the map's parameters from outside a step but appends (re-anchoring, restore):
+        #: a step computed outside the map lock is dropped when it changed meanwhile (see step_unlocked); appends
+        #: (a keyframe's new Gaussians) are counted apart: the step's gradients still hold for the rows it saw
+        self.version = 0
+        self.appended = 0
 
     # ---------------------------------------------------------------------------------------------------------------
     # views
     def _register(self, view: MapView) -> MapView:
+        old = self.views.get(view.id)
+        if old is not None and view.correction is None:  # a view added again keeps its pose correction
+            view.correction, view.pose_delta = old.correction, old.pose_delta
         self.views[view.id] = view
         # the first keyframe has no exposure parameters: its image fixes the colour gauge of the map. Otherwise the
         # map colours and every view's (a, b) share a free global scale / offset that drifts (measured: a = -0.017 on
@@ -109,11 +165,39 @@ class Mapper:
             if self._optimizer is not None:
                 self._optimizer.add_param_group({"params": [p], "lr": self.cfg.lr_exposure,
                                                  "name": f"exposure{view.id}"})
+        # pose refinement (MonoGS): every training view but the first keyframe (the gauge) gets a pose correction
+        if self.cfg.lr_pose > 0 and view.pose_delta is None and not anchor:
+            if view.correction is None:
+                view.correction = np.eye(4)
+            view.pose_delta = torch.nn.Parameter(torch.zeros(6, device=self.device))
+            if self._optimizer is not None:
+                self._optimizer.add_param_group({"params": [view.pose_delta], "lr": self.cfg.lr_pose,
+                                                 "name": f"pose{view.id}"})
         return view
 
-    def add_keyframe(self, kf: Keyframe) -> MapView:
-        """Lift the keyframe's pointmap into Gaussians (one per pixel at the map resolution) and register its view."""
+    def _valid_mask(self, image: np.ndarray, valid: np.ndarray | None) -> np.ndarray | None:
+        """The view's valid pixels at its own resolution: given, or :func:`no_data_mask` (``mask_no_data``)."""
+        if valid is not None:
+            valid = np.asarray(valid, bool)
+            if valid.shape != image.shape[:2]:
+                raise ValueError(f"valid mask is {valid.shape}, image {image.shape[:2]}")
+            return valid
+        if not self.cfg.mask_no_data:
+            return None
+        return ~no_data_mask(image)
+
+    def _view_mask(self, valid: np.ndarray | None, intr: Intrinsics) -> Tensor | None:
+        if valid is None or bool(valid.all()):
+            return None
+        return torch.as_tensor(_valid_at(valid, intr.width, intr.height), device=self.device)
+
+    def add_keyframe(self, kf: Keyframe, valid: np.ndarray | None = None) -> MapView:
+        """Lift the keyframe's pointmap into Gaussians (one per pixel at the map resolution) and register its view.
+
+        ``valid`` [H, W] bool (the keyframe's image size): the pixels the camera saw; default :func:`no_data_mask`.
+        No Gaussian is seeded outside them and the photometric loss ignores them."""
         img, intr = _to_map_resolution(kf.image, kf.intrinsics, self.cfg.map_resolution)
+        seen = self._valid_mask(kf.image, valid)
         T = np.asarray(kf.T_wc, dtype=np.float64)
         if T.shape != (4, 4) or not np.isfinite(T).all():
             raise ValueError(f"keyframe {kf.id}: T_wc must be a finite 4x4 matrix")
@@ -126,6 +210,12 @@ class Mapper:
         if self.cfg.fill_holes:  # sparse pointmaps: interpolate depth into holes (low confidence), see depth_fill
             points, confidence = fill_pointmap(points, confidence, kf.intrinsics,
                                                max_hole_px=self.cfg.fill_max_hole_px * kf.intrinsics.width / 320)
+        if seen is not None:
+            pv = _valid_at(seen, w, h)
+            confidence = np.where(pv, confidence, 0.0).astype(np.float32)
+        if self._pose_scale is None:
+            z = points[..., 2][(confidence > 0) & np.isfinite(points[..., 2]) & (points[..., 2] > 0)]
+            self._pose_scale = float(np.median(z)) if z.size else 1.0
         pts = points[::stride, ::stride].reshape(-1, 3).astype(np.float64)
         col = kf.image[::stride, ::stride].reshape(-1, 3).astype(np.float32) / 255.0
         conf = confidence[::stride, ::stride].reshape(-1)
@@ -137,20 +227,24 @@ class Mapper:
                                     voxel_size=self.cfg.voxel_size or None,
                                     init_opacity=self.cfg.init_opacity, init_scale=self.cfg.init_scale,
                                     optimizer=self._optimizer)
+        self.appended += 1
         view = MapView(kf.id, "keyframe", torch.as_tensor(img, device=self.device).float() / 255.0, T, intr,
-                       kf.frame_index)
+                       kf.frame_index, self._view_mask(seen, intr))
         if kf.id not in self.views:
             self.keyframe_order.append(kf.id)
         return self._register(view)
 
-    def add_mapping_frame(self, frame_index: int, image: np.ndarray, T_wc, intrinsics: Intrinsics) -> MapView:
+    def add_mapping_frame(self, frame_index: int, image: np.ndarray, T_wc, intrinsics: Intrinsics,
+                          valid: np.ndarray | None = None) -> MapView:
         """A non-keyframe training view (no new Gaussians); its id is ``-(frame_index + 1)``."""
         img, intr = _to_map_resolution(image, intrinsics, self.cfg.map_resolution)
+        valid = self._valid_mask(image, valid)
         T = np.asarray(T_wc, dtype=np.float64)
         if T.shape != (4, 4) or not np.isfinite(T).all():
             raise ValueError("T_wc must be a finite 4x4 matrix")
         image_t = torch.as_tensor(img, device=self.device).float() / 255.0
-        view = MapView(mapping_view_id(frame_index), "mapping", image_t, T, intr, int(frame_index))
+        view = MapView(mapping_view_id(frame_index), "mapping", image_t, T, intr, int(frame_index),
+                       self._view_mask(valid, intr), self.keyframe_order[-1] if self.keyframe_order else None)
         return self._register(view)
 
     def update_pose(self, view_id: int, T_wc) -> None:
@@ -162,8 +256,29 @@ class Mapper:
             raise ValueError("T_wc must be a finite 4x4 matrix")
         view = self.views[view_id]
         if view.kind == "keyframe":
+            self.version += 1
             self.gmap.reanchor_keyframe(view_id, view.T_wc, T_new)
+            # the mapping frames tracked against this keyframe move with it (as the frontend's frames do), so their
+            # images keep pointing at the Gaussians they were taken of
+            D = T_new @ np.linalg.inv(view.T_wc)
+            for m in self.views.values():
+                if m.kind == "mapping" and m.anchor == view_id:
+                    m.T_wc = _rigid(D @ m.T_wc)
         view.T_wc = T_new
+
+    def set_mapping_poses(self, poses: dict[int, np.ndarray]) -> int:
+        """Set the mapping frames' poses from {frame index: T_wc} (e.g. the frontend's final trajectory); returns
+        how many moved. Keyframes move with :meth:`update_pose` only (their Gaussians move with them)."""
+        n = 0
+        for v in self.views.values():
+            T = poses.get(v.frame_index) if v.kind == "mapping" else None
+            if T is not None:
+                T = np.asarray(T, dtype=np.float64)
+                if T.shape != (4, 4) or not np.isfinite(T).all():
+                    raise ValueError(f"mapping frame {v.frame_index}: T_wc must be a finite 4x4 matrix")
+                v.T_wc = _rigid(T)
+                n += 1
+        return n
 
     def add_loss(self, loss: ExtraLoss) -> None:
         if not isinstance(loss, ExtraLoss):
@@ -182,6 +297,9 @@ class Mapper:
             groups = self.gmap.optimizer_param_groups(self.cfg)
             for vid, p in self.exposure.items():
                 groups.append({"params": [p], "lr": self.cfg.lr_exposure, "name": f"exposure{vid}"})
+            for v in self.views.values():
+                if v.pose_delta is not None:
+                    groups.append({"params": [v.pose_delta], "lr": self.cfg.lr_pose, "name": f"pose{v.id}"})
             for loss in self.extra_losses:
                 params = list(loss.parameters())
                 if params:
@@ -198,12 +316,45 @@ class Mapper:
         mapping = [v.id for v in self.views.values() if v.kind == "mapping" and v.frame_index >= oldest]
         return [self.views[i] for i in chosen + mapping]
 
+    def _fitted_pose(self, view: MapView):
+        """The view's pose for a training step: a tensor with the gradient of its pose delta under refinement."""
+        if view.pose_delta is None or not torch.is_grad_enabled():
+            return view.pose()
+        d = view.pose_delta
+        scale = self._pose_scale or 1.0
+        step = se3_exp_t(torch.cat([d[:3] * scale, d[3:]]).double())
+        return torch.as_tensor(view.pose(), dtype=torch.float64, device=self.device) @ step
+
+    @torch.no_grad()
+    def _fold_pose(self, view: MapView) -> None:
+        """Move the fitted step into the view's correction and start the next one from zero."""
+        d = view.pose_delta
+        if d is None or not bool(d.any()):
+            return
+        xi = d.detach().cpu().double().numpy()
+        xi[:3] *= self._pose_scale or 1.0
+        view.correction = view.correction @ se3_exp(xi)
+        d.zero_()
+
     def render_view(self, view: MapView, *, features: bool = True, exposure: bool = True) -> RenderOutput:
-        out = self.gmap.render(view.T_wc, view.intrinsics, features=features)
+        out = self.gmap.render(self._fitted_pose(view), view.intrinsics, features=features)
         if exposure and view.id in self.exposure:
             e = self.exposure[view.id]
             out.color = torch.exp(e[0]) * out.color + e[1]
         return out
+
+    @torch.no_grad()
+    def exposure_at(self, frame_index: int) -> tuple[float, float]:
+        """(a, b) of exposure(c) = exp(a) c + b for a frame that is not a training view: linear in the frame index
+        between the nearest training views before and after it (the first keyframe counts as (0, 0)); the nearest
+        one's outside their range. A model of the camera's auto-exposure from the training views only."""
+        known = sorted((v.frame_index, self.exposure[v.id].detach().cpu().numpy() if v.id in self.exposure
+                        else np.zeros(2)) for v in self.views.values() if v.frame_index >= 0)
+        if not known:
+            return 0.0, 0.0
+        idx = np.array([k for k, _ in known], dtype=np.float64)
+        ab = np.stack([e for _, e in known])
+        return float(np.interp(frame_index, idx, ab[:, 0])), float(np.interp(frame_index, idx, ab[:, 1]))
 
     def _screen_sizes(self) -> Tensor:
         """[N] largest on-screen radius / image long side of each Gaussian since the last prune (reset on growth)."""
@@ -217,7 +368,7 @@ class Mapper:
         out = self.render_view(view, features=want_features)
         if self.densify_enabled and out.means2d is not None:
             out.means2d.retain_grad()
-        loss = rgb_loss(out.color, view.image, self.cfg.ssim_lambda)
+        loss = rgb_loss(out.color, view.image, self.cfg.ssim_lambda, view.valid)
         if self.cfg.isotropic_weight > 0:
             vis = out.radii > 0
             loss = loss + self.cfg.isotropic_weight * isotropic_loss(self.gmap.scales[vis])
@@ -226,6 +377,7 @@ class Mapper:
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        self._fold_pose(view)
         self.iteration += 1
         with torch.no_grad():
             sizes = self._screen_sizes()
@@ -234,6 +386,70 @@ class Mapper:
         if self.densify_enabled:
             self.density.accumulate(out, view.intrinsics.width, view.intrinsics.height)
         return float(loss.detach()), psnr(out.color.detach(), view.image)
+
+    def step_unlocked(self, lock) -> bool | None:
+        """One mapping iteration over the current window whose forward and backward pass run outside ``lock`` (the
+        system's map lock), so insertion, renders and queries never wait for them: the view and the map's parameter
+        objects are taken under the lock, the gradients computed without it, and the Adam step (with the schedules
+        of :meth:`_run`) applied under it, or dropped when an insertion, a re-anchoring or a restore changed the map
+        meanwhile. True: a step was made; False: dropped; None: nothing to optimise."""
+        with lock:
+            views = self._window()
+            if not views or len(self.gmap) == 0:
+                return None
+            view = views[self.rng.randrange(len(views))]
+            version, appended, gm, opt = self.version, self.appended, self.gmap.shared(), self.optimizer
+            opt.zero_grad(set_to_none=True)
+            want_features = any(True for _ in self.extra_losses)
+            pose = self._fitted_pose(view)
+        try:
+            out = gm.render(pose, view.intrinsics, features=want_features)
+            if view.id in self.exposure:
+                e = self.exposure[view.id]
+                out.color = torch.exp(e[0]) * out.color + e[1]
+            if self.densify_enabled and out.means2d is not None:
+                out.means2d.retain_grad()
+            loss = rgb_loss(out.color, view.image, self.cfg.ssim_lambda, view.valid)
+            if self.cfg.isotropic_weight > 0:
+                loss = loss + self.cfg.isotropic_weight * isotropic_loss(gm.scales[out.radii > 0])
+            for extra in self.extra_losses:
+                loss = loss + extra(out, view, gm)
+            loss.backward()
+        except RuntimeError:
+            with lock:
+                if self.version != version:  # re-anchored in place during the backward pass
+                    opt.zero_grad(set_to_none=True)
+                    return False
+            raise
+        with lock:
+            if self.version != version or self.views.get(view.id) is not view:
+                opt.zero_grad(set_to_none=True)
+                return False
+            grown = self.appended != appended
+            if grown:  # Gaussians were appended meanwhile: the step's gradients go to the rows it saw, zeros after
+                from .gaussians import PARAM_NAMES
+
+                for name in PARAM_NAMES:
+                    old, new = getattr(gm, name), getattr(self.gmap, name)
+                    if new is not old and old.grad is not None:
+                        pad = old.grad.new_zeros((new.shape[0] - old.shape[0],) + tuple(old.shape[1:]))
+                        new.grad = torch.cat([old.grad, pad])
+            opt.step()
+            self._fold_pose(view)
+            self.iteration += 1
+            with torch.no_grad():
+                sizes = self._screen_sizes()
+                r = out.radii.reshape(-1).to(sizes.dtype) / max(view.intrinsics.width, view.intrinsics.height)
+                n = r.shape[0]
+                torch.maximum(sizes[:n], r, out=sizes[:n])
+            if self.densify_enabled:
+                if not grown:  # the densification statistics are per Gaussian of the map as it is now
+                    self.density.accumulate(out, view.intrinsics.width, view.intrinsics.height)
+                if self.iteration % self.cfg.densify.interval == 0:
+                    self.density.step(self.gmap, self._optimizer, self.cfg.prune_opacity)
+            if self.iteration % self.cfg.prune_interval == 0:
+                self.prune()
+        return True
 
     def _run(self, views: list[MapView], iterations: int, final: bool = False, seconds: float | None = None,
              progress: Callable[[int, int], None] | None = None) -> dict:
@@ -297,15 +513,19 @@ class Mapper:
         views = []
         for v in self.views.values():
             views.append({"id": v.id, "kind": v.kind, "T_wc": v.T_wc.tolist(), "intrinsics": v.intrinsics.to_dict(),
-                          "frame_index": v.frame_index})
+                          "frame_index": v.frame_index, "anchor": v.anchor,
+                          "correction": None if v.correction is None else v.correction.tolist()})
         tensors = {f"map.{k}": t for k, t in self.gmap.tensors().items()}
         for v in self.views.values():
             tensors[f"image.{v.id}"] = (v.image.detach().cpu() * 255.0).round().to(torch.uint8)
+            if v.valid is not None:
+                tensors[f"valid.{v.id}"] = v.valid.detach().cpu().to(torch.uint8)
         for vid, p in self.exposure.items():
             tensors[f"exposure.{vid}"] = p.detach().cpu().clone()
         return {"tensors": tensors, "meta": {"map": self.gmap.metadata(), "views": views,
                                              "keyframe_order": list(self.keyframe_order), "iteration": self.iteration,
-                                             "densify_enabled": self.densify_enabled}}
+                                             "densify_enabled": self.densify_enabled,
+                                             "pose_scale": self._pose_scale}}
 
     def load_state_dict(self, state: dict) -> None:
         tensors, meta = state["tensors"], state["meta"]
@@ -319,10 +539,19 @@ class Mapper:
             img = tensors[f"image.{v['id']}"].to(self.device).float() / 255.0
             view = MapView(int(v["id"]), v["kind"], img, np.asarray(v["T_wc"], dtype=np.float64),
                            Intrinsics.from_dict(v["intrinsics"]), int(v.get("frame_index", -1)))
+            view.anchor = v.get("anchor")
+            if v.get("correction") is not None:
+                view.correction = np.asarray(v["correction"], dtype=np.float64)
+            if f"valid.{v['id']}" in tensors:
+                view.valid = tensors[f"valid.{v['id']}"].to(self.device).bool()
             self.views[view.id] = view
             key = f"exposure.{view.id}"
             if key in tensors:
                 self.exposure[view.id] = torch.nn.Parameter(tensors[key].to(self.device).clone())
         self.keyframe_order = [int(k) for k in meta["keyframe_order"]]
+        self._pose_scale = meta.get("pose_scale")
+        self.version += 1
+        for view in list(self.views.values()):
+            self._register(view)  # pose deltas (and nothing else: the exposures are loaded) for the restored views
         self.iteration = int(meta.get("iteration", 0))
         self.densify_enabled = bool(meta.get("densify_enabled", self.densify_enabled))

@@ -61,12 +61,18 @@ class SlamSystem(Workers, Readers, Checkpoints):
         self._cv = threading.Condition()  # guards the two job queues and the counters below
         self._map_jobs: collections.deque[_MapJob] = collections.deque()
         self._sem_jobs: collections.deque[Keyframe] = collections.deque()
-        self._busy = {"mapping": False, "semantics": False}
+        self._busy = {"insert": False, "mapping": False, "semantics": False}
+        self._to_optimise = 0  # mapping iterations the optimisation thread still owes the views inserted last
+        self._inserting = 0  # insertions waiting for (or holding) the map lock: optimisation waits for them
         self._stop = False
         self.worker_errors: list[str] = []
         self.counters = {"frames_received": 0, "frames_tracked": 0, "frames_rejected": 0, "keyframes": 0,
-                         "mapping_frames": 0, "mapping_iterations": 0}
+                         "mapping_frames": 0, "mapping_iterations": 0, "mapping_steps_dropped": 0}
         self.dropped = {"mapping_frames": 0, "semantic_keyframes": 0}
+        # map lag: when each keyframe was made, inserted into the map, and the mapper iteration it was inserted at
+        self._kf_made: dict[int, float] = {}
+        self._kf_inserted: dict[int, tuple[float, int]] = {}
+        self._insert_latency_max = 0.0
         self._last_status: TrackStatus | None = None
         self._frames_since_map = 0
         self._state = "initializing"
@@ -77,7 +83,8 @@ class SlamSystem(Workers, Readers, Checkpoints):
             if self.cfg.system.estimate_focal else None
         self._threads: list[threading.Thread] = []
         if not self.cfg.system.synchronous:
-            self._threads = [threading.Thread(target=self._mapping_loop, name="omgs-mapping", daemon=True)]
+            self._threads = [threading.Thread(target=self._insert_loop, name="omgs-insert", daemon=True),
+                             threading.Thread(target=self._mapping_loop, name="omgs-mapping", daemon=True)]
             if self._semantics is not None:
                 self._threads.append(threading.Thread(target=self._semantic_loop, name="omgs-semantics", daemon=True))
             for t in self._threads:
@@ -225,6 +232,7 @@ class SlamSystem(Workers, Readers, Checkpoints):
                 self._map_jobs.append(job)
                 if job.kind == "keyframe":
                     self.counters["keyframes"] += 1
+                    self._kf_made[job.keyframe.id] = time.monotonic()
                     if self._semantics is not None:
                         if len(self._sem_jobs) >= self.cfg.system.semantic_queue:
                             self._sem_jobs.popleft()
@@ -250,6 +258,7 @@ class SlamSystem(Workers, Readers, Checkpoints):
             "timings_ms": self.timings.summary(),
             "queue_depths": queues,
             "dropped": dropped,
+            "map_lag": self.map_lag(),
             "worker_errors": errors,
             "backends": self.backends(),
             "text_queries": {"available": reason is None, "reason": reason},
@@ -281,6 +290,10 @@ class SlamSystem(Workers, Readers, Checkpoints):
                 self._cv.notify_all()
         self.wait_idle()
         self._raise_worker_errors()
+        # the mapping frames take the frontend's final poses (its end-of-stream adjustment moved every frame)
+        poses = {i: T for i, _, T in self.trajectory()}
+        with self._map_lock:
+            self._mapper.set_mapping_poses(poses)
         budget = self.cfg.mapping.final_seconds
         t0 = time.monotonic()
 
