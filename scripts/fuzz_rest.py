@@ -54,6 +54,9 @@ def _excluded_checks():
 
 
 EXCLUDED_CHECKS = _excluded_checks()
+# operations whose answer is an endless stream, which a schema check cannot read to its end: left out of the generated
+# cases (their auth is still probed by check_auth_refused; their behaviour is tested in tests/server/test_events.py)
+STREAMING = frozenset({"GET /v1/sessions/{session_id}/events"})
 
 
 def _check_error_body(resp) -> None:
@@ -164,6 +167,8 @@ def fuzz(url: str, key: str, sid: str, *, examples: int, seed: int = 0, modes=("
     for item in schema.get_all_operations():
         op = item.ok()
         label = f"{op.method.upper()} {op.path}"
+        if label in STREAMING:  # an endless text/event-stream: tests/server/test_events.py checks it; auth below
+            continue
         has_sid = "{session_id}" in op.path
         for mode in modes:
             gen = GenerationMode.POSITIVE if mode == "positive" else GenerationMode.NEGATIVE
@@ -250,7 +255,7 @@ def start_server(tmp: Path, key: str, extra_env: dict | None = None):
 
 def _commit() -> str:
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
                               check=True).stdout.strip()
     except Exception:
         return "unknown"

@@ -322,7 +322,7 @@ def run_matrix(args) -> int:
         print(f"  server RSS max {cfg['rss_mb_max']} MiB, growth over the second half "
               f"{cfg['rss_mb_second_half_growth']} MiB; max queue depths {cfg['max_queue_depths']}", flush=True)
     try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
                                 cwd=Path(__file__).resolve().parents[1]).stdout.strip()
     except OSError:
         commit = "unknown"
