@@ -10,7 +10,7 @@ from ....frame import Frame
 from ....keyframe import Keyframe
 from ....lie import inv_pose
 from ...base import TrackStatus
-from ..geometry import check_triangulated, project, triangulate
+from ..geometry import check_triangulated, project, refine_pose, triangulate
 from ..map import KeyframeState
 from .tracks import colour_at
 
@@ -40,7 +40,10 @@ class KeyframePolicy:
         """Make the frame a keyframe: new points, then the local bundle adjustment and the keyframe's pointmap, in the
         background (``background_keyframes``) or here -> (the public keyframe, keyframes moved by this call)."""
         moved: dict[int, np.ndarray] = {}
-        self._sync()  # a new keyframe triangulates and adjusts against the adjusted map
+        if self._pending_ba is not None:
+            T_wc = self._pose_on_adjusted_map(frame, T_wc)
+        else:
+            self._sync()  # a new keyframe triangulates and adjusts against the adjusted map
         kf = self._make_keyframe(frame, image, gray, T_wc)
         self._attach(frame.index, float(frame.timestamp), kf.id, np.eye(4), "keyframe")  # follows kf's BA
         if self.cfg.background_keyframes:
@@ -57,6 +60,26 @@ class KeyframePolicy:
         new_kf = self._public_keyframe(kf)
         self._top_up(gray, force=True)
         return new_kf, moved
+
+    def _pose_on_adjusted_map(self, frame: Frame, T_wc: np.ndarray) -> np.ndarray:
+        """A keyframe chosen while the previous keyframe's bundle adjustment is still pending (``wait_for_ba`` off):
+        its pose ``T_wc`` was found against the map as it was before that adjustment, which the keyframe must not
+        triangulate against. The pose is carried with the last keyframe through the adjustment (as every frame
+        attached to it is), then refined on the adjusted map points it tracks -> the pose in the adjusted map (also
+        the motion model's ``last_T_wc``)."""
+        kf_id = self.kf_order[-1]
+        self._attach(frame.index, float(frame.timestamp), kf_id, inv_pose(self.kfs[kf_id].T_wc) @ T_wc, "pnp")
+        self._sync()
+        T_wc = self._frame_pose(frame.index)
+        has = np.flatnonzero(self.trk_mp >= 0)
+        has = has[np.array([int(self.trk_mp[i]) in self.map.xyz for i in has], bool)]
+        if len(has) >= self.cfg.min_tracked_points:
+            X, uv = self.map.points_of(self.trk_mp[has]), self.trk_uv[has].astype(np.float64)
+            T_cw, inl = refine_pose(inv_pose(T_wc), X, uv, self.K, self.cfg.huber_px, 8, self.cfg.pnp_reprojection_px)
+            if inl.sum() >= self.cfg.min_tracked_points:
+                T_wc = inv_pose(T_cw)
+        self.last_T_wc = T_wc.copy()
+        return T_wc
 
     def _new_keyframe_state(self, index: int, timestamp: float, image: np.ndarray, gray: np.ndarray,
                             T_wc: np.ndarray) -> KeyframeState:

@@ -1,0 +1,252 @@
+"""TUM fr1/rpy streamed live: how many answers are initializing / tracking / lost / skipped.
+
+    python scripts/live_tum.py [--data ../shared/data/tum_fr1_rpy_200] [--fps 30] [--size 320x240]
+        [--set tracking.classical.wait_for_ba=true] [--json benchmarks/results/live_tum.json]
+    python scripts/live_tum.py --emulate-drop 4 [--ba-delay 5]
+
+Live (default): starts its own CPU ``omgs-server`` on a free loopback port (temporary data directory), creates a
+``live`` session with the dataset's intrinsics, and streams the frames through the SDK's ``FrameStreamer`` at
+``--fps`` (JPEG, the frames undistorted on the client as ``omgs-client`` does). The answers are counted by status,
+the skipped ones by reason, and the seqs that were skipped are recorded (the drop pattern of this run). The result
+depends on the machine's load (a loaded machine skips more frames): the JSON keeps the load average.
+
+``--emulate-drop K``: no server. The frames a live run would skip are dropped offline (every K-th frame, or
+``--drop-seqs`` read from a live run's JSON) and the rest go straight to the classical frontend with the live mode's
+setting (``wait_for_ba`` off). ``--ba-delay D`` makes the background bundle adjustment arrive exactly D frames after
+its keyframe (the thread's timing, made deterministic); without it the thread's own timing decides. This tests the
+tracking side of live mode without the timing of a loaded machine.
+
+Writes one JSON document with date, commit, machine (load average before and after) and command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections import Counter
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+
+def machine() -> dict:
+    return {"cores": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform(),
+            "load_average": [round(x, 2) for x in os.getloadavg()]}
+
+
+def commit() -> str | None:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).resolve().parent).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def load_frames(data: str, size: tuple[int, int]):
+    from omgs_engine.datasets import open_dataset
+
+    return list(open_dataset(f"tum:{data}", size=size))
+
+
+def delay_adjustments(frontend, frames_late: int) -> None:
+    """Make ``frontend``'s background bundle adjustment apply exactly ``frames_late`` frames after its keyframe when
+    nothing forces it earlier (a keyframe and a blocking sync still wait for it): the timing of the adjustment thread
+    under live mode, deterministic. An emulation hook for this script and the tests."""
+    orig = frontend._sync
+    born: dict[int, int] = {}
+
+    def sync(block: bool = True) -> None:
+        p = frontend._pending_ba
+        if p is not None and not block:
+            submitted = born.setdefault(id(p), frontend.n_frames)
+            if frontend.n_frames - submitted < frames_late:
+                return
+            block = True
+        orig(block)
+
+    frontend._sync = sync
+
+
+def jpeg_roundtrip(frames, quality: int):
+    """The frames as the server sees them in live mode: undistorted on the client, JPEG-encoded, decoded, with the
+    pinhole intrinsics."""
+    import dataclasses
+
+    import cv2
+
+    from omgs_engine.camera import Undistorter
+
+    k = frames[0].intrinsics
+    und = Undistorter(k) if k.has_distortion else None
+    kp = k.undistorted()
+    out = []
+    for f in frames:
+        img = f.image if und is None else und(f.image)
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+        dec = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        out.append(dataclasses.replace(f, image=dec, intrinsics=kp))
+    return out
+
+
+def emulate(frames, drop: set[int], ba_delay: int | None, overrides: list[str]) -> dict:
+    """The frames not in ``drop`` through the classical frontend with live mode's settings -> status counts."""
+    from omgs_engine.config import load_config
+    from omgs_engine.tracking import make_frontend
+
+    cfg = load_config(None, ["tracking.classical.wait_for_ba=false", *overrides])
+    fe = make_frontend(cfg, frames[0].intrinsics)
+    if ba_delay is not None:
+        delay_adjustments(fe, ba_delay)
+    status: Counter = Counter()
+    lost = []
+    for f in frames:
+        if f.index in drop:
+            continue
+        r = fe.track(f)
+        status[r.status.value] += 1
+        if r.status.value == "lost":
+            lost.append(int(f.index))
+    fe.close()
+    return {"status": dict(status), "lost_seqs": lost, "dropped": len(drop)}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def live(frames, fps: float, overrides: list[str], jpeg_quality: int) -> dict:
+    import httpx
+    from omgs_client import OmgsClient
+
+    from omgs_engine.camera import Undistorter
+
+    k = frames[0].intrinsics
+    und = Undistorter(k) if k.has_distortion else None
+    kp = k.undistorted()
+    config: dict = {}
+    for ov in overrides:  # a.b.c=value -> nested dict (values parsed as YAML scalars)
+        import yaml
+
+        key, val = ov.split("=", 1)
+        node = config
+        *path, last = key.split(".")
+        for p in path:
+            node = node.setdefault(p, {})
+        node[last] = yaml.safe_load(val)
+    tmp = tempfile.TemporaryDirectory(prefix="omgs-live-tum-")
+    key = "live-tum-key"
+    port = _free_port()
+    exe = Path(sys.executable).with_name("omgs-server")
+    cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "omgs_server.cli"]
+    log = open(Path(tmp.name) / "server.log", "wb")
+    proc = subprocess.Popen(cmd + ["--host", "127.0.0.1", "--port", str(port), "--device", "cpu", "--data-dir",
+                                   str(Path(tmp.name) / "data"), "--log-level", "warning"],
+                            env={**os.environ, "OMGS_API_KEYS": key}, stdout=log, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(600):
+            try:
+                if httpx.get(url + "/healthz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.2)
+        else:
+            raise RuntimeError("the server did not start")
+        status: Counter = Counter()
+        skipped: list[int] = []
+        posed_missing = 0
+        with OmgsClient(url, api_key=key) as c:
+            sess = c.create_session("live-tum", mode="live", config=config or None,
+                                    intrinsics={"fx": kp.fx, "fy": kp.fy, "cx": kp.cx, "cy": kp.cy,
+                                                "width": kp.width, "height": kp.height})
+            with c.stream(sess.session_id, jpeg_quality=jpeg_quality) as st:
+                seq_of: dict[int, int] = {}
+                t0 = time.monotonic()
+                for n, f in enumerate(frames):
+                    wait = t0 + n / fps - time.monotonic()
+                    if wait > 0:
+                        time.sleep(wait)
+                    img = f.image if und is None else und(f.image)
+                    seq_of[st.send(img, float(f.timestamp))] = int(f.index)
+                st.end(timeout=600)
+                answers = list(st.answers(timeout=5))
+            for a in answers:
+                if a.kind == "skipped":
+                    status[f"skipped_{a.reason}"] += 1
+                    skipped.append(seq_of.get(a.seq, a.seq))
+                elif a.kind == "pose":
+                    status[a.status] += 1
+                    if a.T_wc is None and a.status != "initializing":
+                        posed_missing += 1
+                else:
+                    status["error"] += 1
+            c.delete_session(sess.session_id)
+        return {"status": dict(status), "skipped_seqs": sorted(skipped), "answers": len(answers),
+                "non_skipped_without_pose": posed_missing}
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        log.close()
+        tmp.cleanup()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", default="../shared/data/tum_fr1_rpy_200")
+    ap.add_argument("--fps", type=float, default=30.0)
+    ap.add_argument("--size", default="320x240")
+    ap.add_argument("--jpeg-quality", type=int, default=90)
+    ap.add_argument("--emulate-drop", type=int, default=None, metavar="K", help="offline: drop every K-th frame")
+    ap.add_argument("--drop-seqs", default=None, help="offline: drop the frames a live run's JSON lists as skipped")
+    ap.add_argument("--ba-delay", type=int, default=None, help="offline: the adjustment arrives D frames late")
+    ap.add_argument("--jpeg", action="store_true", help="offline: the frames through the client's undistortion and "
+                    "a JPEG round trip (--jpeg-quality), as live mode sends them")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--json", default=None, help="write the result here")
+    args = ap.parse_args(argv)
+    w, h = (int(v) for v in args.size.lower().split("x"))
+    m0 = machine()
+    t0 = time.monotonic()
+    frames = load_frames(args.data, (w, h))
+    if args.emulate_drop is not None or args.drop_seqs is not None:
+        drop: set[int] = set()
+        if args.emulate_drop is not None:
+            if args.emulate_drop < 2:
+                ap.error("--emulate-drop must be >= 2")
+            drop = {f.index for f in frames if f.index % args.emulate_drop == args.emulate_drop - 1}
+        if args.drop_seqs is not None:
+            drop |= set(json.loads(Path(args.drop_seqs).read_text())["result"]["skipped_seqs"])
+        if args.jpeg:
+            frames = jpeg_roundtrip(frames, args.jpeg_quality)
+        result = {"mode": "emulated", "jpeg": args.jpeg, "ba_delay": args.ba_delay, **emulate(frames, drop, args.ba_delay,
+                                                                          args.overrides)}
+    else:
+        result = {"mode": "live", "fps": args.fps, **live(frames, args.fps, args.overrides, args.jpeg_quality)}
+    m0["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
+    doc = {"name": "live_tum", "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "commit": commit(),
+           "machine": m0, "command": " ".join(["python", "scripts/live_tum.py", *(argv or sys.argv[1:])]),
+           "wall_seconds": round(time.monotonic() - t0, 1), "frames": len(frames), "size": f"{w}x{h}",
+           "result": result}
+    text = json.dumps(doc, indent=1)
+    print(text)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
