@@ -4,12 +4,13 @@ last one."""
 
 from __future__ import annotations
 
+import collections
 from typing import Any
 
 import numpy as np
 
 from ....frame import Frame
-from ....lie import inv_pose
+from ....lie import inv_pose, so3_exp, so3_log
 from ...base import TrackResult, TrackStatus
 from ..geometry import bearings, orthonormalize, project, refine_pose, solve_pnp
 from .tracks import common_ids, track_rotation
@@ -21,7 +22,7 @@ class FrameTracker:
     def _track_mapped(self, frame: Frame, image: np.ndarray, gray: np.ndarray, pyr: list[np.ndarray]) -> TrackResult:
         """A frame against the map: tracks advanced from the motion model's prediction, the pose (``_locate``), then
         a new keyframe or the pose kept relative to the last one."""
-        T_pred = self._predict()
+        T_pred = self._predict(float(frame.timestamp))
         info: dict[str, Any] = {}
         guess = self._klt_guess(T_pred)
         self._klt_step(pyr, guess)
@@ -85,11 +86,33 @@ class FrameTracker:
             self.lost = False
         return T_wc, status
 
-    def _predict(self) -> np.ndarray:
-        """Constant-velocity motion model: T_pred = T_last (T_prev^-1 T_last)."""
+    def _predict(self, timestamp: float | None = None) -> np.ndarray:
+        """Constant-velocity motion model: T_pred = T_last (T_prev^-1 T_last)^r. r is the number of frame periods
+        since the last frame over the number between the last two, each gap rounded to whole periods of the stream
+        (the median of its recent gaps): 1 for a stream without skips, whatever the timestamps' jitter (TUM's vary by
+        up to 46 % from frame to frame), and 3 for a gap of three frames after one of one in a live stream that
+        skipped frames. The step is scaled on its rotation vector and its translation; r is kept within [0, 4]."""
         if self.prev_T_wc is None:
             return self.last_T_wc.copy()
-        return orthonormalize(self.last_T_wc @ (inv_pose(self.prev_T_wc) @ self.last_T_wc))
+        step = inv_pose(self.prev_T_wc) @ self.last_T_wc
+        r = 1.0
+        if timestamp is not None and self.prev_ts is not None and self.prev2_ts is not None:
+            dt_last, dt_now = self.prev_ts - self.prev2_ts, float(timestamp) - self.prev_ts
+            gaps = getattr(self, "_recent_gaps", None)
+            if gaps is None:
+                gaps = self._recent_gaps = collections.deque(maxlen=31)
+            if dt_now > 0:
+                gaps.append(dt_now)
+            period = float(np.median(gaps)) if gaps else 0.0
+            if period > 1e-6 and dt_last > 0 and dt_now > 0:
+                n_last, n_now = max(round(dt_last / period), 1), max(round(dt_now / period), 1)
+                r = float(np.clip(n_now / n_last, 0.0, 4.0))
+        if r != 1.0:
+            scaled = np.eye(4)
+            scaled[:3, :3] = so3_exp(r * so3_log(orthonormalize(step)[:3, :3]))
+            scaled[:3, 3] = r * step[:3, 3]
+            step = scaled
+        return orthonormalize(self.last_T_wc @ step)
 
     def _rotation_only_pose(self) -> np.ndarray | None:
         """Fallback pose while lost: the rotation from the previous frame by a trimmed Kabsch fit of the tracks' rays,
