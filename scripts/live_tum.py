@@ -34,8 +34,6 @@ from collections import Counter
 from datetime import datetime, timezone
 from pathlib import Path
 
-import numpy as np
-
 
 def machine() -> dict:
     return {"cores": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform(),
@@ -90,7 +88,7 @@ def jpeg_roundtrip(frames, quality: int):
     out = []
     for f in frames:
         img = f.image if und is None else und(f.image)
-        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+        _, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
         dec = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         out.append(dataclasses.replace(f, image=dec, intrinsics=kp))
     return out
@@ -148,7 +146,7 @@ def live(frames, fps: float, overrides: list[str], jpeg_quality: int) -> dict:
     port = _free_port()
     exe = Path(sys.executable).with_name("omgs-server")
     cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "omgs_server.cli"]
-    log = open(Path(tmp.name) / "server.log", "wb")
+    log = open(Path(tmp.name) / "server.log", "wb")  # noqa: SIM115 (closed in the finally below)
     proc = subprocess.Popen(cmd + ["--host", "127.0.0.1", "--port", str(port), "--device", "cpu", "--data-dir",
                                    str(Path(tmp.name) / "data"), "--log-level", "warning"],
                             env={**os.environ, "OMGS_API_KEYS": key}, stdout=log, stderr=subprocess.STDOUT)
