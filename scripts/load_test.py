@@ -217,13 +217,14 @@ MATRIX_LIVE = (1, 2, 4)  # live sessions at --fps, each configuration with MATRI
 MATRIX_UPLOAD = 2
 
 
-def _start_server(tmp: Path, key: str, sessions: int):
+def _start_server(tmp: Path, key: str, sessions: int, extra: list[str] = ()):
+    """A CPU-mode ``omgs-server`` on a free loopback port, data under ``tmp``; (process, url) once it answers."""
     port = _free_port()
     exe = Path(sys.executable).with_name("omgs-server")
     cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "omgs_server.cli"]
     log = open(tmp / "server.log", "wb")
     proc = subprocess.Popen(cmd + ["--host", "127.0.0.1", "--port", str(port), "--device", "cpu",
-                                   "--data-dir", str(tmp / "data"), "--log-level", "warning"],
+                                   "--data-dir", str(tmp / "data"), "--log-level", "warning", *extra],
                             env={**os.environ, "OMGS_API_KEYS": key, "OMGS_MAX_SESSIONS": str(max(8, sessions))},
                             stdout=log, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
@@ -435,27 +436,11 @@ def main(argv: list[str] | None = None) -> int:
     if url is None:
         tmp = tempfile.TemporaryDirectory(prefix="omgs-load-")
         key = "load-test-key"
-        port = _free_port()
-        exe = Path(sys.executable).with_name("omgs-server")
-        cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "omgs_server.cli"]
-        log = open(Path(tmp.name) / "server.log", "wb")
-        proc = subprocess.Popen(cmd + ["--host", "127.0.0.1", "--port", str(port), "--device", "cpu",
-                                       "--data-dir", str(Path(tmp.name) / "data"), "--log-level", "warning",
-                                       "--engine", args.engine]
-                                + (["--ray-address", args.ray_address] if args.ray_address else []),
-                                env={**os.environ, "OMGS_API_KEYS": key,
-                                     "OMGS_MAX_SESSIONS": str(max(8, args.sessions))},
-                                stdout=log, stderr=subprocess.STDOUT)
-        url = f"http://127.0.0.1:{port}"
-        for _ in range(300):
-            try:
-                if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.2)
-        else:
-            print("server did not start", file=sys.stderr)
-            proc.kill()
+        extra = ["--engine", args.engine] + (["--ray-address", args.ray_address] if args.ray_address else [])
+        try:
+            proc, url = _start_server(Path(tmp.name), key, args.sessions, extra)
+        except RuntimeError as exc:
+            print(exc, file=sys.stderr)
             return 1
     try:
         pid = proc.pid if proc is not None else None

@@ -30,18 +30,11 @@ from typing import Annotated, Literal
 import httpx
 from pydantic import BaseModel, Field, TypeAdapter
 
-from .protocol import TrackStatusName
+from .protocol import PoseAnswer
 
 
-class PoseEvent(BaseModel):
-    """The newest tracked frame."""
-
-    type: Literal["pose"] = "pose"
-    seq: int
-    timestamp: float
-    T_wc: list[float] | None = Field(description="16 floats row-major; None while initializing")
-    status: TrackStatusName
-    keyframe: bool = False
+class PoseEvent(PoseAnswer):
+    """The newest tracked frame: the stream's pose answer as sent, the same fields."""
 
 
 class KeyframeEvent(BaseModel):

@@ -113,8 +113,7 @@ class EventHub:
             return
         try:
             msg = msgpack.unpackb(data, raw=False)
-            pose = PoseEvent(seq=msg["seq"], timestamp=msg["timestamp"], T_wc=msg["T_wc"], status=msg["status"],
-                             keyframe=bool(msg.get("keyframe")))
+            pose = PoseEvent.model_validate(msg)
         except Exception:
             log.exception("session %s: could not turn a pose answer into an event", session_id)
             return

@@ -141,3 +141,16 @@ class CuttableProxy:
         self._stopped = True
         self._lsock.close()
         self.cut()
+
+
+def write_scene_video(d: Path, frames: int, width: int, height: int) -> tuple[Path, Path]:
+    """Synthetic scene 0 as ``d/scene.mp4`` and its intrinsics as ``d/intrinsics.yaml`` (the keys of the shared TUM
+    intrinsics.yaml), for the CLI tests' uploads."""
+    from omgs_engine.datasets.synthetic import render_sequence, write_video
+
+    seq = render_sequence(0, frames=frames, width=width, height=height)
+    path = write_video(seq, d / "scene.mp4")
+    k = seq.intrinsics
+    yaml = d / "intrinsics.yaml"
+    yaml.write_text(f"width: {k.width}\nheight: {k.height}\nfx: {k.fx}\nfy: {k.fy}\ncx: {k.cx}\ncy: {k.cy}\n")
+    return path, yaml

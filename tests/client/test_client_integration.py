@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from client_live_server import API_KEY, CuttableProxy, ServerProcess
+from client_live_server import API_KEY, CuttableProxy, ServerProcess, write_scene_video
 from omgs_client import FrameStreamer, OmgsClient, TextQueriesUnavailable, open_source
 from omgs_client.cli import main as cli_main
 
@@ -42,16 +42,7 @@ def server(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def video(tmp_path_factory) -> tuple[Path, Path]:
-    """The synthetic scene as an mp4, and its intrinsics as YAML (the keys of the shared TUM intrinsics.yaml)."""
-    from omgs_engine.datasets.synthetic import render_sequence, write_video
-
-    d = tmp_path_factory.mktemp("video")
-    seq = render_sequence(0, frames=N_FRAMES, width=W, height=H)
-    path = write_video(seq, d / "scene.mp4")
-    k = seq.intrinsics
-    yaml = d / "intrinsics.yaml"
-    yaml.write_text(f"width: {k.width}\nheight: {k.height}\nfx: {k.fx}\nfy: {k.fy}\ncx: {k.cx}\ncy: {k.cy}\n")
-    return path, yaml
+    return write_scene_video(tmp_path_factory.mktemp("video"), N_FRAMES, W, H)
 
 
 @pytest.fixture

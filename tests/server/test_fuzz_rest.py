@@ -3,25 +3,19 @@ small seeded budget; scripts/fuzz_rest.py runs the same with a larger one and re
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
+
+from .conftest import load_script
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLES = 15  # per operation and mode: ~300 cases, ~45 s on 2 shared cores
 
 
-def _fuzz_module():
-    spec = importlib.util.spec_from_file_location("fuzz_rest", ROOT / "scripts" / "fuzz_rest.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 @pytest.fixture(scope="module")
 def fz():
-    return _fuzz_module()
+    return load_script("fuzz_rest")
 
 
 @pytest.fixture(scope="module")

@@ -4,28 +4,17 @@ rejected frame, RSS bounded. scripts/fuzz_stream.py runs more cases and records 
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import msgpack
 import pytest
 
-from .conftest import AUTH, KEY, frame_msg, unpack
+from .conftest import AUTH, KEY, frame_msg, load_script, unpack
 
-ROOT = Path(__file__).resolve().parents[2]
 CASES = 1500  # ~20-40 s on 2 shared cores
-
-
-def _fuzz_module():
-    spec = importlib.util.spec_from_file_location("fuzz_stream", ROOT / "scripts" / "fuzz_stream.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.fixture(scope="module")
 def fz():
-    return _fuzz_module()
+    return load_script("fuzz_stream")
 
 
 @pytest.fixture(scope="module")
