@@ -202,6 +202,16 @@ class MappingConfig(_Cfg):
                                "around a frame, found as black regions touching the image border) seed no Gaussians "
                                "and are left out of the photometric loss; without it the map learned black borders "
                                "that other views then saw inside the frame")
+    seed_unexplained: bool = Field(True, description="a new keyframe seeds Gaussians only where the map does not "
+                                   "already explain its view (renders transparent there, or its surface lies behind "
+                                   "the new point): the map grows with the scene, not with time. Off: every keyframe "
+                                   "seeds one Gaussian per map pixel wherever it sees")
+    seed_alpha: float = Field(0.5, gt=0, le=1, description="a pixel the map renders at least this opaque is "
+                              "explained (SplaTAM's silhouette threshold)")
+    seed_depth_margin: float = Field(0.1, ge=0, description="a new point more than this fraction of its depth in "
+                                     "front of the map's surface is not explained")
+    max_gaussians: int = Field(0, ge=0, description="map budget: after an insertion beyond it the least opaque "
+                               "Gaussians are dropped (never the new keyframe's); 0: no budget")
     confidence_threshold: float = Field(0.0, ge=0, description="pointmap pixels with confidence <= this are dropped")
     voxel_size: float = Field(0.0, ge=0, description="de-duplication voxel; 0 = from pixel footprint")
     pixel_stride: int = Field(1, ge=1, description="keep one pointmap pixel in stride x stride (at least the "

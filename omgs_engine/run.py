@@ -75,8 +75,11 @@ def run_offline(data: str, out: str | Path, cfg: OmgsConfig, *, size: tuple[int,
                     continue
                 if frame.labels is not None and dataset.class_names:
                     label_ids.update(int(c) for c in np.unique(frame.labels) if 0 <= c < len(dataset.class_names))
+                # the held-out views are every heldout_every-th non-keyframe; a frame that would be one is never a
+                # mapping frame (if it becomes a keyframe it is not held out, and nothing changes)
+                candidate = (non_kf + 1) % cfg.system.heldout_every == 0
                 try:
-                    result = system.push(frame)
+                    result = system.push(frame, train=not candidate)
                 except ValueError as exc:
                     logger.warning("frame %d rejected: %s", frame.index, exc)
                     continue

@@ -17,10 +17,11 @@ pruned; with density control on, the 3DGS clone / split / prune runs every ``den
 
 from __future__ import annotations
 
+import math
 import random
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
@@ -146,6 +147,8 @@ class Mapper:
         #: (a keyframe's new Gaussians) are counted apart: the step's gradients still hold for the rows it saw
         self.version = 0
         self.appended = 0
+        self.seeding: dict = {}  # the last keyframe's seeding: pointmap pixels offered, already explained by the map
+        self.budget_pruned = 0  # Gaussians dropped to keep max_gaussians
 
     # ---------------------------------------------------------------------------------------------------------------
     # views
@@ -220,6 +223,12 @@ class Mapper:
         col = kf.image[::stride, ::stride].reshape(-1, 3).astype(np.float32) / 255.0
         conf = confidence[::stride, ::stride].reshape(-1)
         valid = conf > 0
+        explained = 0
+        if self.cfg.seed_unexplained and len(self.gmap) > 0:
+            covered = self.explained(T, kf.intrinsics, stride, points[::stride, ::stride]).reshape(-1)
+            explained = int((valid & covered).sum())
+            valid &= ~covered
+        self.seeding = {"candidates": int((conf > 0).sum()), "explained": explained}
         pw = pts[valid] @ T[:3, :3].T + T[:3, 3]  # a Sim(3) T_wc folds its scale into the points
         focal = kf.intrinsics.fx / stride  # footprint = world distance / focal (a Sim(3) scale is in the distance)
         self.gmap.add_from_pointmap(pw, col[valid], conf[valid], kf.id, cam_center=T[:3, 3], focal=focal,
@@ -228,11 +237,51 @@ class Mapper:
                                     init_opacity=self.cfg.init_opacity, init_scale=self.cfg.init_scale,
                                     optimizer=self._optimizer)
         self.appended += 1
+        self.enforce_budget(protect=int(kf.id))
         view = MapView(kf.id, "keyframe", torch.as_tensor(img, device=self.device).float() / 255.0, T, intr,
                        kf.frame_index, self._view_mask(seen, intr))
         if kf.id not in self.views:
             self.keyframe_order.append(kf.id)
         return self._register(view)
+
+    @torch.no_grad()
+    def explained(self, T_wc: np.ndarray, intrinsics: Intrinsics, stride: int, points: np.ndarray) -> np.ndarray:
+        """[h, w] bool over the strided pointmap grid ``points`` [h, w, 3] (camera frame, pixel (stride i, stride j)
+        of ``intrinsics``): True where the map already explains the point, so a new keyframe seeds nothing there.
+
+        Explained: the map renders opaque there (alpha >= ``seed_alpha``) and its surface is not behind the new point
+        by more than ``seed_depth_margin`` of the point's depth (a surface in front of the map, e.g. an object that
+        came into view before a wall the map holds, is not explained). The render is at the keyframe's pose with one
+        pixel per grid point, so the test is per Gaussian that would be seeded. SplaTAM's densification mask
+        (silhouette, then depth error) is the same idea."""
+        h, w = points.shape[:2]
+        grid = replace(intrinsics, fx=intrinsics.fx / stride, fy=intrinsics.fy / stride, cx=intrinsics.cx / stride,
+                       cy=intrinsics.cy / stride, width=w, height=h)
+        out = self.gmap.render(T_wc, grid, features=False)
+        alpha = out.alpha.reshape(h, w).cpu().numpy()
+        depth = out.mean_depth().reshape(h, w).cpu().numpy()  # camera units of T_wc (a Sim(3) scale divides out)
+        z = points[..., 2]
+        behind = depth > z * (1.0 + self.cfg.seed_depth_margin)
+        return (alpha >= self.cfg.seed_alpha) & ~behind
+
+    @torch.no_grad()
+    def enforce_budget(self, protect: int | None = None) -> int:
+        """Keep the map within ``max_gaussians`` (0: no budget): drop the least opaque Gaussians, never those of
+        keyframe ``protect`` (the one just inserted: its Gaussians have not been fitted yet). Returns how many."""
+        cap = self.cfg.max_gaussians
+        n = len(self.gmap)
+        if cap <= 0 or n <= cap:
+            return 0
+        score = self.gmap.opacities.detach().clone()
+        if protect is not None:
+            score[self.gmap.keyframe_ids.to(score.device) == protect] = float("inf")
+        drop = torch.topk(score, n - cap, largest=False).indices
+        keep = torch.ones(n, dtype=torch.bool, device=score.device)
+        keep[drop] = False
+        self._max_screen = None
+        removed = self.gmap.prune(keep, self._optimizer)
+        self.budget_pruned += removed
+        return removed
 
     def add_mapping_frame(self, frame_index: int, image: np.ndarray, T_wc, intrinsics: Intrinsics,
                           valid: np.ndarray | None = None) -> MapView:
@@ -342,6 +391,49 @@ class Mapper:
             e = self.exposure[view.id]
             out.color = torch.exp(e[0]) * out.color + e[1]
         return out
+
+    def register(self, image: np.ndarray, T_wc: np.ndarray, intrinsics: Intrinsics, iterations: int = 30,
+                 lr: float = 0.002, valid: np.ndarray | None = None, exposure: tuple[float, float] | None = None
+                 ) -> tuple[np.ndarray, dict]:
+        """Photometric registration of a frame to the map (the map fixed): the pose from ``T_wc`` that best renders
+        ``image``, found by Adam on an se(3) step (rotation in radians, translation in units of the first keyframe's
+        median depth) at the map resolution, as MonoGS tracks a frame against its map. ``exposure`` (a, b): how the
+        frame's colours are rendered (None: identity), not fitted. Returns the refined T_wc (the scale of a Sim(3)
+        ``T_wc`` kept) and {"iterations", "loss_start", "loss_end"}. The map is not changed and the frame is not a
+        training view; its image is used for its pose only."""
+        img, intr = _to_map_resolution(image, intrinsics, self.cfg.map_resolution)
+        target = torch.as_tensor(img, device=self.device).float() / 255.0
+        mask = self._view_mask(self._valid_mask(image, valid), intr)
+        T0 = torch.as_tensor(np.asarray(T_wc, dtype=np.float64), device=self.device)
+        delta = torch.zeros(6, dtype=torch.float64, device=self.device, requires_grad=True)
+        opt = torch.optim.Adam([delta], lr=lr)
+        scale = self._pose_scale or 1.0
+        a, b = exposure if exposure is not None else (0.0, 0.0)
+        from .render import gsplat_K, render
+
+        g = self.gmap  # detached: the gradient goes to the pose only
+        with torch.no_grad():
+            params = (g.means.detach(), g.quats.detach(), g.scales.detach(), g.opacities.detach(), g.colors.detach())
+        K = torch.as_tensor(gsplat_K(intr.K), dtype=params[0].dtype, device=self.device)
+        losses, best = [], (float("inf"), torch.zeros(6, dtype=torch.float64))
+        for _ in range(max(0, int(iterations)) + 1):
+            T = T0 @ se3_exp_t(torch.cat([delta[:3] * scale, delta[3:]]))
+            out = render(*params, None, torch.linalg.inv(T).to(params[0].dtype), K, intr.width, intr.height,
+                         backend=g.renderer)
+            loss = rgb_loss(math.exp(a) * out.color + b, target, self.cfg.ssim_lambda, mask)
+            value = float(loss.detach())
+            losses.append(value)
+            if value < best[0]:  # keep the best pose seen: Adam can overshoot on the last steps
+                best = (value, delta.detach().clone())
+            if len(losses) > iterations:
+                break
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        d = best[1].cpu().numpy()
+        d[:3] *= scale
+        return np.asarray(T_wc, dtype=np.float64) @ se3_exp(d), {
+            "iterations": len(losses) - 1, "loss_start": losses[0], "loss_end": best[0]}
 
     @torch.no_grad()
     def exposure_at(self, frame_index: int) -> tuple[float, float]:

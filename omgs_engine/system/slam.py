@@ -60,6 +60,7 @@ class SlamSystem(Workers, Readers, Checkpoints):
         self._map_lock = threading.RLock()  # guards the map, the mapper and the semantic module
         self._cv = threading.Condition()  # guards the two job queues and the counters below
         self._map_jobs: collections.deque[_MapJob] = collections.deque()
+        self._held_out: set[int] = set()  # frame indices pushed with train=False: never mapping frames
         self._sem_jobs: collections.deque[Keyframe] = collections.deque()
         self._busy = {"insert": False, "mapping": False, "semantics": False}
         self._to_optimise = 0  # mapping iterations the optimisation thread still owes the views inserted last
@@ -162,8 +163,11 @@ class SlamSystem(Workers, Readers, Checkpoints):
         return Frame(frame.index, frame.timestamp, resize_image(frame.image, tK.width, tK.height), tK,
                      device=frame.device)
 
-    def push(self, frame: Frame) -> TrackResult:
+    def push(self, frame: Frame, *, train: bool = True) -> TrackResult:
         """Track one frame (in the caller's thread) and queue mapping work. Raises ValueError for a bad frame.
+
+        ``train=False``: the frame is tracked (and may become a keyframe) but, if it does not, never becomes a mapping
+        frame: an evaluation holds it out of the map (``omgs run`` scores such frames' renders).
 
         The answer's pose is in the session's world (the device's, once device poses are aligned; see
         :mod:`.device`), with ``info["pose_source"]`` and ``info["provisional"]``."""
@@ -175,6 +179,8 @@ class SlamSystem(Workers, Readers, Checkpoints):
             with self._cv:
                 self.counters["frames_rejected"] += 1
             raise
+        if not train:
+            self._held_out.add(int(f.index))
         if self._focal is not None:  # intrinsics being estimated: frames held back, then tracked with the estimate
             ready = self._focal.add(f)
             if not ready:
@@ -214,7 +220,9 @@ class SlamSystem(Workers, Readers, Checkpoints):
             self._frames_since_map = 0
         elif result.T_wc is not None:
             self._frames_since_map += 1
-            if self._frames_since_map >= self.cfg.mapping.mapping_frame_every:
+            if f.index in self._held_out:  # never trained on: the next frame is the mapping frame instead
+                pass
+            elif self._frames_since_map >= self.cfg.mapping.mapping_frame_every:
                 self._frames_since_map = 0
                 jobs.append(_MapJob("mapping", frame_index=f.index, image=f.image, T_wc=result.T_wc,
                                     intrinsics=f.intrinsics))

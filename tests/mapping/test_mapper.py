@@ -206,3 +206,72 @@ def test_schedules_count_iterations_across_optimize_calls(monkeypatch):
     n = len(m.gmap)
     m.final_refine(1)
     assert len(m.gmap) <= n - 10
+
+
+def _offset(dx: float, dy: float = 0.0) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = (dx, dy, 0.0)
+    return T
+
+
+def test_a_keyframe_seeds_only_where_the_map_does_not_explain_its_view():
+    def added(cfg, second):
+        m = Mapper(cfg, feature_dim=0)
+        m.add_keyframe(plane_keyframe(0, np.eye(4)))
+        n0 = len(m.gmap)
+        m.add_keyframe(second)
+        return n0, len(m.gmap) - n0, m.seeding
+
+    def noisy(kf, sigma=0.05):  # depth noise as a real pointmap has (2.5 % of the depth, inside seed_depth_margin)
+        z = 1.0 + np.random.default_rng(7).normal(0.0, sigma / 2.0, kf.points.shape[:2]).astype(np.float32)
+        return Keyframe(kf.id, kf.frame_index, kf.timestamp, kf.image, kf.intrinsics, kf.T_wc,
+                        (kf.points * z[..., None]).astype(np.float32), kf.confidence)
+
+    cfg = MappingConfig(map_resolution=32)
+    # the same wall seen from 10 cm to the side (the view shifts by 1.5 px): only the newly seen strip is unexplained
+    n0, new, seeding = added(cfg, noisy(plane_keyframe(1, _offset(0.1), seed=1)))
+    assert n0 == 32 * 24 and new <= 0.15 * n0, (n0, new)
+    assert seeding["explained"] >= 0.8 * n0 and seeding["candidates"] == n0
+    # without the test every keyframe seeds wherever it sees (up to the voxel de-duplication)
+    _, new_all, _ = added(cfg.model_copy(update={"seed_unexplained": False}),
+                          noisy(plane_keyframe(1, _offset(0.1), seed=1)))
+    assert new_all >= 0.5 * n0, new_all
+    # a surface in front of the map (a plane at half the depth) is new wherever it is seen
+    _, new_front, _ = added(cfg, plane_keyframe(1, np.eye(4), seed=1, z=1.0))
+    assert new_front >= 0.95 * n0, new_front
+
+
+def test_map_budget_drops_the_least_opaque_gaussians_but_never_the_new_keyframes():
+    cap = 1000
+    m = Mapper(MappingConfig(map_resolution=32, max_gaussians=cap, seed_unexplained=False), feature_dim=0)
+    m.add_keyframe(plane_keyframe(0, np.eye(4)))
+    with torch.no_grad():
+        m.gmap.logit_opacities[:100] = -5.0  # the faintest: these go first
+    faint = m.gmap.means[:100].clone()
+    for k, dx in enumerate((3.0, 6.0), start=1):  # side by side walls: nothing de-duplicated
+        m.add_keyframe(plane_keyframe(k, _offset(dx), seed=k))
+        assert len(m.gmap) <= cap
+        assert int((m.gmap.keyframe_ids == k).sum()) == 32 * 24  # the new keyframe is whole
+    assert m.budget_pruned == 3 * 32 * 24 - len(m.gmap)
+    kept = m.gmap.means
+    assert not any(bool((kept == p).all(dim=1).any()) for p in faint)
+
+
+def test_register_recovers_a_perturbed_pose_against_the_map():
+    m = Mapper(MappingConfig(map_resolution=32), feature_dim=0)
+    kf = plane_keyframe(0, np.eye(4))
+    m.add_keyframe(kf)
+    wrong = make_pose(so3_exp(np.array([0.0, 0.05, 0.0])), np.array([0.0, -0.1, 0.0]))  # 2.2 px off
+    T, info = m.register(kf.image, wrong, INTR, iterations=60, lr=0.005)
+    X = kf.points.reshape(-1, 3).astype(np.float64)  # the wall, in the world (the keyframe is at the origin)
+
+    def err(T_wc):  # mean pixel displacement of the wall in the view (a plane cannot tell some motions apart)
+        Xc = (X - T_wc[:3, 3]) @ T_wc[:3, :3]
+        uv = np.stack([INTR.fx * Xc[:, 0] / Xc[:, 2] + INTR.cx, INTR.fy * Xc[:, 1] / Xc[:, 2] + INTR.cy], 1)
+        uv0 = np.stack([INTR.fx * X[:, 0] / X[:, 2] + INTR.cx, INTR.fy * X[:, 1] / X[:, 2] + INTR.cy], 1)
+        return float(np.linalg.norm(uv - uv0, axis=1).mean())
+
+    assert info["loss_end"] < info["loss_start"]
+    # what is left (0.65 px) is the planar scene's own bias: Gaussians at one depth composite in index order
+    assert err(wrong) > 2.0 and err(T) < 0.4 * err(wrong), (err(T), err(wrong))
+    assert len(m.views) == 1 and m.iteration == 0  # the map and its views are untouched

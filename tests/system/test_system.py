@@ -162,3 +162,21 @@ def test_workers_run_nicer_than_the_process():
         assert len(workers) >= 2 and all(v == min(19, base + 5) for v in workers.values()), seen
     finally:
         system.close()
+
+
+def test_held_out_frames_never_become_mapping_frames(seq):
+    """push(train=False): the frame is tracked but never trained on (omgs run holds its scored views out this way);
+    the mapping frame moves to the next frame instead."""
+    from omgs_engine.mapping.mapper import mapping_view_id
+
+    with SlamSystem(_cfg(system={"synchronous": True}, mapping={"mapping_frame_every": 1})) as system:
+        held = set(range(1, len(seq), 2))
+        results = [system.push(f, train=f.index not in held) for f in seq]
+        views = set(system._mapper.views)
+        keyframes = {v.frame_index for v in system._mapper.views.values() if v.kind == "keyframe"}
+    mapping = {v for v in views if v < 0}
+    assert mapping, "with mapping_frame_every=1 the trained frames must become mapping frames"
+    for i in held - keyframes:
+        assert mapping_view_id(i) not in views
+    trained = {r.index for r in results if r.T_wc is not None and r.index not in held | keyframes}
+    assert {mapping_view_id(i) for i in trained} & mapping
