@@ -336,6 +336,11 @@ class SystemConfig(_Cfg):
     synchronous: bool = Field(False, description="run mapping and semantics inline after each frame instead of in "
                               "background threads (deterministic; for evaluation and tests)")
     heldout_every: int = Field(8, ge=1, description="offline runs: every N-th non-keyframe frame is a held-out view")
+    heldout_registration: int = Field(0, ge=0, description="offline runs: photometric registration iterations of "
+                                      "each held-out view's pose against the final map before it is rendered (the "
+                                      "frame's image fits its pose only, never the map; as MonoGS renders frames at "
+                                      "poses tracked against its map). 0: render at the tracked pose. metrics.json "
+                                      "gives the tracked-pose figures beside the registered ones")
     device_prior: DevicePriorConfig = DevicePriorConfig()
     provisional_poses: bool = Field(True, description="while the frontend initialises, answer a provisional "
                                     "rotation-only pose (flagged provisional) instead of none")

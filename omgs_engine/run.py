@@ -123,7 +123,8 @@ def run_offline(data: str, out: str | Path, cfg: OmgsConfig, *, size: tuple[int,
                 res = ate(ts, poses, gt[0], gt[1], align="sim3")
                 metrics.update({k: v for k, v in res.to_dict().items() if not isinstance(v, (list, np.ndarray))})
             # held-out views: rendered from the estimated pose (the map lives in the estimate's frame)
-            metrics.update(heldout_images(system, dataset, heldout, pose_of, out, cfg.weights_root()))
+            metrics.update(heldout_images(system, dataset, heldout, pose_of, out, cfg.weights_root(),
+                                          register=cfg.system.heldout_registration))
             if label_ids:
                 metrics.update(heldout_segmentation(system, dataset, heldout, pose_of, sorted(label_ids),
                                                     out / "labels"))
@@ -144,11 +145,16 @@ def run_offline(data: str, out: str | Path, cfg: OmgsConfig, *, size: tuple[int,
         handler.close()
 
 
-def heldout_images(system, dataset, heldout: list, pose_of: dict, out: Path, weights_dir=None) -> dict:
+def heldout_images(system, dataset, heldout: list, pose_of: dict, out: Path, weights_dir=None,
+                   register: int = 0) -> dict:
     """Render every held-out view from its estimated pose into ``out/renders`` (and ``out/compare``) and score it with
     :func:`omgs_engine.eval.images.score_view`, the code ``omgs eval --renders`` uses: ``psnr`` / ``ssim`` over whole
     frames (the old protocol, kept for comparison) and ``psnr_valid`` / ``ssim_valid`` over the pixels the undistorted
-    frame covers; LPIPS where its weights are present; ``heldout_per_view`` lists each view's figures."""
+    frame covers; LPIPS where its weights are present; ``heldout_per_view`` lists each view's figures.
+
+    ``register`` > 0: each view's pose is first registered to the map (that many photometric iterations, the map
+    fixed) and rendered there; ``tracked_pose`` then holds the same figures at the tracked poses, and each view
+    records how far registration moved it (``registration_deg`` / ``registration_shift``, the latter in map units)."""
     import cv2
 
     from .eval.images import load_lpips, score_view, summarise_views, undistortion_valid_mask
@@ -156,22 +162,39 @@ def heldout_images(system, dataset, heldout: list, pose_of: dict, out: Path, wei
     lp, why = load_lpips(weights_dir)
     valid = undistortion_valid_mask(dataset.native_intrinsics, dataset.intrinsics)
     names = dataset.frame_names()
-    per_view, scores = [], []
+    per_view, scores, tracked = [], [], []
     for frame in heldout:
         T = pose_of.get(frame.index)
         if T is None:
             continue
-        img = system.render(T, dataset.intrinsics, "rgb")
         ref = frame.image
+        extra: dict = {}
+        if register > 0:
+            img0 = system.render(T, dataset.intrinsics, "rgb")
+            tracked.append(score_view(img0.astype(np.float32) / 255, ref.astype(np.float32) / 255, valid, lp))
+            T_reg, _ = system.register(ref, T, dataset.intrinsics, iterations=register)
+            D = np.linalg.inv(T) @ T_reg
+            extra = {"psnr_valid_tracked_pose": round(tracked[-1]["psnr_valid"], 4),
+                     "registration_deg": round(float(np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2,
+                                                                                   -1, 1)))), 4),
+                     "registration_shift": round(float(np.linalg.norm(D[:3, 3])), 5)}
+            T = T_reg
+        img = system.render(T, dataset.intrinsics, "rgb")
         m = score_view(img.astype(np.float32) / 255, ref.astype(np.float32) / 255, valid, lp)
         scores.append(m)  # the means are over the unrounded figures (omgs eval --renders gives the same)
-        per_view.append({"frame": frame.index, "name": names[frame.index], **{k: round(v, 4) for k, v in m.items()}})
+        per_view.append({"frame": frame.index, "name": names[frame.index], **{k: round(v, 4) for k, v in m.items()},
+                         **extra})
         cv2.imwrite(str(out / "renders" / names[frame.index]), img[:, :, ::-1])
         cv2.imwrite(str(out / "compare" / names[frame.index]), np.concatenate([ref, img], axis=1)[:, :, ::-1])
     s = summarise_views(scores)
     res = {"heldout_views": len(per_view), "psnr": s.get("psnr"), "ssim": s.get("ssim"),
            "psnr_valid": s.get("psnr_valid"), "ssim_valid": s.get("ssim_valid"), "lpips": s.get("lpips"),
            "lpips_valid": s.get("lpips_valid"), "valid_fraction": float(valid.mean()), "heldout_per_view": per_view}
+    if register > 0:
+        t = summarise_views(tracked)
+        res["registration_iterations"] = register
+        res["tracked_pose"] = {k: t.get(k) for k in ("psnr", "ssim", "psnr_valid", "ssim_valid", "lpips",
+                                                     "lpips_valid")}
     if lp is None:
         res["lpips_unavailable"] = why
     return res

@@ -80,6 +80,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--warp", action="store_true",
                    help="pose consistency without a map (omgs_engine.bench.fidelity.warp_consistency): sensor depth "
                         "warped between frames with GT and with the frontend's poses")
+    p.add_argument("--growth", action="store_true",
+                   help="map growth on a revisiting walk (omgs_engine.bench.growth): Gaussians after the first pass "
+                        "and at the end, held-out PSNR at both, peak RSS; e.g. --data "
+                        "\"synthetic:0?frames=1000&size=160x120&path=revisit\"; --set takes full config keys")
     p.add_argument("--json-out", default=None, help="also write the JSON (with date, commit, machine, command) here")
     args = p.parse_args(argv)
     log = (lambda m: print(m, file=sys.stderr, flush=True)) if args.verbose else None
@@ -89,6 +93,13 @@ def main(argv: list[str] | None = None) -> int:
 
         _emit(lag_trace(args.data, apply_overrides(OmgsConfig(), args.set), args.frames, fps=args.fps,
                         size=own_size), args.json_out, argv)
+        return 0
+    if args.growth:
+        from ..bench.growth import revisit_growth
+
+        frames = None if args.frames == p.get_default("frames") else args.frames
+        _emit(revisit_growth(args.data, apply_overrides(OmgsConfig(), args.set), frames, log=log), args.json_out,
+              argv)
         return 0
     if args.warp:
         from ..bench.fidelity import warp_consistency

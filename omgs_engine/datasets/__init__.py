@@ -2,8 +2,9 @@
 procedural synthetic scenes, all behind :func:`open_dataset` and the :class:`Dataset` interface.
 
 Spec strings: ``tum:PATH | 7scenes:PATH | replica:PATH | scannet:PATH | video:FILE | images:DIR | synthetic:SEED``;
-synthetic takes options ``synthetic:3?frames=100&size=160x120&objects=6&stacked=2&aa=3`` (stacked: small objects
-standing on others, as ``omgs synth --stacked``; aa: odd supersampling). A bare path is recognised by its content
+synthetic takes options ``synthetic:3?frames=100&size=160x120&objects=6&stacked=2&aa=3&path=revisit`` (stacked:
+small objects standing on others, as ``omgs synth --stacked``; aa: odd supersampling; path: ``arc``, or ``revisit``,
+the arc walked out and back). A bare path is recognised by its content
 (``rgb.txt`` -> TUM, a video extension -> video, a folder of images -> images).
 """
 
@@ -46,8 +47,10 @@ def _parse_synthetic(rest: str) -> dict:
             opts["supersample"] = int(value)
         elif key == "stacked":
             opts["n_stacked"] = int(value)
+        elif key == "path":
+            opts["path"] = value
         else:
-            raise ValueError(f"unknown synthetic option {key!r} (frames, size, objects, stacked, aa)")
+            raise ValueError(f"unknown synthetic option {key!r} (frames, size, objects, stacked, aa, path)")
     return opts
 
 

@@ -57,6 +57,14 @@ class Readers:
     def num_gaussians(self) -> int:
         return len(self._gmap)
 
+    def register(self, image: np.ndarray, T_wc: np.ndarray, intrinsics: Intrinsics, iterations: int = 30
+                 ) -> tuple[np.ndarray, dict]:
+        """A frame's pose registered to the map as it is now (photometric, the map fixed; see
+        :meth:`omgs_engine.mapping.mapper.Mapper.register`): (T_wc, {"iterations", "loss_start", "loss_end"})."""
+        T_wc = self._checked_pose(T_wc)
+        with self._map_lock, self.timings.time("register"):
+            return self._mapper.register(image, T_wc, intrinsics, iterations=iterations)
+
     def render(self, T_wc: np.ndarray, intrinsics: Intrinsics, output: RenderKind = "rgb",
                text: str | None = None) -> np.ndarray:
         """Render the map from a camera. rgb: uint8 [H,W,3]; depth: float32 [H,W] metres (0 = empty);

@@ -288,3 +288,17 @@ def test_part_ids_split_objects_into_their_faces(seq):
             assert np.allclose(local[:, axis], target, atol=1e-3)  # the face of its id
             faces_seen += 1
     assert faces_seen >= 6
+
+
+def test_revisit_path_walks_the_arc_out_and_back():
+    arc = render_sequence(2, frames=200, width=32, height=24)
+    back = open_dataset("synthetic:2?frames=200&size=32x24&path=revisit")
+    p, q = arc.poses[:, :3, 3], back.poses[:, :3, 3]
+    np.testing.assert_allclose(q[:100], p[:100], atol=0.25)  # the first half is the arc (same seed, same wobble)
+    # the second half comes back: frame 199 - k is near frame k, far from where the arc went on to
+    near = np.linalg.norm(q[199 - np.arange(0, 100)] - q[np.arange(0, 100)], axis=1)
+    assert near.max() < 0.5 and np.linalg.norm(q[-1] - q[0]) < np.linalg.norm(p[-1] - p[0]) * 0.4
+    steps = np.linalg.norm(np.diff(q, axis=0), axis=1)
+    assert steps.max() < 0.05  # the turn is smooth too
+    with pytest.raises(ValueError, match="unknown camera path"):
+        open_dataset("synthetic:2?frames=4&size=32x24&path=zigzag")

@@ -28,8 +28,17 @@ def _look_at(eye: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:
     return T
 
 
-def camera_path(seed: int, frames: int, scene: Scene, fps: float = 30.0) -> np.ndarray:
-    """[F, 4, 4] T_wc: an arc around the objects at ~0.3 m/s with smooth hand-held wobble, looking at them."""
+PATHS = ("arc", "revisit")
+
+
+def camera_path(seed: int, frames: int, scene: Scene, fps: float = 30.0, path: str = "arc") -> np.ndarray:
+    """[F, 4, 4] T_wc: an arc around the objects at ~0.3 m/s with smooth hand-held wobble, looking at them.
+
+    ``path="revisit"``: the same walk, but the camera turns round half-way and walks the arc back to where it
+    started (the wobble goes on, so the second pass sees the room from near, not equal, poses): a map that grows with
+    the scene rather than with time should hardly grow in the second half."""
+    if path not in PATHS:
+        raise ValueError(f"unknown camera path {path!r} ({', '.join(PATHS)})")
     rng = np.random.default_rng(seed + 7919)
     t = np.arange(frames) / fps
     radius = float(rng.uniform(2.1, 2.4))
@@ -45,7 +54,8 @@ def camera_path(seed: int, frames: int, scene: Scene, fps: float = 30.0) -> np.n
         a = rng.uniform(0.5, 1.0, n) * amp / np.sqrt(n)
         return (a[:, None] * np.sin(2 * np.pi * f[:, None] * t[None] + ph[:, None])).sum(axis=0)
 
-    theta = theta0 + omega * t + wobble(0.05)
+    along = t if path == "arc" else np.minimum(t, t[-1] - t) if frames > 1 else t  # revisit: out and back
+    theta = theta0 + omega * along + wobble(0.05)
     r = radius + wobble(0.12)
     eye = np.stack([r * np.cos(theta), r * np.sin(theta), 1.35 + wobble(0.1)], axis=1)
     target = centre[None] + np.stack([wobble(0.25), wobble(0.25), wobble(0.12)], axis=1)

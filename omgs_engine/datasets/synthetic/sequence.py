@@ -66,10 +66,12 @@ class SyntheticSequence(Dataset):
 
 
 def render_sequence(seed: int, frames: int = 60, width: int = 320, height: int = 240,
-                    n_objects: int = 6, *, supersample: int = 1, n_stacked: int = 0) -> SyntheticSequence:
+                    n_objects: int = 6, *, supersample: int = 1, n_stacked: int = 0,
+                    path: str = "arc") -> SyntheticSequence:
     """Render ``frames`` views of the scene of ``seed`` at ``width x height``.
 
     ``supersample`` (odd) antialiases the RGB with that many rays per pixel side (cost grows with its square).
+    ``path``: the camera's walk (:func:`~.camera_path.camera_path`): ``arc`` or ``revisit`` (out and back).
     """
     if frames < 1:
         raise ValueError(f"frames must be >= 1, got {frames}")
@@ -77,7 +79,7 @@ def render_sequence(seed: int, frames: int = 60, width: int = 320, height: int =
         raise ValueError(f"image size must be at least 8x8, got {width}x{height}")
     scene = make_scene(seed, n_objects, n_stacked)
     K = synthetic_intrinsics(width, height)
-    poses = camera_path(seed, frames, scene)
+    poses = camera_path(seed, frames, scene, path=path)
     if supersample < 1 or supersample % 2 == 0:
         raise ValueError(f"supersample must be an odd number >= 1, got {supersample}")
     return SyntheticSequence(seed, scene, K, poses, supersample=supersample)
