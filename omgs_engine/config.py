@@ -311,6 +311,12 @@ class DevicePriorConfig(_Cfg):
 
 class SystemConfig(_Cfg):
     mapping_queue: int = Field(8, ge=1, description="bounded queue of mapping jobs; see SlamSystem for the policy")
+    keyframe_queue: int = Field(16, ge=1, description="keyframes waiting for map insertion before tracking waits "
+                                "for the insertion thread (keyframes are never dropped: this bounds the memory they "
+                                "hold when mapping falls behind); see SlamSystem for the policy")
+    keyframe_queue_wait_s: float = Field(5.0, ge=0, description="the longest a frame waits for room in the keyframe "
+                                         "queue; past it the keyframe is queued anyway and counted "
+                                         "(backpressure.keyframe_overflows in the status)")
     semantic_queue: int = Field(64, ge=1, description="bounded queue of keyframes awaiting segmentation/encoding")
     threads: int = Field(0, ge=0, description="torch intra-op threads; 0 = leave as is")
     worker_nice: int = Field(10, ge=0, le=19, description="the map optimisation and semantic worker threads run this "

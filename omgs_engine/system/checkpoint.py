@@ -32,6 +32,7 @@ class Checkpoints:
                 "config": self.cfg.model_dump(),
                 "counters": self.counters,
                 "dropped": self.dropped,
+                "backpressure": self.backpressure,
                 "state": self._state,
                 "frames_since_map": self._frames_since_map,
                 "last_status": None if self._last_status is None else self._last_status.value,
@@ -53,6 +54,7 @@ class Checkpoints:
         system = cls(cfg, device=device)
         system.counters.update(meta["counters"])
         system.dropped.update(meta["dropped"])
+        system.backpressure.update(meta.get("backpressure", {}))  # absent in checkpoints older than the counters
         system._state = meta["state"]
         system._frames_since_map = meta["frames_since_map"]
         system._last_status = None if meta["last_status"] is None else TrackStatus(meta["last_status"])

@@ -69,6 +69,10 @@ class SlamSystem(Workers, Readers, Checkpoints):
         self.counters = {"frames_received": 0, "frames_tracked": 0, "frames_rejected": 0, "keyframes": 0,
                          "mapping_frames": 0, "mapping_iterations": 0, "mapping_steps_dropped": 0}
         self.dropped = {"mapping_frames": 0, "semantic_keyframes": 0}
+        # what the mapping queue's bounds did: frames that waited for room for a keyframe (and how long), keyframes
+        # queued past system.keyframe_queue after the longest wait, pose moves merged into the one queued before them
+        self.backpressure = {"keyframe_waits": 0, "keyframe_wait_s": 0.0, "keyframe_wait_max_s": 0.0,
+                             "keyframe_overflows": 0, "pose_jobs_coalesced": 0}
         # map lag: when each keyframe was made, inserted into the map, and the mapper iteration it was inserted at
         self._kf_made: dict[int, float] = {}
         self._kf_inserted: dict[int, tuple[float, int]] = {}
@@ -226,9 +230,14 @@ class SlamSystem(Workers, Readers, Checkpoints):
             elif result.status == TrackStatus.LOST:
                 self._state = "lost"
             for job in jobs:
+                if job.kind == "pose":
+                    self._queue_pose_job(job.moved)
+                    continue
                 if job.kind == "mapping" and self._queued_mapping_frames() >= self.cfg.system.mapping_queue:
                     self.dropped["mapping_frames"] += 1
                     continue
+                if job.kind == "keyframe":
+                    self._wait_for_keyframe_room()
                 self._map_jobs.append(job)
                 if job.kind == "keyframe":
                     self.counters["keyframes"] += 1
@@ -248,6 +257,7 @@ class SlamSystem(Workers, Readers, Checkpoints):
             queues = {"mapping": len(self._map_jobs), "semantics": len(self._sem_jobs)}
             errors = list(self.worker_errors)
             dropped = dict(self.dropped)
+            backpressure = {k: round(v, 3) if isinstance(v, float) else v for k, v in self.backpressure.items()}
             state = "failed" if errors else self._state
         reason = self.text_query_unavailable_reason
         return {
@@ -258,6 +268,7 @@ class SlamSystem(Workers, Readers, Checkpoints):
             "timings_ms": self.timings.summary(),
             "queue_depths": queues,
             "dropped": dropped,
+            "backpressure": backpressure,
             "map_lag": self.map_lag(),
             "worker_errors": errors,
             "backends": self.backends(),
@@ -286,7 +297,7 @@ class SlamSystem(Workers, Readers, Checkpoints):
         moved = flush() if flush is not None else {}
         if moved:
             with self._cv:
-                self._map_jobs.append(_MapJob("pose", moved=dict(moved)))
+                self._queue_pose_job(moved)
                 self._cv.notify_all()
         self.wait_idle()
         self._raise_worker_errors()

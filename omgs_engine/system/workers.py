@@ -37,6 +37,42 @@ class Workers:
     def _queued_mapping_frames(self) -> int:
         return sum(1 for j in self._map_jobs if j.kind != "pose")
 
+    def _queued_keyframes(self) -> int:
+        return sum(1 for j in self._map_jobs if j.kind == "keyframe")
+
+    def _queue_pose_job(self, moved: dict[int, np.ndarray]) -> None:
+        """Queue keyframe moves (under ``_cv``). Moves right after a queued pose job merge into it, the later pose of a
+        keyframe winning: applying the merged job is applying both in order, since a move sets the absolute pose."""
+        last = self._map_jobs[-1] if self._map_jobs else None
+        if last is not None and last.kind == "pose":
+            last.moved.update(moved)
+            self.backpressure["pose_jobs_coalesced"] += 1
+        else:
+            self._map_jobs.append(_MapJob("pose", moved=dict(moved)))
+
+    def _wait_for_keyframe_room(self) -> None:
+        """Backpressure (under ``_cv``, in the tracking thread): while ``system.keyframe_queue`` keyframes wait for
+        insertion, wait for the insertion thread to take them, at most ``system.keyframe_queue_wait_s``; past that the
+        keyframe is queued anyway (never dropped) and counted. No wait when the jobs run inline, the system stops, or
+        a worker failed (the queue would not drain)."""
+        limit = self.cfg.system.keyframe_queue
+        if self.cfg.system.synchronous or self._queued_keyframes() < limit:
+            return
+        t0 = time.monotonic()
+        deadline = t0 + self.cfg.system.keyframe_queue_wait_s
+        self.backpressure["keyframe_waits"] += 1
+        while self._queued_keyframes() >= limit and not self._stop and not self.worker_errors:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                self.backpressure["keyframe_overflows"] += 1
+                log.warning("keyframe queue still full (%d) after %.1f s: queued past system.keyframe_queue",
+                            self._queued_keyframes(), self.cfg.system.keyframe_queue_wait_s)
+                break
+            self._cv.wait(timeout=min(remaining, 0.2))
+        waited = time.monotonic() - t0
+        self.backpressure["keyframe_wait_s"] += waited
+        self.backpressure["keyframe_wait_max_s"] = max(self.backpressure["keyframe_wait_max_s"], waited)
+
     def _take(self, which: str) -> list:
         """Block until jobs arrive (or stop); return all pending jobs of a queue and mark the worker busy."""
         q = self._map_jobs if which == "insert" else self._sem_jobs
@@ -46,6 +82,8 @@ class Workers:
             jobs = list(q)
             q.clear()
             self._busy[which] = bool(jobs)
+            if jobs:
+                self._cv.notify_all()  # a frame waiting for room in the keyframe queue goes on
             return jobs
 
     def _done(self, which: str) -> None:

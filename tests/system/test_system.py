@@ -162,3 +162,119 @@ def test_workers_run_nicer_than_the_process():
         assert len(workers) >= 2 and all(v == min(19, base + 5) for v in workers.values()), seen
     finally:
         system.close()
+
+
+class _KeyframeEveryFrame:
+    """A frontend that makes every frame a keyframe (ground-truth pose and depth) and moves the previous keyframe on
+    every call, as bundle adjustment does: the load that makes the mapping queue grow fastest."""
+
+    def __init__(self, seq):
+        from omgs_engine.bench.mapping import depth_to_points
+
+        self.seq, self._to_points = seq, depth_to_points
+        self._kfs: list = []
+        self._traj: list = []
+
+    def track(self, f):
+        from omgs_engine.tracking.base import Keyframe, TrackResult, TrackStatus
+
+        r = f.index
+        T = np.asarray(self.seq.poses[r], np.float64)
+        depth = self.seq.view(r).depth.astype(np.float32)
+        kf = Keyframe(len(self._kfs), f.index, float(f.timestamp), f.image, f.intrinsics, T,
+                      self._to_points(depth, f.intrinsics), (depth > 0).astype(np.float32))
+        moved = {} if not self._kfs else {self._kfs[-1].id: self._kfs[-1].T_wc.copy()}
+        self._kfs.append(kf)
+        self._traj.append((f.index, float(f.timestamp), T))
+        return TrackResult(f.index, float(f.timestamp), T, TrackStatus.TRACKING, new_keyframe=kf,
+                           moved_keyframes=moved)
+
+    def trajectory(self):
+        return list(self._traj)
+
+    def keyframes(self):
+        return list(self._kfs)
+
+
+def test_keyframe_queue_is_bounded_while_insertion_is_slow_and_no_keyframe_is_lost(seq):
+    """Insertion slower than tracking: a frame that makes a keyframe waits while ``keyframe_queue`` keyframes wait
+    (the queue never holds more), consecutive pose moves merge into one job, and every keyframe reaches the map."""
+    bound = 3
+    system = SlamSystem(_cfg(system={"keyframe_queue": bound, "keyframe_queue_wait_s": 10.0}))
+    held = threading.Event()
+    try:
+        system._frontend = _KeyframeEveryFrame(seq)
+        add = system._mapper.add_keyframe
+
+        def slow_add(kf, *a, **k):
+            held.wait(timeout=10)  # the first insertion blocks until the test lets it go, later ones are slow
+            time.sleep(0.05)
+            return add(kf, *a, **k)
+
+        system._mapper.add_keyframe = slow_add
+        depths = []
+        frames = list(seq)[:20]
+
+        def pusher():
+            for f in frames:
+                system.push(f)
+                with system._cv:
+                    depths.append((system._queued_keyframes(),
+                                   sum(1 for j in system._map_jobs if j.kind == "pose")))
+
+        t = threading.Thread(target=pusher)
+        t.start()
+        time.sleep(1.0)  # the insertion thread took the first keyframe and sits in it: the queue fills up to the bound
+        with system._cv:
+            assert system._queued_keyframes() == bound and t.is_alive()  # the pusher waits for room
+        held.set()
+        t.join(timeout=60)
+        assert not t.is_alive()
+        assert max(k for k, _ in depths) <= bound
+        assert max(p for _, p in depths) <= bound + 1  # a merged pose job between keyframes at most
+        system.finish(iterations=0)
+        st = system.status()
+        assert st["worker_errors"] == []
+        bp = st["backpressure"]
+        assert bp["keyframe_waits"] > 0 and bp["keyframe_wait_max_s"] >= 0.5 and bp["keyframe_overflows"] == 0
+        assert st["keyframes"] == len(frames)
+        assert st["map_lag"]["keyframes_inserted"] == len(frames)
+        assert set(system._mapper.views) >= set(range(len(frames)))
+        assert st["queue_depths"]["mapping"] == 0
+    finally:
+        held.set()
+        system.close()
+
+
+def test_keyframe_queue_wait_is_bounded_and_the_keyframe_kept():
+    """A stuck insertion thread does not stall tracking for longer than ``keyframe_queue_wait_s`` per frame; the
+    keyframe is queued anyway and counted. Consecutive pose moves coalesce into one job, the later pose winning."""
+    from omgs_engine.system.workers import _MapJob
+
+    system = SlamSystem(_cfg(system={"keyframe_queue": 1, "keyframe_queue_wait_s": 0.3}))
+    try:
+        with system._cv:
+            system._stop = True  # park the workers so nothing takes the queue
+            system._cv.notify_all()
+        for th in system._threads:
+            th.join(timeout=10)
+        system._stop = False
+        T1, T2, T3 = (np.eye(4) * k for k in (1.0, 2.0, 3.0))
+        with system._cv:
+            system._queue_pose_job({0: T1, 1: T1})
+            system._queue_pose_job({1: T2})
+            system._queue_pose_job({2: T3})
+        assert len(system._map_jobs) == 1 and system.backpressure["pose_jobs_coalesced"] == 2
+        moved = system._map_jobs[0].moved
+        assert set(moved) == {0, 1, 2} and moved[1] is T2 and moved[0] is T1
+        system._map_jobs.append(_MapJob("keyframe"))
+        t0 = time.monotonic()
+        with system._cv:
+            system._wait_for_keyframe_room()
+        waited = time.monotonic() - t0
+        assert 0.25 <= waited < 2.0
+        assert system.backpressure["keyframe_waits"] == 1 and system.backpressure["keyframe_overflows"] == 1
+        system._map_jobs.clear()
+    finally:
+        system._threads = []
+        system.close()
