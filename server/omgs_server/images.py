@@ -22,6 +22,11 @@ def image_size(data: bytes) -> tuple[int, int]:
     """(width, height) as displayed, from the header only (no decoding: a tiny file cannot make us allocate a huge
     image). A JPEG's EXIF orientation counts, as OpenCV's decoder applies it: a phone's portrait photo, stored
     landscape with orientation 6, is a portrait frame."""
+    return _probe(data)[1:]
+
+
+def _probe(data: bytes) -> tuple[str, int, int]:
+    """(format, width, height as displayed) from the header; see :func:`image_size`."""
     from PIL import Image, UnidentifiedImageError
 
     try:
@@ -33,11 +38,65 @@ def image_size(data: bytes) -> tuple[int, int]:
                 turned = im.getexif().get(0x0112, 1) in _QUARTER_TURNS
             except Exception:  # noqa: BLE001 - a broken EXIF block: the stored layout, as the decoder then keeps it
                 turned = False
-            return (h, w) if turned else (w, h)
+            return (im.format, h, w) if turned else (im.format, w, h)
     except Image.DecompressionBombError as exc:  # Pillow refuses headers over 2 x its pixel limit (was a 500)
         raise ImageError("resolution_too_large", f"image header claims too many pixels: {exc}") from None
     except (UnidentifiedImageError, OSError, SyntaxError) as exc:
         raise ImageError("corrupt_image", f"not a decodable JPEG or PNG: {exc}") from None
+
+
+def _jpeg_truncation(data: bytes) -> str | None:
+    """Why a JPEG stream is cut short, or None when it reaches its end-of-image marker (FF D9).
+
+    Walks the marker segments (APPn blocks, an EXIF thumbnail with its own markers included, are skipped by their
+    length) and the entropy-coded data of each scan (where an FF byte is stuffed as FF 00 or is a restart marker), so
+    the EOI found is the main image's. Bytes after it (a camera's trailer, an MPO's next image) are allowed."""
+    n, i = len(data), 2  # past SOI (the header probe checked it)
+    while True:
+        i = data.find(b"\xff", i)  # a marker (libjpeg skips stray bytes before one too)
+        while 0 <= i < n - 1 and data[i + 1] == 0xFF:  # fill bytes
+            i += 1
+        if i < 0 or i >= n - 1:
+            return "the data ends before its end-of-image marker (FF D9)"
+        m = data[i + 1]
+        if m == 0xD9:
+            return None
+        if 0xD0 <= m <= 0xD7 or m in (0x01, 0x00):  # standalone markers (and a stray FF 00)
+            i += 2
+            continue
+        if i + 4 > n:
+            return "the data ends inside a marker segment"
+        i += 2 + int.from_bytes(data[i + 2:i + 4], "big")
+        if i > n:
+            return "the data ends inside a marker segment"
+        if m == 0xDA:  # start of scan: entropy-coded data up to the next real marker
+            while True:
+                j = data.find(b"\xff", i)
+                if j < 0 or j >= n - 1:
+                    return "the scan data ends before the end-of-image marker (FF D9)"
+                nxt = data[j + 1]
+                if nxt == 0x00 or 0xD0 <= nxt <= 0xD7:
+                    i = j + 2
+                elif nxt == 0xFF:
+                    i = j + 1
+                else:
+                    i = j
+                    break
+
+
+def _png_truncation(data: bytes) -> str | None:
+    """Why a PNG stream is cut short, or None when its chunks run to a whole IEND chunk."""
+    n, i = len(data), 8  # past the signature
+    while True:
+        if i + 8 > n:
+            return "the data ends before its IEND chunk"
+        length = int.from_bytes(data[i:i + 4], "big")
+        kind = data[i + 4:i + 8]
+        i += 12 + length  # length, type, data, CRC
+        if i > n:
+            return f"the data ends inside its {kind.decode('latin-1')!r} chunk"
+        if kind == b"IEND":
+            return None
 
 
 def decode_rgb(data: bytes, max_bytes: int, max_side: int, max_pixels: int) -> np.ndarray:
@@ -46,10 +105,15 @@ def decode_rgb(data: bytes, max_bytes: int, max_side: int, max_pixels: int) -> n
         raise ImageError("corrupt_image", "image is empty")
     if len(data) > max_bytes:
         raise ImageError("image_too_large", f"image is {len(data)} bytes, the limit is {max_bytes}")
-    w, h = image_size(data)
+    fmt, w, h = _probe(data)
     if w > max_side or h > max_side or w * h > max_pixels:
         raise ImageError("resolution_too_large",
                          f"image is {w}x{h}; limits: {max_side} px a side, {max_pixels} pixels")
+    # a short payload (a cut upload, a partly written file) is refused whatever the decoder does with it: libjpeg
+    # only warns at a premature end and fills the missing rows with grey, and a half-grey frame would be tracked
+    cut = _png_truncation(data) if fmt == "PNG" else _jpeg_truncation(data)
+    if cut is not None:
+        raise ImageError("corrupt_image", f"image data is truncated ({fmt}, {len(data)} bytes): {cut}")
     arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if arr is None or arr.shape[:2] != (h, w):
         raise ImageError("corrupt_image", "image data is corrupt (decoding failed)")

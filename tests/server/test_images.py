@@ -8,6 +8,7 @@ import io
 import numpy as np
 import pytest
 from omgs_client import protocol as P
+from omgs_server import images as images_mod
 from omgs_server.images import ImageError, decode_rgb, image_size
 from omgs_server.session import FrameError, frame_intrinsics
 from PIL import Image, ImageOps
@@ -68,3 +69,69 @@ def test_session_intrinsics_scale_to_a_resized_frame_but_not_to_another_shape():
         assert e.value.code == "intrinsics_mismatch"
     own = frame_intrinsics([400.0, 400.0, 239.5, 319.5], 480, 640, K)  # the frame's own intrinsics always win
     assert (own.width, own.height, own.fx) == (480, 640, 400.0)
+
+
+def _textured(h: int = 48, w: int = 64) -> np.ndarray:
+    return np.random.default_rng(3).integers(0, 255, (h, w, 3), dtype=np.uint8)  # the pixel data outweighs the header
+
+
+def _encoded(fmt: str, **kw) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(_textured()).save(buf, fmt, **kw)
+    return buf.getvalue()
+
+
+def _lenient_imdecode(buf, flags):
+    """A decoder that makes the best of a short file (as libjpeg does when it only warns): the missing rows grey."""
+    from PIL import ImageFile
+
+    old = ImageFile.LOAD_TRUNCATED_IMAGES
+    ImageFile.LOAD_TRUNCATED_IMAGES = True
+    try:
+        with Image.open(io.BytesIO(bytes(buf))) as im:
+            return np.ascontiguousarray(np.asarray(im.convert("RGB"))[:, :, ::-1])
+    except Exception:  # noqa: BLE001 - not even a partial image
+        return None
+    finally:
+        ImageFile.LOAD_TRUNCATED_IMAGES = old
+
+
+@pytest.mark.parametrize("lenient", [False, True])
+@pytest.mark.parametrize("fmt, kw", [("JPEG", {}), ("JPEG", {"progressive": True}),
+                                     ("JPEG", {"restart_marker_blocks": 1}), ("PNG", {})])
+def test_truncated_images_are_refused_whatever_the_decoder(monkeypatch, fmt, kw, lenient):
+    """A short payload (a cut upload) was handed to the decoder, which may fill the missing part with grey: now every
+    cut after the header is refused as truncated, with the decoder's leniency not mattering."""
+    data = _encoded(fmt, **kw)
+    if lenient:
+        monkeypatch.setattr(images_mod.cv2, "imdecode", _lenient_imdecode)
+        assert _lenient_imdecode(np.frombuffer(data[: len(data) // 2], np.uint8), 0) is not None  # it would decode
+    assert decode_rgb(data, **LIMITS).shape == (48, 64, 3)
+    assert decode_rgb(data + b"\0\0 a camera's trailer", **LIMITS).shape == (48, 64, 3)  # bytes after the end
+    cuts = sorted({*range(len(data) // 10, len(data), max(1, len(data) // 40)), len(data) - 1, len(data) - 2,
+                   len(data) - 3})
+    truncated = 0
+    for cut in cuts:
+        with pytest.raises(ImageError) as e:
+            decode_rgb(data[:cut], **LIMITS)
+        assert e.value.code == "corrupt_image"
+        # a cut inside the header fails the header probe; any later one is named truncated
+        assert "truncated" in str(e.value) or "not a decodable" in str(e.value), (cut, str(e.value))
+        truncated += "truncated (" in str(e.value)
+    assert truncated >= 0.8 * len(cuts)
+    with pytest.raises(ImageError, match=rf"truncated \({fmt}, {len(data) // 2} bytes\)"):
+        decode_rgb(data[: len(data) // 2], **LIMITS)
+
+
+def test_a_whole_jpeg_with_an_embedded_thumbnail_is_not_truncated():
+    """An EXIF block may hold a thumbnail JPEG with its own end marker: that one does not end the main image."""
+    thumb = io.BytesIO()
+    Image.fromarray(_textured(8, 8)).save(thumb, "JPEG")
+    exif = Image.Exif()
+    exif[0x0112] = 1
+    buf = io.BytesIO()
+    Image.fromarray(_textured()).save(buf, "JPEG", exif=exif.tobytes() + thumb.getvalue())
+    data = buf.getvalue()
+    assert decode_rgb(data, **LIMITS).shape == (48, 64, 3)
+    with pytest.raises(ImageError, match="truncated"):
+        decode_rgb(data[:-20], **LIMITS)

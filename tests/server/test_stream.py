@@ -280,3 +280,33 @@ def test_upload_reads_are_paced_to_max_fps(make_client):
         elapsed = time.monotonic() - t0
     assert [a["type"] for a in answers] == ["pose"] * 10  # paced, never skipped
     assert elapsed >= 8 / 20  # 10 frames at 20 fps, one frame of burst allowed
+
+
+@pytest.mark.parametrize("fmt", ["jpeg", "png"])
+def test_truncated_image_is_refused_and_the_session_goes_on(make_client, fmt):
+    """A frame whose image was cut short gets corrupt_image (truncated), is not stored, and the next frame is
+    tracked."""
+    import cv2
+    import numpy as np
+
+    c = make_client()
+    sid = _session(c)
+    img = jpeg()
+    if fmt == "png":
+        ok, buf = cv2.imencode(".png", np.random.default_rng(1).integers(0, 255, (240, 320, 3), dtype=np.uint8))
+        assert ok
+        whole = buf.tobytes()
+    else:
+        whole = img
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
+        unpack(ws.receive_bytes())
+        ws.send_bytes(frame_msg(0, img))
+        assert unpack(ws.receive_bytes())["type"] == "pose"
+        ws.send_bytes(frame_msg(1, whole[: len(whole) * 2 // 3]))
+        a = unpack(ws.receive_bytes())
+        assert a["type"] == "error" and a["seq"] == 1 and a["code"] == "corrupt_image", a
+        assert "truncated" in a["message"], a
+        ws.send_bytes(frame_msg(2, img))
+        assert unpack(ws.receive_bytes())["type"] == "pose"
+    sess = c.app.state.manager.lookup(c.app.state.manager.all()[0].owner, sid)
+    assert [seq for _, seq, _ in sess.store.frames_from(0)] == [0, 2]  # the refused frame was not stored
