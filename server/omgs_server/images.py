@@ -45,13 +45,25 @@ def _probe(data: bytes) -> tuple[str, int, int]:
         raise ImageError("corrupt_image", f"not a decodable JPEG or PNG: {exc}") from None
 
 
+#: start-of-frame markers of Huffman-coded DCT JPEGs: baseline / extended sequential, progressive (lossless and
+#: arithmetic-coded ones get no data-size bound)
+_SOF_SEQUENTIAL, _SOF_PROGRESSIVE = (0xC0, 0xC1), (0xC2,)
+_SOF_ALL = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
 def _jpeg_truncation(data: bytes) -> str | None:
-    """Why a JPEG stream is cut short, or None when it reaches its end-of-image marker (FF D9).
+    """Why a JPEG stream is cut short, or None when it is whole.
 
     Walks the marker segments (APPn blocks, an EXIF thumbnail with its own markers included, are skipped by their
     length) and the entropy-coded data of each scan (where an FF byte is stuffed as FF 00 or is a restart marker), so
-    the EOI found is the main image's. Bytes after it (a camera's trailer, an MPO's next image) are allowed."""
+    the end-of-image marker (FF D9) found is the main image's; bytes after it (a camera's trailer, an MPO's next
+    image) are allowed. A stream that reaches it may still hold less coded data than the size its header claims (a
+    small image with its header rewritten, or one cut and closed): every 8x8 block costs a Huffman-coded JPEG at
+    least two bits (a DC code and an AC symbol; one in a progressive one's DC scan), so less data than that is
+    refused too. libjpeg would only warn and fill the missing blocks with grey."""
     n, i = len(data), 2  # past SOI (the header probe checked it)
+    sof: tuple[int, bytes] | None = None
+    coded = 0  # bytes of entropy-coded data over all scans
     while True:
         i = data.find(b"\xff", i)  # a marker (libjpeg skips stray bytes before one too)
         while 0 <= i < n - 1 and data[i + 1] == 0xFF:  # fill bytes
@@ -60,16 +72,20 @@ def _jpeg_truncation(data: bytes) -> str | None:
             return "the data ends before its end-of-image marker (FF D9)"
         m = data[i + 1]
         if m == 0xD9:
-            return None
+            return _jpeg_too_little_data(sof, coded)
         if 0xD0 <= m <= 0xD7 or m in (0x01, 0x00):  # standalone markers (and a stray FF 00)
             i += 2
             continue
         if i + 4 > n:
             return "the data ends inside a marker segment"
-        i += 2 + int.from_bytes(data[i + 2:i + 4], "big")
+        seg = int.from_bytes(data[i + 2:i + 4], "big")
+        if m in _SOF_ALL and sof is None:
+            sof = (m, data[i + 4:i + 2 + seg])
+        i += 2 + seg
         if i > n:
             return "the data ends inside a marker segment"
         if m == 0xDA:  # start of scan: entropy-coded data up to the next real marker
+            start = i
             while True:
                 j = data.find(b"\xff", i)
                 if j < 0 or j >= n - 1:
@@ -82,6 +98,29 @@ def _jpeg_truncation(data: bytes) -> str | None:
                 else:
                     i = j
                     break
+            coded += i - start
+
+
+def _ceil_div(a: int, b: int) -> int:
+    return -(-a // b)
+
+
+def _jpeg_too_little_data(sof: tuple[int, bytes] | None, coded: int) -> str | None:
+    if sof is None or sof[0] not in _SOF_SEQUENTIAL + _SOF_PROGRESSIVE or len(sof[1]) < 6:
+        return None  # no bound known (the decoder judges the rest)
+    marker, body = sof
+    h, w, nc = int.from_bytes(body[1:3], "big"), int.from_bytes(body[3:5], "big"), body[5]
+    comps = [(body[6 + 3 * k + 1] >> 4, body[6 + 3 * k + 1] & 15) for k in range(nc) if 6 + 3 * k + 2 < len(body)]
+    if not comps or h == 0 or w == 0:
+        return None
+    hmax, vmax = max(c[0] for c in comps) or 1, max(c[1] for c in comps) or 1
+    up = _ceil_div
+    blocks = sum(up(up(w * hs, hmax), 8) * up(up(h * vs, vmax), 8) for hs, vs in comps)  # 8x8 blocks per component
+    need = (blocks * (2 if marker in _SOF_SEQUENTIAL else 1) + 7) // 8
+    if coded < need:
+        return (f"its scan data ({coded} bytes) is too short for the {w}x{h} its header claims "
+                f"(at least {need} bytes)")
+    return None
 
 
 def _png_truncation(data: bytes) -> str | None:

@@ -48,6 +48,9 @@ def _session(c, fz):
     ("empty", "corrupt_image"),
     ("png_magic_garbage", "corrupt_image"),
     ("jpeg_magic_garbage", "corrupt_image"),
+    ("jpeg_header_1024x768", "corrupt_image"),  # was decoded (the missing blocks grey) and tracked
+    ("jpeg_truncated", "corrupt_image"),
+    ("jpeg_no_eoi", "corrupt_image"),
     ("gif", "corrupt_image"),
     ("one_pixel_png", "intrinsics_mismatch"),
 ])

@@ -135,3 +135,29 @@ def test_a_whole_jpeg_with_an_embedded_thumbnail_is_not_truncated():
     assert decode_rgb(data, **LIMITS).shape == (48, 64, 3)
     with pytest.raises(ImageError, match="truncated"):
         decode_rgb(data[:-20], **LIMITS)
+
+
+def _claiming(data: bytes, width: int, height: int) -> bytes:
+    """``data`` (a JPEG) with its frame header rewritten to say ``width x height``."""
+    out = bytearray(data)
+    i = 2
+    while out[i + 1] not in (0xC0, 0xC1, 0xC2):
+        i += 2 + int.from_bytes(out[i + 2:i + 4], "big")
+    out[i + 5:i + 9] = height.to_bytes(2, "big") + width.to_bytes(2, "big")
+    return bytes(out)
+
+
+@pytest.mark.parametrize("progressive", [False, True])
+def test_a_jpeg_with_less_data_than_its_header_claims_is_refused(progressive):
+    """A 16x16 JPEG whose header says 1024x768 reaches its end marker, and the decoder filled the missing blocks with
+    grey: it was tracked. Its scan data cannot hold that many blocks; the flattest real JPEGs of that size still can."""
+    small = io.BytesIO()
+    Image.fromarray(_textured(16, 16)).save(small, "JPEG", quality=80, progressive=progressive)
+    with pytest.raises(ImageError, match=r"truncated .*scan data \(\d+ bytes\) is too short for the 1024x768") as e:
+        decode_rgb(_claiming(small.getvalue(), 1024, 768), **LIMITS)
+    assert e.value.code == "corrupt_image"
+    for value in (0, 128, 255):  # flat images code the fewest bits per block
+        for kw in ({"quality": 1}, {"quality": 1, "subsampling": 0}, {"quality": 1, "optimize": True}):
+            buf = io.BytesIO()
+            Image.fromarray(np.full((768, 1024, 3), value, np.uint8)).save(buf, "JPEG", progressive=progressive, **kw)
+            assert decode_rgb(buf.getvalue(), **LIMITS).shape == (768, 1024, 3), (value, kw)
