@@ -6,10 +6,12 @@ Its workers (:mod:`.workers`), readers (:mod:`.queries`) and checkpoints (:mod:`
 from __future__ import annotations
 
 import collections
+import logging
 import threading
 import time
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 
@@ -24,6 +26,8 @@ from .preload import preload
 from .queries import Readers
 from .timing import StageTimer
 from .workers import Workers, _MapJob
+
+log = logging.getLogger("omgs.system")
 
 
 class SlamSystem(Workers, Readers, Checkpoints):
@@ -167,7 +171,8 @@ class SlamSystem(Workers, Readers, Checkpoints):
                      device=frame.device)
 
     def push(self, frame: Frame) -> TrackResult:
-        """Track one frame (in the caller's thread) and queue mapping work. Raises ValueError for a bad frame.
+        """Track one frame (in the caller's thread) and queue mapping work. Raises ValueError for a bad frame (and
+        for one the tracker failed on inside OpenCV; a frame it merely cannot place is answered, lost or initialising).
 
         The answer's pose is in the session's world (the device's, once device poses are aligned; see
         :mod:`.device`), with ``info["pose_source"]`` and ``info["provisional"]``."""
@@ -194,7 +199,15 @@ class SlamSystem(Workers, Readers, Checkpoints):
             self._frontend = make_frontend(self.cfg, f.intrinsics, device=self.device)
         f, verdict = self._answers.screen(f)
         with self.timings.time("tracking"):
-            result = self._frontend.track(f)
+            try:
+                result = self._frontend.track(f)
+            except cv2.error as exc:  # the frontends catch OpenCV's failures on degenerate input where they fit
+                # models; one that still escapes means this frame cannot be tracked: refused, the session goes on
+                log.warning("frame %d: OpenCV failed in tracking; frame refused", f.index, exc_info=True)
+                with self._cv:
+                    self.counters["frames_rejected"] += 1
+                detail = next((ln for ln in reversed(str(exc).splitlines()) if ln.strip()), "")
+                raise ValueError(f"frame {f.index} could not be tracked (OpenCV: {detail.strip()[:200]})") from None
         self._after_track(f, result)
         if self.cfg.system.synchronous:
             self._run_pending_semantics()

@@ -59,8 +59,14 @@ def pair_models(uv1: np.ndarray, uv2: np.ndarray, px: float = 1.5
     import cv2
 
     uv1, uv2 = np.asarray(uv1, np.float64), np.asarray(uv2, np.float64)
-    H, mh = cv2.findHomography(uv1, uv2, cv2.RANSAC, px, maxIters=2000, confidence=0.999)
-    F, mf = cv2.findFundamentalMat(uv1, uv2, cv2.FM_RANSAC, px, 0.999)
+    try:
+        H, mh = cv2.findHomography(uv1, uv2, cv2.RANSAC, px, maxIters=2000, confidence=0.999)
+    except cv2.error:  # a degenerate pair (frames of noise): no model
+        H, mh = None, None
+    try:
+        F, mf = cv2.findFundamentalMat(uv1, uv2, cv2.FM_RANSAC, px, 0.999)
+    except cv2.error:
+        F, mf = None, None
     if F is not None and F.shape != (3, 3):
         F = F[:3]
     nh = int(mh.sum()) if mh is not None else 0

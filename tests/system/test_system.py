@@ -278,3 +278,61 @@ def test_keyframe_queue_wait_is_bounded_and_the_keyframe_kept():
     finally:
         system._threads = []
         system.close()
+
+
+def test_noise_frames_are_answered_and_the_session_goes_on(seq):
+    """Frames of random noise before and after initialisation (the same one repeated: frozen noise) made tracking
+    raise cv2.error out of push (an internal error in the server); they are answered (initialising, then lost) and
+    the sequence after them is tracked."""
+    K = seq.intrinsics
+    rng = np.random.default_rng(0)
+    still = rng.integers(0, 256, (K.height, K.width, 3), dtype=np.uint8)
+    frames = list(seq)
+    tracking_only = {"system": {"synchronous": True}, "semantics": {"enabled": False},
+                     "mapping": {"iterations_per_keyframe": 0}}  # the map is not the point here
+    with SlamSystem(_cfg(**tracking_only)) as system:
+        idx = 0
+
+        def push(image):
+            nonlocal idx
+            r = system.push(Frame(idx, idx / 30.0, image, K))
+            idx += 1
+            return r
+
+        before = [push(still) for _ in range(10)]
+        assert all(r.T_wc is None or r.info.get("provisional") for r in before)
+        first = [push(f.image) for f in frames[:18]]
+        assert first[-1].status.value == "tracking"
+        after = [push(still) for _ in range(5)] + [push(rng.integers(0, 256, still.shape, np.uint8)) for _ in range(5)]
+        assert all(r.status.value == "lost" for r in after)
+        back = [push(f.image) for f in frames[18:]]
+        assert back[-1].status.value in ("tracking", "relocalized")
+        st = system.status()
+        assert st["frames_received"] == idx and st["frames_rejected"] == 0 and st["worker_errors"] == []
+        system.finish(iterations=0)
+        assert system.status()["state"] == "ready" and len(system.trajectory()) >= len(frames)
+
+
+def test_an_opencv_failure_in_tracking_refuses_the_frame(seq, monkeypatch):
+    """An OpenCV failure no frontend catches is a frame that cannot be tracked: ValueError (the server's
+    frame_rejected), counted, and the next frames are tracked."""
+    import cv2
+
+    frames = list(seq)[:16]
+    with SlamSystem(_cfg(system={"synchronous": True}, semantics={"enabled": False},
+                         mapping={"iterations_per_keyframe": 0})) as system:
+        for f in frames[:10]:
+            system.push(f)
+        real = system._frontend.track
+
+        def boom(frame):
+            raise cv2.error("OpenCV(5.1.0) mathfuncs.cpp:1601: error: (-215:Assertion failed) in function 'solvePoly'")
+
+        monkeypatch.setattr(system._frontend, "track", boom)
+        with pytest.raises(ValueError, match=r"frame 10 could not be tracked \(OpenCV: .*solvePoly"):
+            system.push(frames[10])
+        monkeypatch.setattr(system._frontend, "track", real)
+        results = [system.push(f) for f in frames[11:]]
+        assert results[-1].T_wc is not None and results[-1].status.value != "lost"
+        st = system.status()
+        assert st["frames_rejected"] == 1 and st["frames_received"] == len(frames)

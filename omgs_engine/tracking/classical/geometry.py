@@ -173,9 +173,12 @@ def solve_pnp(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T_guess: np.ndarray 
             T, inl = refine_pose(T, X[inl], uv[inl], K, huber_px, 5, reprojection_px)
             _, full = _inliers(T, X, uv, K, reprojection_px)
             return T, full
-    ok, rvec, tvec, idx = cv2.solvePnPRansac(X.astype(np.float64), uv.astype(np.float64), K, None,
-                                             iterationsCount=200, reprojectionError=reprojection_px,
-                                             confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+    try:
+        ok, rvec, tvec, idx = cv2.solvePnPRansac(X.astype(np.float64), uv.astype(np.float64), K, None,
+                                                 iterationsCount=200, reprojectionError=reprojection_px,
+                                                 confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+    except cv2.error:  # a degenerate correspondence set: no pose, as when RANSAC finds none
+        return None
     if not ok or idx is None or len(idx) < 6:
         return None
     T = np.eye(4)

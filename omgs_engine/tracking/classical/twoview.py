@@ -28,23 +28,36 @@ class TwoViewResult:
 
 
 def two_view_init(uv1: np.ndarray, uv2: np.ndarray, K: np.ndarray, min_inliers: int, min_parallax_deg: float,
-                  ransac_px: float = 1.0, max_err_px: float = 2.0) -> TwoViewResult | None:
+                  ransac_px: float = 1.0, max_err_px: float = 2.0, min_motion_px: float = 0.1) -> TwoViewResult | None:
     """Two-view initialisation from pixel correspondences [N, 2] (undistorted), or None when the pair is not good.
 
     Essential matrix by RANSAC (five-point), the cheirality-consistent decomposition, triangulation, then the checks
     that keep pure rotation from initialising a bad map: enough points in front of both cameras with a reprojection
     error under ``max_err_px``, and a median triangulation angle of at least ``min_parallax_deg`` (under pure rotation
     the rays of a correspondence stay parallel once the rotation is removed, so this angle is noise-sized).
+
+    A pair in which no correspondence moved ``min_motion_px`` (a still camera, the same frame twice) has no baseline
+    and is not tried: OpenCV's five-point solver fails an internal assertion on it. Any other OpenCV failure on a
+    degenerate sample (frames of noise) also means "not a good pair".
     """
     if len(uv1) < max(8, min_inliers):
         return None
-    E, mask = cv2.findEssentialMat(uv1, uv2, K, method=cv2.RANSAC, prob=0.999, threshold=ransac_px)
-    if E is None or E.shape != (3, 3):
+    moved = np.linalg.norm(np.asarray(uv2, np.float64) - np.asarray(uv1, np.float64), axis=1)
+    if not np.isfinite(moved).all() or moved.max() < min_motion_px:
+        return None
+    try:
+        E, mask = cv2.findEssentialMat(uv1, uv2, K, method=cv2.RANSAC, prob=0.999, threshold=ransac_px)
+    except cv2.error:
+        return None
+    if E is None or E.shape != (3, 3) or mask is None:
         return None  # several solutions come stacked when the sample is degenerate; that pair is not good
     inl = mask.ravel().astype(bool)
     if inl.sum() < min_inliers:
         return None
-    _, R, t, _ = cv2.recoverPose(E, uv1[inl], uv2[inl], K)
+    try:
+        _, R, t, _ = cv2.recoverPose(E, uv1[inl], uv2[inl], K)
+    except cv2.error:
+        return None
     T21 = np.eye(4)
     T21[:3, :3], T21[:3, 3] = R, t.ravel()
     idx = np.flatnonzero(inl)

@@ -312,3 +312,33 @@ def test_backward_keyframe_maps_the_frames_before_the_pair(tum_rpy_path):
     fe0 = ClassicalFrontend(ClassicalTrackingConfig(), frames[0].intrinsics)
     res0 = [fe0.track(f) for f in frames]
     assert len(res0[fe0.init_frames - 1].info["new_keyframes"]) == 2
+
+
+def test_noise_and_still_frames_never_raise_and_tracking_goes_on(sequence):
+    """Frames of random noise, and the same frame over and over, made the two-view initialisation raise cv2.error
+    (five-point solver) out of track(). Before the map they are initialising frames, after it lost ones; the
+    sequence that follows initialises and tracks as usual."""
+    K = sequence[0].intrinsics
+    noise = [np.random.default_rng(s).integers(0, 256, (K.height, K.width, 3), dtype=np.uint8) for s in range(3)]
+    fe = ClassicalFrontend(ClassicalTrackingConfig(), K)
+    try:
+        i = 0
+
+        def push(image):
+            nonlocal i
+            r = fe.track(Frame(i, i / 30.0, image, K))
+            i += 1
+            return r
+
+        before = [push(noise[0]) for _ in range(6)] + [push(noise[k % 3]) for k in range(4)]
+        before += [push(sequence[0].image) for _ in range(4)]  # a still camera
+        assert all(r.status == TrackStatus.INITIALIZING and r.T_wc is None for r in before)
+        first = [push(f.image) for f in sequence[:20]]
+        assert fe.initialized and first[-1].status == TrackStatus.TRACKING
+        after = [push(noise[1]) for _ in range(5)] + [push(noise[k % 3]) for k in range(5)]
+        assert all(r.status == TrackStatus.LOST and r.T_wc is not None for r in after)
+        back = [push(f.image) for f in sequence[20:]]
+        assert back[-1].status in (TrackStatus.TRACKING, TrackStatus.RELOCALIZED)
+        assert sum(r.status == TrackStatus.LOST for r in back) <= 3
+    finally:
+        fe.close()

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
 from omgs_engine.lie import hat, make_pose, se3_exp, so3_exp, so3_log
+from omgs_engine.tracking.classical import geometry as geometry_mod
+from omgs_engine.tracking.classical import twoview as twoview_mod
 from omgs_engine.tracking.classical.geometry import (
     bearings,
     check_triangulated,
@@ -167,3 +170,29 @@ def test_pose_jacobian_is_the_chain_rule_and_matches_finite_differences(rng):
         plus, _ = project(se3_exp(d), p, Kp)
         minus, _ = project(se3_exp(-d), p, Kp)
         np.testing.assert_allclose((plus - minus) / (2 * eps), J[:, :, k], rtol=1e-5, atol=1e-4)
+
+
+def test_two_view_init_without_motion_is_no_pair(rng):
+    """The same frame twice (a still camera, frozen noise): OpenCV's five-point solver failed an internal assertion
+    (cv2.error out of solvePoly) and the frame was answered as an engine error; it is a pair with no baseline."""
+    uv = rng.uniform([10, 10], [310, 230], (300, 2))
+    for uv2 in (uv.copy(), uv + 1e-9, uv + rng.normal(0, 0.01, uv.shape)):
+        assert two_view_init(uv, uv2, K, min_inliers=60, min_parallax_deg=1.0) is None
+
+
+def _raise_cv2(*a, **k):
+    raise cv2.error("OpenCV: (-215:Assertion failed) a degenerate sample")
+
+
+def test_opencv_failures_on_degenerate_samples_mean_no_model(rng, monkeypatch):
+    X = _scene(rng)
+    uv1, _ = project(np.eye(4), X, K)
+    uv2, _ = project(_T_cw([0.03, -0.08, 0.02], [-0.4, 0.05, 0.1]), X, K)
+    monkeypatch.setattr(twoview_mod.cv2, "findEssentialMat", _raise_cv2)
+    assert two_view_init(uv1, uv2, K, min_inliers=60, min_parallax_deg=1.0) is None
+    monkeypatch.undo()
+    monkeypatch.setattr(twoview_mod.cv2, "recoverPose", _raise_cv2)
+    assert two_view_init(uv1, uv2, K, min_inliers=60, min_parallax_deg=1.0) is None
+    monkeypatch.undo()
+    monkeypatch.setattr(geometry_mod.cv2, "solvePnPRansac", _raise_cv2)
+    assert solve_pnp(X, uv2, K, None, 2.0) is None

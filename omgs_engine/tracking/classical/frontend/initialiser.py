@@ -69,7 +69,10 @@ class Initialiser:
         a, b = common_ids(prev["ids"], self.trk_id)
         if len(a) < 8:
             return np.eye(3)
-        H, _ = cv2.findHomography(prev["uv"][a], self.trk_uv[b], cv2.RANSAC, 2.0)
+        try:
+            H, _ = cv2.findHomography(prev["uv"][a], self.trk_uv[b], cv2.RANSAC, 2.0)
+        except cv2.error:  # a degenerate set of tracks (frames of noise): no rotation estimate
+            H = None
         if H is None:
             return np.eye(3)
         M = np.linalg.inv(self.K) @ H @ self.K
@@ -96,7 +99,10 @@ class Initialiser:
         a, b = common_ids(prev["ids"], self.trk_id)
         if len(a) < 16:
             return
-        _, mask = cv2.findFundamentalMat(prev["uv"][a], self.trk_uv[b], cv2.FM_RANSAC, 1.0, 0.999)
+        try:
+            _, mask = cv2.findFundamentalMat(prev["uv"][a], self.trk_uv[b], cv2.FM_RANSAC, 1.0, 0.999)
+        except cv2.error:  # a degenerate set of tracks: nothing to reject them by
+            mask = None
         if mask is None:
             return
         ok = np.ones(len(self.trk_id), bool)
