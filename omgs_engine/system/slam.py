@@ -6,10 +6,12 @@ Its workers (:mod:`.workers`), readers (:mod:`.queries`) and checkpoints (:mod:`
 from __future__ import annotations
 
 import collections
+import logging
 import threading
 import time
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 
@@ -24,6 +26,8 @@ from .preload import preload
 from .queries import Readers
 from .timing import StageTimer
 from .workers import Workers, _MapJob
+
+log = logging.getLogger("omgs.system")
 
 
 class SlamSystem(Workers, Readers, Checkpoints):
@@ -70,6 +74,10 @@ class SlamSystem(Workers, Readers, Checkpoints):
         self.counters = {"frames_received": 0, "frames_tracked": 0, "frames_rejected": 0, "keyframes": 0,
                          "mapping_frames": 0, "mapping_iterations": 0, "mapping_steps_dropped": 0}
         self.dropped = {"mapping_frames": 0, "semantic_keyframes": 0}
+        # what the mapping queue's bounds did: frames that waited for room for a keyframe (and how long), keyframes
+        # queued past system.keyframe_queue after the longest wait, pose moves merged into the one queued before them
+        self.backpressure = {"keyframe_waits": 0, "keyframe_wait_s": 0.0, "keyframe_wait_max_s": 0.0,
+                             "keyframe_overflows": 0, "pose_jobs_coalesced": 0}
         # map lag: when each keyframe was made, inserted into the map, and the mapper iteration it was inserted at
         self._kf_made: dict[int, float] = {}
         self._kf_inserted: dict[int, tuple[float, int]] = {}
@@ -164,7 +172,8 @@ class SlamSystem(Workers, Readers, Checkpoints):
                      device=frame.device)
 
     def push(self, frame: Frame, *, train: bool = True) -> TrackResult:
-        """Track one frame (in the caller's thread) and queue mapping work. Raises ValueError for a bad frame.
+        """Track one frame (in the caller's thread) and queue mapping work. Raises ValueError for a bad frame (and
+        for one the tracker failed on inside OpenCV; a frame it merely cannot place is answered, lost or initialising).
 
         ``train=False``: the frame is tracked (and may become a keyframe) but, if it does not, never becomes a mapping
         frame: an evaluation holds it out of the map (``omgs run`` scores such frames' renders).
@@ -196,7 +205,15 @@ class SlamSystem(Workers, Readers, Checkpoints):
             self._frontend = make_frontend(self.cfg, f.intrinsics, device=self.device)
         f, verdict = self._answers.screen(f)
         with self.timings.time("tracking"):
-            result = self._frontend.track(f)
+            try:
+                result = self._frontend.track(f)
+            except cv2.error as exc:  # the frontends catch OpenCV's failures on degenerate input where they fit
+                # models; one that still escapes means this frame cannot be tracked: refused, the session goes on
+                log.warning("frame %d: OpenCV failed in tracking; frame refused", f.index, exc_info=True)
+                with self._cv:
+                    self.counters["frames_rejected"] += 1
+                detail = next((ln for ln in reversed(str(exc).splitlines()) if ln.strip()), "")
+                raise ValueError(f"frame {f.index} could not be tracked (OpenCV: {detail.strip()[:200]})") from None
         self._after_track(f, result)
         if self.cfg.system.synchronous:
             self._run_pending_semantics()
@@ -234,9 +251,14 @@ class SlamSystem(Workers, Readers, Checkpoints):
             elif result.status == TrackStatus.LOST:
                 self._state = "lost"
             for job in jobs:
+                if job.kind == "pose":
+                    self._queue_pose_job(job.moved)
+                    continue
                 if job.kind == "mapping" and self._queued_mapping_frames() >= self.cfg.system.mapping_queue:
                     self.dropped["mapping_frames"] += 1
                     continue
+                if job.kind == "keyframe":
+                    self._wait_for_keyframe_room()
                 self._map_jobs.append(job)
                 if job.kind == "keyframe":
                     self.counters["keyframes"] += 1
@@ -256,6 +278,7 @@ class SlamSystem(Workers, Readers, Checkpoints):
             queues = {"mapping": len(self._map_jobs), "semantics": len(self._sem_jobs)}
             errors = list(self.worker_errors)
             dropped = dict(self.dropped)
+            backpressure = {k: round(v, 3) if isinstance(v, float) else v for k, v in self.backpressure.items()}
             state = "failed" if errors else self._state
         reason = self.text_query_unavailable_reason
         return {
@@ -266,6 +289,7 @@ class SlamSystem(Workers, Readers, Checkpoints):
             "timings_ms": self.timings.summary(),
             "queue_depths": queues,
             "dropped": dropped,
+            "backpressure": backpressure,
             "map_lag": self.map_lag(),
             "worker_errors": errors,
             "backends": self.backends(),
@@ -294,7 +318,7 @@ class SlamSystem(Workers, Readers, Checkpoints):
         moved = flush() if flush is not None else {}
         if moved:
             with self._cv:
-                self._map_jobs.append(_MapJob("pose", moved=dict(moved)))
+                self._queue_pose_job(moved)
                 self._cv.notify_all()
         self.wait_idle()
         self._raise_worker_errors()

@@ -180,3 +180,177 @@ def test_held_out_frames_never_become_mapping_frames(seq):
         assert mapping_view_id(i) not in views
     trained = {r.index for r in results if r.T_wc is not None and r.index not in held | keyframes}
     assert {mapping_view_id(i) for i in trained} & mapping
+
+
+class _KeyframeEveryFrame:
+    """A frontend that makes every frame a keyframe (ground-truth pose and depth) and moves the previous keyframe on
+    every call, as bundle adjustment does: the load that makes the mapping queue grow fastest."""
+
+    def __init__(self, seq):
+        from omgs_engine.bench.mapping import depth_to_points
+
+        self.seq, self._to_points = seq, depth_to_points
+        self._kfs: list = []
+        self._traj: list = []
+
+    def track(self, f):
+        from omgs_engine.tracking.base import Keyframe, TrackResult, TrackStatus
+
+        r = f.index
+        T = np.asarray(self.seq.poses[r], np.float64)
+        depth = self.seq.view(r).depth.astype(np.float32)
+        kf = Keyframe(len(self._kfs), f.index, float(f.timestamp), f.image, f.intrinsics, T,
+                      self._to_points(depth, f.intrinsics), (depth > 0).astype(np.float32))
+        moved = {} if not self._kfs else {self._kfs[-1].id: self._kfs[-1].T_wc.copy()}
+        self._kfs.append(kf)
+        self._traj.append((f.index, float(f.timestamp), T))
+        return TrackResult(f.index, float(f.timestamp), T, TrackStatus.TRACKING, new_keyframe=kf,
+                           moved_keyframes=moved)
+
+    def trajectory(self):
+        return list(self._traj)
+
+    def keyframes(self):
+        return list(self._kfs)
+
+
+def test_keyframe_queue_is_bounded_while_insertion_is_slow_and_no_keyframe_is_lost(seq):
+    """Insertion slower than tracking: a frame that makes a keyframe waits while ``keyframe_queue`` keyframes wait
+    (the queue never holds more), consecutive pose moves merge into one job, and every keyframe reaches the map."""
+    bound = 3
+    system = SlamSystem(_cfg(system={"keyframe_queue": bound, "keyframe_queue_wait_s": 10.0}))
+    held = threading.Event()
+    try:
+        system._frontend = _KeyframeEveryFrame(seq)
+        add = system._mapper.add_keyframe
+
+        def slow_add(kf, *a, **k):
+            held.wait(timeout=10)  # the first insertion blocks until the test lets it go, later ones are slow
+            time.sleep(0.05)
+            return add(kf, *a, **k)
+
+        system._mapper.add_keyframe = slow_add
+        depths = []
+        frames = list(seq)[:20]
+
+        def pusher():
+            for f in frames:
+                system.push(f)
+                with system._cv:
+                    depths.append((system._queued_keyframes(),
+                                   sum(1 for j in system._map_jobs if j.kind == "pose")))
+
+        t = threading.Thread(target=pusher)
+        t.start()
+        time.sleep(1.0)  # the insertion thread took the first keyframe and sits in it: the queue fills up to the bound
+        with system._cv:
+            assert system._queued_keyframes() == bound and t.is_alive()  # the pusher waits for room
+        held.set()
+        t.join(timeout=60)
+        assert not t.is_alive()
+        assert max(k for k, _ in depths) <= bound
+        assert max(p for _, p in depths) <= bound + 1  # a merged pose job between keyframes at most
+        system.finish(iterations=0)
+        st = system.status()
+        assert st["worker_errors"] == []
+        bp = st["backpressure"]
+        assert bp["keyframe_waits"] > 0 and bp["keyframe_wait_max_s"] >= 0.5 and bp["keyframe_overflows"] == 0
+        assert st["keyframes"] == len(frames)
+        assert st["map_lag"]["keyframes_inserted"] == len(frames)
+        assert set(system._mapper.views) >= set(range(len(frames)))
+        assert st["queue_depths"]["mapping"] == 0
+    finally:
+        held.set()
+        system.close()
+
+
+def test_keyframe_queue_wait_is_bounded_and_the_keyframe_kept():
+    """A stuck insertion thread does not stall tracking for longer than ``keyframe_queue_wait_s`` per frame; the
+    keyframe is queued anyway and counted. Consecutive pose moves coalesce into one job, the later pose winning."""
+    from omgs_engine.system.workers import _MapJob
+
+    system = SlamSystem(_cfg(system={"keyframe_queue": 1, "keyframe_queue_wait_s": 0.3}))
+    try:
+        with system._cv:
+            system._stop = True  # park the workers so nothing takes the queue
+            system._cv.notify_all()
+        for th in system._threads:
+            th.join(timeout=10)
+        system._stop = False
+        T1, T2, T3 = (np.eye(4) * k for k in (1.0, 2.0, 3.0))
+        with system._cv:
+            system._queue_pose_job({0: T1, 1: T1})
+            system._queue_pose_job({1: T2})
+            system._queue_pose_job({2: T3})
+        assert len(system._map_jobs) == 1 and system.backpressure["pose_jobs_coalesced"] == 2
+        moved = system._map_jobs[0].moved
+        assert set(moved) == {0, 1, 2} and moved[1] is T2 and moved[0] is T1
+        system._map_jobs.append(_MapJob("keyframe"))
+        t0 = time.monotonic()
+        with system._cv:
+            system._wait_for_keyframe_room()
+        waited = time.monotonic() - t0
+        assert 0.25 <= waited < 2.0
+        assert system.backpressure["keyframe_waits"] == 1 and system.backpressure["keyframe_overflows"] == 1
+        system._map_jobs.clear()
+    finally:
+        system._threads = []
+        system.close()
+
+
+def test_noise_frames_are_answered_and_the_session_goes_on(seq):
+    """Frames of random noise before and after initialisation (the same one repeated: frozen noise) made tracking
+    raise cv2.error out of push (an internal error in the server); they are answered (initialising, then lost) and
+    the sequence after them is tracked."""
+    K = seq.intrinsics
+    rng = np.random.default_rng(0)
+    still = rng.integers(0, 256, (K.height, K.width, 3), dtype=np.uint8)
+    frames = list(seq)
+    tracking_only = {"system": {"synchronous": True}, "semantics": {"enabled": False},
+                     "mapping": {"iterations_per_keyframe": 0}}  # the map is not the point here
+    with SlamSystem(_cfg(**tracking_only)) as system:
+        idx = 0
+
+        def push(image):
+            nonlocal idx
+            r = system.push(Frame(idx, idx / 30.0, image, K))
+            idx += 1
+            return r
+
+        before = [push(still) for _ in range(10)]
+        assert all(r.T_wc is None or r.info.get("provisional") for r in before)
+        first = [push(f.image) for f in frames[:18]]
+        assert first[-1].status.value == "tracking"
+        after = [push(still) for _ in range(5)] + [push(rng.integers(0, 256, still.shape, np.uint8)) for _ in range(5)]
+        assert all(r.status.value == "lost" for r in after)
+        back = [push(f.image) for f in frames[18:]]
+        assert back[-1].status.value in ("tracking", "relocalized")
+        st = system.status()
+        assert st["frames_received"] == idx and st["frames_rejected"] == 0 and st["worker_errors"] == []
+        system.finish(iterations=0)
+        assert system.status()["state"] == "ready" and len(system.trajectory()) >= len(frames)
+
+
+def test_an_opencv_failure_in_tracking_refuses_the_frame(seq, monkeypatch):
+    """An OpenCV failure no frontend catches is a frame that cannot be tracked: ValueError (the server's
+    frame_rejected), counted, and the next frames are tracked."""
+    import cv2
+
+    frames = list(seq)[:16]
+    with SlamSystem(_cfg(system={"synchronous": True}, semantics={"enabled": False},
+                         mapping={"iterations_per_keyframe": 0})) as system:
+        for f in frames[:10]:
+            system.push(f)
+        real = system._frontend.track
+
+        def boom(frame):
+            raise cv2.error("OpenCV(5.1.0) mathfuncs.cpp:1601: error: (-215:Assertion failed) in function 'solvePoly'")
+
+        monkeypatch.setattr(system._frontend, "track", boom)
+        with pytest.raises(ValueError, match=r"frame 10 could not be tracked \(OpenCV: .*solvePoly"):
+            system.push(frames[10])
+        monkeypatch.setattr(system._frontend, "track", real)
+        results = [system.push(f) for f in frames[11:]]
+        assert results[-1].T_wc is not None and results[-1].status.value != "lost"
+        st = system.status()
+        assert st["frames_rejected"] == 1 and st["frames_received"] == len(frames)
