@@ -152,6 +152,12 @@ SYSTEM_COLS = (Col("frames with pose", "frames_with_pose"), Col("of", "frames"),
                Col("SSIM", "ssim", ".3f"), Col("PSNR dB, valid pixels", "psnr_valid", ".2f"),
                Col("SSIM, valid pixels", "ssim_valid", ".3f"), Col("Gaussians", "gaussians"), Col("fps streaming", "fps_streaming", ".1f"),
                Col("wall s", "wall_s", ".0f"), Col("peak RSS MB", "peak_rss_mb", ".0f"))
+GROWTH_COLS = (Col("frames", "frames"), Col("keyframes, first pass", "first_pass.keyframes"),
+               Col("keyframes, end", "end.keyframes"), Col("Gaussians, first pass", "first_pass.gaussians"),
+               Col("Gaussians, end", "end.gaussians"), Col("growth", "growth", ".2f"),
+               Col("held-out PSNR dB, first pass", "first_pass.heldout.psnr", ".2f"),
+               Col("held-out PSNR dB, end", "end.heldout.psnr", ".2f"), Col("peak RSS MB", "peak_rss_mb", ".0f"),
+               Col("s", "seconds", ".0f"))
 MAPPING_COLS = (Col("size", "size"), Col("keyframes", "keyframes"), Col("held-out views", "held_out"),
                 Col("PSNR dB", "psnr", ".2f"), Col("worst view dB", "psnr_min", ".2f"), Col("SSIM", "ssim", ".3f"),
                 Col("train PSNR dB", "psnr_train", ".2f"), Col("Gaussians", "gaussians"),
@@ -213,6 +219,13 @@ BENCHES: list[Bench] = [
           headlines=(Headline("whole system offline, TUM fr1/rpy: ATE RMSE", "ate_rmse_m", ".2f", 100.0, " cm"),
                      Headline("whole system offline, TUM fr1/rpy: held-out PSNR over valid pixels", "psnr_valid",
                               ".2f", unit=" dB", target=">= 22 dB"))),
+    Bench("map_growth", "mapping", "map growth, synthetic walk out and back, 1,000 frames, 160x120",
+          "python -m omgs_engine.bench.mapping --growth --data \"synthetic:0?frames=1000&size=160x120&path=revisit\" "
+          "--set system.track_long_side=null --set semantics.enabled=false --set mapping.iterations_per_keyframe=10",
+          GROWTH_COLS, cost="expensive", note="semantics off and 10 iterations per keyframe to keep it to about 20 "
+          "min on 2 cores: the seeding policy it measures does not depend on them",
+          headlines=(Headline("map growth over a revisit (Gaussians at the end / after the first pass)", "growth",
+                              ".2f", unit="x", target="<= 1.5x"),)),
 ]
 
 

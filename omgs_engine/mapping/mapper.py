@@ -414,6 +414,15 @@ class Mapper:
         g = self.gmap  # detached: the gradient goes to the pose only
         with torch.no_grad():
             params = (g.means.detach(), g.quats.detach(), g.scales.detach(), g.opacities.detach(), g.colors.detach())
+            # only the Gaussians in view of the start pose, with a margin of a fifth of the image on every side for
+            # the pose's moves: the rest cost projection in every iteration and can never be seen
+            m = max(intr.width, intr.height) // 5
+            wide = replace(intr, cx=intr.cx + m, cy=intr.cy + m, width=intr.width + 2 * m, height=intr.height + 2 * m)
+            Kw = torch.as_tensor(gsplat_K(wide.K), dtype=params[0].dtype, device=self.device)
+            seen = render(*params, None, torch.linalg.inv(T0).to(params[0].dtype), Kw, wide.width, wide.height,
+                          backend=g.renderer).radii.reshape(-1) > 0
+            if bool(seen.any()):
+                params = tuple(p[seen] for p in params)
         K = torch.as_tensor(gsplat_K(intr.K), dtype=params[0].dtype, device=self.device)
         losses, best = [], (float("inf"), torch.zeros(6, dtype=torch.float64))
         for _ in range(max(0, int(iterations)) + 1):
