@@ -210,8 +210,18 @@ class MappingConfig(_Cfg):
                               "explained (SplaTAM's silhouette threshold)")
     seed_depth_margin: float = Field(0.1, ge=0, description="a new point more than this fraction of its depth in "
                                      "front of the map's surface is not explained")
-    max_gaussians: int = Field(0, ge=0, description="map budget: after an insertion beyond it the least opaque "
-                               "Gaussians are dropped (never the new keyframe's); 0: no budget")
+    seed_color_error: float = Field(0.0, ge=0, le=1, description="> 0: a pixel whose rendered colour is off the new "
+                                    "image's by more than this (mean absolute error per channel in [0, 1], after a "
+                                    "gain and offset fitted over the view take the exposure change out) is not "
+                                    "explained either, so blurred or misplaced detail gets fresh Gaussians; 0: "
+                                    "geometry alone decides. Opt-in: at 0.08 (the one value tried, on the 200 TUM "
+                                    "fr1/rpy frames) it kept the SSIM of seeding everywhere with 38 % fewer Gaussians, "
+                                    "but aliased synthetic frames then grew the map 1.9x on a revisit "
+                                    "(docs/notes/2026-12-19-map-fidelity.md)")
+    max_gaussians: int = Field(1_000_000, ge=0, description="map budget: after an insertion beyond it the least "
+                               "opaque Gaussians are dropped (never the new keyframe's), so a long session's memory "
+                               "stays bounded (about 0.5 KB per Gaussian with its optimiser state on CPU); 0: no "
+                               "budget. Density control stops cloning at densify.max_gaussians")
     confidence_threshold: float = Field(0.0, ge=0, description="pointmap pixels with confidence <= this are dropped")
     voxel_size: float = Field(0.0, ge=0, description="de-duplication voxel; 0 = from pixel footprint")
     pixel_stride: int = Field(1, ge=1, description="keep one pointmap pixel in stride x stride (at least the "

@@ -225,7 +225,8 @@ class Mapper:
         valid = conf > 0
         explained = 0
         if self.cfg.seed_unexplained and len(self.gmap) > 0:
-            covered = self.explained(T, kf.intrinsics, stride, points[::stride, ::stride]).reshape(-1)
+            covered = self.explained(T, kf.intrinsics, stride, points[::stride, ::stride],
+                                     kf.image[::stride, ::stride]).reshape(-1)
             explained = int((valid & covered).sum())
             valid &= ~covered
         self.seeding = {"candidates": int((conf > 0).sum()), "explained": explained}
@@ -245,13 +246,17 @@ class Mapper:
         return self._register(view)
 
     @torch.no_grad()
-    def explained(self, T_wc: np.ndarray, intrinsics: Intrinsics, stride: int, points: np.ndarray) -> np.ndarray:
+    def explained(self, T_wc: np.ndarray, intrinsics: Intrinsics, stride: int, points: np.ndarray,
+                  colors: np.ndarray | None = None) -> np.ndarray:
         """[h, w] bool over the strided pointmap grid ``points`` [h, w, 3] (camera frame, pixel (stride i, stride j)
         of ``intrinsics``): True where the map already explains the point, so a new keyframe seeds nothing there.
 
         Explained: the map renders opaque there (alpha >= ``seed_alpha``) and its surface is not behind the new point
         by more than ``seed_depth_margin`` of the point's depth (a surface in front of the map, e.g. an object that
-        came into view before a wall the map holds, is not explained). The render is at the keyframe's pose with one
+        came into view before a wall the map holds, is not explained), and, with ``seed_color_error`` > 0 and
+        ``colors`` [h, w, 3] uint8 given, its colour there is within that of the new image's (mean absolute error over
+        the channels, in [0, 1], after a per-channel gain and offset fitted over the opaque pixels, and refitted on
+        those it explains, takes the camera's exposure change out). The render is at the keyframe's pose with one
         pixel per grid point, so the test is per Gaussian that would be seeded. SplaTAM's densification mask
         (silhouette, then depth error) is the same idea."""
         h, w = points.shape[:2]
@@ -262,7 +267,21 @@ class Mapper:
         depth = out.mean_depth().reshape(h, w).cpu().numpy()  # camera units of T_wc (a Sim(3) scale divides out)
         z = points[..., 2]
         behind = depth > z * (1.0 + self.cfg.seed_depth_margin)
-        return (alpha >= self.cfg.seed_alpha) & ~behind
+        ok = (alpha >= self.cfg.seed_alpha) & ~behind
+        if self.cfg.seed_color_error > 0 and colors is not None and ok.sum() >= 16:
+            ren = out.color.reshape(h, w, 3).cpu().numpy().astype(np.float64)
+            img = np.asarray(colors, dtype=np.float64)[:h, :w] / 255.0
+            fit, use = ren.copy(), ok.copy()
+            for _ in range(3):  # least-squares img ~ gain * render + offset, refitted on the pixels it explains
+                if use.sum() < 16:
+                    break
+                for c in range(3):
+                    A = np.stack([ren[..., c][use], np.ones(int(use.sum()))], 1)
+                    gain, offset = np.linalg.lstsq(A, img[..., c][use], rcond=None)[0]
+                    fit[..., c] = gain * ren[..., c] + offset
+                use = ok & (np.abs(fit - img).mean(axis=2) <= self.cfg.seed_color_error)
+            ok &= np.abs(fit - img).mean(axis=2) <= self.cfg.seed_color_error
+        return ok
 
     @torch.no_grad()
     def enforce_budget(self, protect: int | None = None) -> int:

@@ -275,3 +275,24 @@ def test_register_recovers_a_perturbed_pose_against_the_map():
     # what is left (0.65 px) is the planar scene's own bias: Gaussians at one depth composite in index order
     assert err(wrong) > 2.0 and err(T) < 0.4 * err(wrong), (err(T), err(wrong))
     assert len(m.views) == 1 and m.iteration == 0  # the map and its views are untouched
+
+
+def test_colour_test_seeds_where_detail_is_wrong_but_not_for_an_exposure_change():
+    cfg = MappingConfig(map_resolution=32, seed_color_error=0.08)
+    base = plane_keyframe(0, np.eye(4))
+
+    def added(image):
+        m = Mapper(cfg, feature_dim=0)
+        m.add_keyframe(base)
+        n0 = len(m.gmap)
+        second = plane_keyframe(1, _offset(0.004))  # 0.06 px: the same view, noisy enough to dodge the voxel test
+        m.add_keyframe(Keyframe(1, 5, 1.0, image, INTR, second.T_wc, second.points * 1.01, second.confidence))
+        return (len(m.gmap) - n0) / n0
+
+    darker = (base.image.astype(np.float32) * 0.7 + 10).astype(np.uint8)  # the camera's exposure changed
+    assert added(darker) < 0.05
+    changed = base.image.copy()
+    changed[:, :16] = 255 - changed[:, :16]  # the left half shows something else
+    assert 0.4 < added(changed) < 0.8  # the left half, and a little where the render blurs the noisy texture
+    cfg = cfg.model_copy(update={"seed_color_error": 0.0})  # geometry alone: nothing new to seed
+    assert added(changed) < 0.05
