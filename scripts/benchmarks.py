@@ -119,6 +119,9 @@ TABLES: dict[str, Table] = {
                     "repeats after one warm-up, each size in a fresh process."),
     "mapping": Table("Mapping quality with ground-truth poses and depth",
                      "Held-out frames are never trained on; PSNR / SSIM without exposure compensation."),
+    "growth": Table("Map growth on a revisit", "The whole system (synchronous) on a synthetic walk out and back "
+                    "along one arc: the second half sees nothing new. Held-out views of the first pass, never "
+                    "trained on, scored after it and at the end."),
     "track": Table("Tracking alone", "ATE RMSE after Sim(3) Umeyama alignment against the data's ground truth; fps is "
                    "tracking wall time on the machine below (2 shared cores: it varies between runs)."),
     "system": Table("The whole system offline (`omgs run`)", "Tracking, mapping and semantics together, CPU defaults."),
@@ -219,7 +222,7 @@ BENCHES: list[Bench] = [
           headlines=(Headline("whole system offline, TUM fr1/rpy: ATE RMSE", "ate_rmse_m", ".2f", 100.0, " cm"),
                      Headline("whole system offline, TUM fr1/rpy: held-out PSNR over valid pixels", "psnr_valid",
                               ".2f", unit=" dB", target=">= 22 dB"))),
-    Bench("map_growth", "mapping", "map growth, synthetic walk out and back, 1,000 frames, 160x120",
+    Bench("map_growth", "growth", "map growth, synthetic walk out and back, 1,000 frames, 160x120",
           "python -m omgs_engine.bench.mapping --growth --data \"synthetic:0?frames=1000&size=160x120&path=revisit\" "
           "--set system.track_long_side=null --set semantics.enabled=false --set mapping.iterations_per_keyframe=10",
           GROWTH_COLS, cost="expensive", note="semantics off and 10 iterations per keyframe to keep it to about 20 "
