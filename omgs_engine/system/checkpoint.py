@@ -45,6 +45,7 @@ class Checkpoints:
                 save_state(d, "frontend", self._frontend.state_dict())
             if self._semantics is not None:
                 save_state(d, "semantics", self._semantics.state_dict())
+            save_state(d, "device", self._answers.state_dict())  # device priors: the alignment to its world
 
     @classmethod
     def restore(cls, directory: str | Path, cfg: OmgsConfig | None = None, device: str = "cpu") -> SlamSystem:
@@ -68,4 +69,6 @@ class Checkpoints:
                 system._frontend.load_state_dict(load_state(d, "frontend"))
             if system._semantics is not None and (d / "semantics.json").is_file():
                 system._semantics.load_state_dict(load_state(d, "semantics"))
+        if (d / "device.json").is_file():  # absent in checkpoints older than device priors' state
+            system._answers.load_state_dict(load_state(d, "device"))
         return system

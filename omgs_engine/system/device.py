@@ -44,6 +44,21 @@ class PoseAnswerer:
                        "provisional": 0}
         self.last_reason: str | None = None
 
+    def state_dict(self) -> dict[str, Any]:
+        return {"alignment": self.alignment.state_dict(), "device_world": self.device_world,
+                "last_device": None if self.last_device is None else [float(self.last_device[0]),
+                                                                      np.asarray(self.last_device[1])],
+                "carrying": self.carrying, "counts": dict(self.counts), "last_reason": self.last_reason}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.alignment.load_state_dict(state["alignment"])
+        self.device_world = bool(state["device_world"])
+        last = state["last_device"]
+        self.last_device = None if last is None else (float(last[0]), np.asarray(last[1]))
+        self.carrying = bool(state["carrying"])
+        self.counts.update(state["counts"])
+        self.last_reason = state["last_reason"]
+
     # ------------------------------------------------------------------------------------------------ per frame
 
     def screen(self, f: Frame) -> tuple[Frame, dict[str, Any]]:

@@ -183,6 +183,48 @@ class DeviceAlignment:
         self._refine: int | None = None  # the frame of the latest jump, while its offset awaits refinement
         self._recent_residuals: collections.deque[tuple[int, np.ndarray]] = collections.deque(maxlen=jump_frames)
 
+    def state_dict(self) -> dict[str, Any]:
+        """Everything :meth:`load_state_dict` needs to go on as if never stopped (the fit is recomputed from the
+        pairs, which is what :meth:`refit` does after every pair anyway)."""
+        keys = lambda d: [str(k) for k in d]
+
+        def entry(v):  # [T_est (None: not posed yet), T_dev raw, weight, offset in force]
+            return [None if v[0] is None else np.asarray(v[0]), np.asarray(v[1]), float(v[2]), np.asarray(v[3])]
+
+        return {
+            "offset": self.offset.copy(), "jumps": [dict(j) for j in self.jumps], "outliers": list(self.outliers),
+            "history_frames": keys(self.history),
+            "history": [entry(v) for v in self.history.values()],
+            "pair_frames": keys(self.pairs),
+            "device_only": {str(k): entry(v) for k, v in self.device_only.items()},
+            "step_norms": list(self._step_norms), "dev_step_norms": list(self._dev_step_norms),
+            "pending": None if self._pending is None else [int(self._pending[0]), int(self._pending[1]),
+                                                           np.asarray(self._pending[2])],
+            "refine": self._refine,
+            "recent_residuals": [[int(i), np.asarray(r)] for i, r in self._recent_residuals],
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.offset = np.asarray(state["offset"], np.float64)
+        self.jumps = [dict(j) for j in state["jumps"]]
+        self.outliers = [int(i) for i in state["outliers"]]
+        entry = lambda v: [None if v[0] is None else np.asarray(v[0]), np.asarray(v[1]), float(v[2]),
+                           np.asarray(v[3])]
+        self.history = {int(k): entry(v) for k, v in zip(state["history_frames"], state["history"])}
+        self.pairs = collections.OrderedDict((int(k), self.history[int(k)]) for k in state["pair_frames"])
+        self.device_only = {int(k): entry(v) for k, v in state["device_only"].items()}
+        self._step_norms.clear()
+        self._step_norms.extend(float(x) for x in state["step_norms"])
+        self._dev_step_norms.clear()
+        self._dev_step_norms.extend(float(x) for x in state["dev_step_norms"])
+        p = state["pending"]
+        self._pending = None if p is None else (int(p[0]), int(p[1]), np.asarray(p[2]))
+        self._refine = state["refine"]
+        self._recent_residuals.clear()
+        self._recent_residuals.extend((int(i), np.asarray(r)) for i, r in state["recent_residuals"])
+        self.fit_result, self.correction = None, np.zeros(3)
+        self.refit()
+
     def corrected(self, T_dev_raw: np.ndarray, offset: np.ndarray | None = None) -> np.ndarray:
         T = np.array(T_dev_raw, np.float64)
         T[:3, 3] -= self.offset if offset is None else offset

@@ -53,3 +53,34 @@ def test_session_with_device_poses():
     # loose, since 24 frames at 128x96 leave the frontend's local scale uncertain
     assert scale == pytest.approx(st["alignment"]["scale"]) and scale > 2.0
     assert np.median(depth[both] / gt_depth[both]) == pytest.approx(1.0, rel=0.5)
+
+
+def test_checkpoint_keeps_the_device_alignment(tmp_path):
+    """A session restored from a checkpoint answers in the device's world at once, with the same alignment, and goes
+    on exactly as the uninterrupted session does."""
+    from omgs_engine.datasets.synthetic import render_sequence
+
+    seq = list(render_sequence(1, frames=24, width=128, height=96, n_objects=5))
+    rng = np.random.default_rng(1)
+    frames = []
+    for f in seq:
+        T = f.gt_T_wc.copy()
+        T[:3, 3] += 0.003 * rng.normal(size=3)
+        frames.append(replace(f, device=DevicePose(T)))
+    cfg = OmgsConfig().merged(FAST)
+    with SlamSystem(cfg) as a:
+        for f in frames[:16]:
+            a.push(f)
+        a.checkpoint(tmp_path / "ck")
+        before = a.status()["device"]
+        rest_a = [a.push(f) for f in frames[16:]]
+        after_a = a.status()["device"]
+    with SlamSystem.restore(tmp_path / "ck", cfg) as b:
+        assert b.status()["device"] == before
+        rest_b = [b.push(f) for f in frames[16:]]
+        after_b = b.status()["device"]
+    assert before["world"] == "device"
+    assert after_b == after_a
+    for x, y in zip(rest_a, rest_b):
+        assert x.info["pose_source"] == y.info["pose_source"]
+        np.testing.assert_allclose(y.T_wc, x.T_wc, atol=1e-6)
