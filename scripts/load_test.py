@@ -436,7 +436,8 @@ def main(argv: list[str] | None = None) -> int:
     if url is None:
         tmp = tempfile.TemporaryDirectory(prefix="omgs-load-")
         key = "load-test-key"
-        extra = ["--engine", args.engine] + (["--ray-address", args.ray_address] if args.ray_address else [])
+        extra = [] if args.engine == "local" and not args.ray_address else \
+            ["--engine", args.engine] + (["--ray-address", args.ray_address] if args.ray_address else [])
         try:
             proc, url = _start_server(Path(tmp.name), key, args.sessions, extra)
         except RuntimeError as exc:
