@@ -12,8 +12,9 @@ reads it (``open_source``) and pushed through ``SlamSystem`` with the default co
 - ``calib_crop``: undistorted to a new K that keeps only valid pixels (OpenCV ``getOptimalNewCameraMatrix``, alpha 0),
   so the frames have no black border.
 
-Writes one JSON document (date, commit, machine, per window and variant the answers' status counts, the first
-tracked frame, and the ATE RMSE of the tracked frames against the ground truth after a Sim(3) alignment).
+Writes one JSON document (date, commit, machine, command, per window and variant the answers' status counts, the
+first tracked frame, the frames ``trajectory()`` holds and how their poses were found, and the ATE RMSE of the
+trajectory against the ground truth after a Sim(3) alignment).
 """
 
 from __future__ import annotations
@@ -71,6 +72,10 @@ def run_variant(video: Path, data: Path, variant: str, tmp: Path, stamps: np.nda
                 first_tracked = f.index
         st = system.status()
         traj = system.trajectory()
+        frontend = getattr(system, "_frontend", None)
+        sources: dict[str, int] = {}
+        for rec in getattr(frontend, "frames", {}).values():  # how each trajectory pose was found (classical frontend)
+            sources[rec["source"]] = sources.get(rec["source"], 0) + 1
     ate_m = None
     if len(traj) >= 3:
         gt_t, gt_T = read_tum(data / "groundtruth.txt")
@@ -80,6 +85,7 @@ def run_variant(video: Path, data: Path, variant: str, tmp: Path, stamps: np.nda
     return {"ate_rmse_m": ate_m, "variant": variant, "fx": round(K.fx, 2), "fy": round(K.fy, 2),
             "cx": round(K.cx, 2), "cy": round(K.cy, 2),
             "status": status, "frames_tracked": int(st.get("frames_tracked", 0)), "first_tracked": first_tracked,
+            "trajectory_frames": len(traj), "pose_sources": sources,
             "keyframes": int(st.get("keyframes", 0)), "seconds": round(time.monotonic() - t0, 1)}
 
 
@@ -98,7 +104,9 @@ def main(argv: list[str] | None = None) -> int:
     times = np.array([float(r[0]) for r in rows])
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     doc = {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "commit": commit,
-           "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} CPUs", "data": str(data),
+           "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} CPUs",
+           "command": " ".join(["python", "scripts/intrinsics_tracking.py", *(sys.argv[1:] if argv is None else argv)]),
+           "data": str(data),
            "frames": args.frames, "windows": []}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
