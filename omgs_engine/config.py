@@ -60,6 +60,35 @@ class ClassicalTrackingConfig(_Cfg):
                                         "on the translation direction this well")
     init_reset_ratio: float = Field(0.3, ge=0, le=1, description="restart the init pair when fewer of the reference's "
                                     "tracks survive")
+    init_rotation_only_px: float = Field(0.5, ge=0, description="a pair whose median de-rotated flow (what the "
+                                         "rotation-only model of reference and current frame leaves unexplained, "
+                                         "in pixels) is below this is a pure rotation: no two-view solution is "
+                                         "tried and the reference is kept. Tracking noise: 0.1-0.45 px over the first "
+                                         "6.6 degrees of a synthetic pure rotation at 160x120 (the tracks drift as "
+                                         "the rotation grows); TUM fr1/rpy at 320x240 stays above it but for a few "
+                                         "frames of slow turns (0 = off)")
+    init_rotation_reference_deg: float = Field(0.0, ge=0, description="while the pair is a pure rotation, the "
+                                               "reference moves to the current frame once the camera turned this "
+                                               "far (degrees), so that the coming baseline is measured on fresh "
+                                               "tracks (0 = off: the reference is kept while the camera only "
+                                               "rotates). 5 degrees made a synthetic 18-degree rotation followed by "
+                                               "a translation (320x240) initialise with 0.3 instead of 2.7 degrees of "
+                                               "rotation error, but not in other such clips, and delayed a slowly "
+                                               "turning TUM fr1/rpy clip (frames 90-149: 32 frames instead of 22), so "
+                                               "it is off")
+    init_reset_keeps_baseline: bool = Field(False, description="when the reference lost too many tracks, the new "
+                                            "one is the earliest buffered frame that still shares enough (the "
+                                            "baseline gathered is kept), not the current frame. Measured on TUM "
+                                            "fr1/rpy: its 60-frame clips initialised sooner (45 of 60 frames tracked "
+                                            "on average instead of 40, 24 clips) but the whole clip at 320x240 "
+                                            "initialised after 32 frames instead of 25 and scored 2.94 instead of "
+                                            "2.09 cm ATE, so it is off")
+    init_accept_before_reset: bool = Field(True, description="on the frame a reference is given up, a two-view "
+                                           "solution that passes the parallax test is taken without a second "
+                                           "agreeing one (none can come against that reference). Chosen on TUM "
+                                           "fr1/rpy: its 60-frame clips (6 starts x 4 intrinsics variants) tracked "
+                                           "40 of 60 frames on average instead of 35, ATE unchanged, and the whole "
+                                           "clip initialises as before at 640x480 and 320x240")
     init_backward_keyframe: bool = Field(False, description="at initialisation, the earliest frame before the pair that "
                                          "triangulates enough new points with the reference becomes a keyframe too")
     pnp_reprojection_px: float = Field(2.0, gt=0, description="RANSAC threshold of PnP in pixels")

@@ -1,6 +1,17 @@
 """Before the map exists: buffer frames, reject tracks that break the epipolar geometry, try two-view
 initialisation against the reference frame (accepted when two consecutive solutions agree), and on success build
-the first map and keyframes and pose the buffered frames."""
+the first map and keyframes and pose the buffered frames.
+
+Rotation-dominated starts: each pair (reference, current frame) is first scored under the rotation-only model (the
+rotation that best maps the reference's rays onto the current ones); what that model leaves unexplained, the
+de-rotated flow, is the parallax a translation makes. A pair whose de-rotated flow is tracking noise
+(``init_rotation_only_px``) is a pure rotation: no essential matrix is fitted to it (it could only fit noise) and the
+reference is kept (with ``init_rotation_reference_deg`` it moves to the current frame once the camera turned that
+far, so that the baseline to come is measured on fresh tracks: tracks followed through a long rotation drift).
+When the reference loses too many tracks, the new reference is the earliest buffered frame that still shares enough
+of them, not the current frame: the baseline gathered so far is kept instead of starting again from zero. On the
+frame where a reference is given up, a solution that passes the parallax test is taken without waiting for a second
+one (there is no next frame against that reference)."""
 
 from __future__ import annotations
 
@@ -39,6 +50,21 @@ class Initialiser:
         device_baseline = None if device is None or ref.get("device") is None else \
             float(np.linalg.norm(device[:3, 3] - ref["device"][:3, 3]))
         by_device = device_baseline is not None and device_baseline >= self.cfg.device_init_baseline_m
+        # the reference is given up on this frame when it lost too many tracks
+        keep_ref = self._shares_enough(ref, len(common_ref))
+        if len(self.buffer) - 1 > self.ref_buffer_pos and not by_device:
+            rot = derotated_flow(ref["uv"][common_ref], self.trk_uv[common_cur], self.K)
+            if rot is not None:
+                info["init_derotated_px"], info["init_rotation_deg"] = rot
+                if rot[0] < self.cfg.init_rotation_only_px:  # a pure rotation: nothing to triangulate
+                    info["init_pure_rotation"] = True
+                    self.init_candidate = None
+                    turned = 0 < self.cfg.init_rotation_reference_deg <= rot[1]
+                    if turned or not keep_ref:
+                        self.ref_buffer_pos = len(self.buffer) - 1
+                        info["init_reference_reset"] = True
+                    return TrackResult(frame.index, float(frame.timestamp), None, TrackStatus.INITIALIZING,
+                                       info=info)
         if len(self.buffer) - 1 > self.ref_buffer_pos and len(common_ref) >= self.cfg.init_min_inliers:
             tv = two_view_init(ref["uv"][common_ref].astype(np.float64), self.trk_uv[common_cur].astype(np.float64),
                                self.K, self.cfg.init_min_inliers,
@@ -46,19 +72,38 @@ class Initialiser:
                                ransac_px=self.cfg.init_ransac_px)
             if tv is not None:
                 info["init_parallax_deg"] = tv.median_parallax_deg
-                if by_device or self._consistent_candidate(tv):
+                last_chance = not keep_ref and self.cfg.init_accept_before_reset
+                if by_device or self._consistent_candidate(tv) or last_chance:
                     if by_device:
                         info["init_by_device_baseline_m"] = device_baseline
+                    elif last_chance and not self._consistent_candidate(tv):
+                        info["init_before_reset"] = True
                     res = self._initialize(frame, tv, common_ref, common_cur)
-                    res.info.update({k: v for k, v in info.items() if k.startswith("init_by")})
+                    res.info.update({k: v for k, v in info.items() if k.startswith(("init_by", "init_before"))})
                     return res
                 self.init_candidate = (self.ref_buffer_pos, tv.T21)
             else:
                 self.init_candidate = None
-        if len(common_ref) < max(self.cfg.init_min_inliers, self.cfg.init_reset_ratio * len(ref["ids"])):
-            self.ref_buffer_pos = len(self.buffer) - 1  # the reference lost too many tracks: start the pair again
+        if not keep_ref:  # the reference lost too many tracks: the earliest frame that still shares enough
+            self.ref_buffer_pos = self._next_reference()
             info["init_reference_reset"] = True
         return TrackResult(frame.index, float(frame.timestamp), None, TrackStatus.INITIALIZING, info=info)
+
+    def _shares_enough(self, b: dict[str, Any], n_common: int) -> bool:
+        """Whether buffered frame ``b`` may stay (or become) the reference: it shares ``n_common`` tracks with the
+        current frame, at least ``init_min_inliers`` and ``init_reset_ratio`` of its own."""
+        return n_common >= max(self.cfg.init_min_inliers, self.cfg.init_reset_ratio * len(b["ids"]))
+
+    def _next_reference(self) -> int:
+        """The new reference when the current one lost too many tracks: the earliest buffered frame after it that
+        still shares enough tracks with the current frame (``_shares_enough``), so the baseline built up since then is
+        kept; the current frame when none does (or with ``init_reset_keeps_baseline`` off)."""
+        if self.cfg.init_reset_keeps_baseline:
+            for pos in range(self.ref_buffer_pos + 1, len(self.buffer) - 1):
+                b = self.buffer[pos]
+                if self._shares_enough(b, len(common_ids(b["ids"], self.trk_id)[0])):
+                    return pos
+        return len(self.buffer) - 1
 
     def _rotation_only(self, prev: dict[str, Any]) -> np.ndarray:
         """The rotation R [3, 3] from the previous frame's camera to this one's under the pure-rotation model: the
@@ -246,4 +291,27 @@ class Initialiser:
             self._attach(b["index"], b["timestamp"], kf_ref, inv_pose(self.kfs[kf_ref].T_wc) @ T_wc, source)
 
 
-__all__ = ["Initialiser"]
+def derotated_flow(uv_ref: np.ndarray, uv_cur: np.ndarray, K: np.ndarray) -> tuple[float, float] | None:
+    """The rotation-only model of a pair of views from tracked pixels [N, 2] (undistorted): the rotation R that best
+    maps the reference rays onto the current ones (Kabsch, refitted twice without the tracks it explains worst: those
+    over three times the median residual) -> (median de-rotated flow in pixels, rotation angle in degrees), or None
+    under 8 tracks. The de-rotated flow of a track is the angle between its current ray and its reference ray turned
+    by R, times the focal length: zero up to tracking noise under a pure rotation, the parallax of the translation
+    otherwise (the part a rotation cannot imitate)."""
+    if len(uv_ref) < 8:
+        return None
+    b0 = bearings(np.asarray(uv_ref, np.float64), K)
+    b1 = bearings(np.asarray(uv_cur, np.float64), K)
+    keep = np.ones(len(b0), bool)
+    for _ in range(3):
+        R = rotation_between(b0[keep], b1[keep])
+        err = np.arccos(np.clip(np.sum((b0 @ R.T) * b1, 1), -1.0, 1.0))
+        med = float(np.median(err))
+        keep = err <= 3.0 * med if med > 0 else np.ones(len(b0), bool)
+        if keep.sum() < 8:
+            break
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+    return med * 0.5 * (K[0, 0] + K[1, 1]), angle
+
+
+__all__ = ["Initialiser", "derotated_flow"]
