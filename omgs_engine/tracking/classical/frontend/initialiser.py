@@ -311,7 +311,7 @@ def derotated_flow(uv_ref: np.ndarray, uv_cur: np.ndarray, K: np.ndarray) -> tup
         if keep.sum() < 8:
             break
     angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
-    return med * 0.5 * (K[0, 0] + K[1, 1]), angle
+    return float(med * 0.5 * (K[0, 0] + K[1, 1])), angle
 
 
 __all__ = ["Initialiser", "derotated_flow"]
