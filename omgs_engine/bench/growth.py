@@ -40,6 +40,11 @@ def _score(system, views: list) -> dict:
     return {"views": s["views"], "psnr": round(s.get("psnr", float("nan")), 2), "ssim": round(s.get("ssim", float("nan")), 4)}
 
 
+def _snapshot(system, views: list) -> dict:
+    st = system.status()
+    return {"gaussians": st["gaussians"], "keyframes": st["keyframes"], "heldout": _score(system, views)}
+
+
 def revisit_growth(data: str, cfg: OmgsConfig, frames: int | None = None, every: int = 50, heldout_every: int = 25,
                    log=None) -> dict:
     from ..datasets import open_dataset
@@ -64,10 +69,8 @@ def revisit_growth(data: str, cfg: OmgsConfig, frames: int | None = None, every:
             if i + 1 == half:
                 kf_frames = {kf.frame_index for kf in system.keyframes()}
                 held_views = [ds[j] for j in held if j not in kf_frames]
-                first_pass = {"gaussians": system.status()["gaussians"], "keyframes": system.status()["keyframes"],
-                              "heldout": _score(system, held_views)}
-        end = {"gaussians": system.status()["gaussians"], "keyframes": system.status()["keyframes"],
-               "heldout": _score(system, held_views)}
+                first_pass = _snapshot(system, held_views)
+        end = _snapshot(system, held_views)
         budget_pruned = system._mapper.budget_pruned
     return {"data": data, "frames": n, "first_pass_frames": half, "first_pass": first_pass, "end": end,
             "growth": round(end["gaussians"] / max(1, first_pass["gaussians"]), 3),

@@ -406,10 +406,31 @@ class Mapper:
 
     def render_view(self, view: MapView, *, features: bool = True, exposure: bool = True) -> RenderOutput:
         out = self.gmap.render(self._fitted_pose(view), view.intrinsics, features=features)
-        if exposure and view.id in self.exposure:
+        return self._exposed(out, view) if exposure else out
+
+    def _exposed(self, out: RenderOutput, view: MapView) -> RenderOutput:
+        """The render with the view's learned exposure exp(a) c + b applied (none for the gauge keyframe)."""
+        if view.id in self.exposure:
             e = self.exposure[view.id]
             out.color = torch.exp(e[0]) * out.color + e[1]
         return out
+
+    def _loss(self, gm: GaussianMap, out: RenderOutput, view: MapView) -> Tensor:
+        """The mapping loss of one view's render (see the module docstring)."""
+        loss = rgb_loss(out.color, view.image, self.cfg.ssim_lambda, view.valid)
+        if self.cfg.isotropic_weight > 0:
+            loss = loss + self.cfg.isotropic_weight * isotropic_loss(gm.scales[out.radii > 0])
+        for extra in self.extra_losses:
+            loss = loss + extra(out, view, gm)
+        return loss
+
+    @torch.no_grad()
+    def _note_screen_sizes(self, out: RenderOutput, view: MapView) -> None:
+        """Keep each rendered Gaussian's largest on-screen radius (the rows the render saw) for pruning."""
+        sizes = self._screen_sizes()
+        r = out.radii.reshape(-1).to(sizes.dtype) / max(view.intrinsics.width, view.intrinsics.height)
+        n = r.shape[0]
+        torch.maximum(sizes[:n], r, out=sizes[:n])
 
     def register(self, image: np.ndarray, T_wc: np.ndarray, intrinsics: Intrinsics, iterations: int = 30,
                  lr: float = 0.002, valid: np.ndarray | None = None, exposure: tuple[float, float] | None = None
@@ -488,21 +509,13 @@ class Mapper:
         out = self.render_view(view, features=want_features)
         if self.densify_enabled and out.means2d is not None:
             out.means2d.retain_grad()
-        loss = rgb_loss(out.color, view.image, self.cfg.ssim_lambda, view.valid)
-        if self.cfg.isotropic_weight > 0:
-            vis = out.radii > 0
-            loss = loss + self.cfg.isotropic_weight * isotropic_loss(self.gmap.scales[vis])
-        for extra in self.extra_losses:
-            loss = loss + extra(out, view, self.gmap)
+        loss = self._loss(self.gmap, out, view)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         self._fold_pose(view)
         self.iteration += 1
-        with torch.no_grad():
-            sizes = self._screen_sizes()
-            r = out.radii.reshape(-1).to(sizes.dtype) / max(view.intrinsics.width, view.intrinsics.height)
-            torch.maximum(sizes, r, out=sizes)
+        self._note_screen_sizes(out, view)
         if self.densify_enabled:
             self.density.accumulate(out, view.intrinsics.width, view.intrinsics.height)
         return float(loss.detach()), psnr(out.color.detach(), view.image)
@@ -523,18 +536,10 @@ class Mapper:
             want_features = any(True for _ in self.extra_losses)
             pose = self._fitted_pose(view)
         try:
-            out = gm.render(pose, view.intrinsics, features=want_features)
-            if view.id in self.exposure:
-                e = self.exposure[view.id]
-                out.color = torch.exp(e[0]) * out.color + e[1]
+            out = self._exposed(gm.render(pose, view.intrinsics, features=want_features), view)
             if self.densify_enabled and out.means2d is not None:
                 out.means2d.retain_grad()
-            loss = rgb_loss(out.color, view.image, self.cfg.ssim_lambda, view.valid)
-            if self.cfg.isotropic_weight > 0:
-                loss = loss + self.cfg.isotropic_weight * isotropic_loss(gm.scales[out.radii > 0])
-            for extra in self.extra_losses:
-                loss = loss + extra(out, view, gm)
-            loss.backward()
+            self._loss(gm, out, view).backward()
         except RuntimeError:
             with lock:
                 if self.version != version:  # re-anchored in place during the backward pass
@@ -557,11 +562,7 @@ class Mapper:
             opt.step()
             self._fold_pose(view)
             self.iteration += 1
-            with torch.no_grad():
-                sizes = self._screen_sizes()
-                r = out.radii.reshape(-1).to(sizes.dtype) / max(view.intrinsics.width, view.intrinsics.height)
-                n = r.shape[0]
-                torch.maximum(sizes[:n], r, out=sizes[:n])
+            self._note_screen_sizes(out, view)
             if self.densify_enabled:
                 if not grown:  # the densification statistics are per Gaussian of the map as it is now
                     self.density.accumulate(out, view.intrinsics.width, view.intrinsics.height)
