@@ -133,6 +133,7 @@ def run_offline(data: str, out: str | Path, cfg: OmgsConfig, *, size: tuple[int,
             metrics["dropped"] = status["dropped"]
             metrics["map_lag_end_of_stream"] = lag_at_end
             metrics["map_lag"] = status["map_lag"]
+            metrics["map_growth"] = status["map_growth"]
             metrics["peak_rss_mb"] = peak_rss_mb()
             (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=float))
             logger.info("metrics: %s", json.dumps({k: metrics[k] for k in ("frames", "keyframes", "gaussians",

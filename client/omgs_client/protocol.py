@@ -213,6 +213,26 @@ class MapLag(BaseModel):
     max_insert_delay_s: float = Field(description="the longest a keyframe waited to enter the map so far")
 
 
+class KeyframeSeeding(BaseModel):
+    """What the last keyframe added to the map (``mapping.seed_unexplained``)."""
+
+    keyframe: int
+    candidates: int = Field(description="its pointmap samples with confidence")
+    explained: int = Field(description="of those, the ones the map already explained (not seeded)")
+    seeded: int = Field(description="Gaussians it added")
+
+
+class MapGrowth(BaseModel):
+    """How the map grows with the scene: Gaussians seeded where the map did not explain a keyframe yet, samples left
+    out because it did, and the budget ``mapping.max_gaussians`` with what it pruned. Totals over the map's life."""
+
+    max_gaussians: int = Field(description="the budget (0: none)")
+    budget_pruned: int = Field(description="Gaussians dropped to keep the budget (the least opaque first)")
+    seeded: int = Field(description="Gaussians the keyframes seeded")
+    explained: int = Field(description="pointmap samples not seeded because the map already explained them")
+    last_keyframe: KeyframeSeeding | None = None
+
+
 class SessionInfo(BaseModel):
     """A session's description and status (``POST``/``GET /v1/sessions/{id}``, ``finalize``)."""
 
@@ -251,6 +271,8 @@ class SessionInfo(BaseModel):
                                             "seqs_lost [first, last], checkpoints_skipped; None if it was whole")
     map_lag: MapLag | None = Field(None, description="how far the map is behind the tracker (None before the "
                                    "engine starts)")
+    map_growth: MapGrowth | None = Field(None, description="how the map grows: seeded, explained, the budget and what "
+                                         "it pruned (None before the engine starts)")
 
 
 class SessionList(BaseModel):

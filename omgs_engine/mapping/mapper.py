@@ -147,8 +147,10 @@ class Mapper:
         #: (a keyframe's new Gaussians) are counted apart: the step's gradients still hold for the rows it saw
         self.version = 0
         self.appended = 0
-        self.seeding: dict = {}  # the last keyframe's seeding: pointmap pixels offered, already explained by the map
+        self.seeding: dict = {}  # the last keyframe's seeding: pointmap pixels offered, already explained, seeded
         self.budget_pruned = 0  # Gaussians dropped to keep max_gaussians
+        self.seeded_total = 0  # Gaussians the keyframes seeded, over the map's life
+        self.explained_total = 0  # pointmap samples not seeded because the map already explained them
 
     # ---------------------------------------------------------------------------------------------------------------
     # views
@@ -229,15 +231,20 @@ class Mapper:
                                      kf.image[::stride, ::stride]).reshape(-1)
             explained = int((valid & covered).sum())
             valid &= ~covered
-        self.seeding = {"candidates": int((conf > 0).sum()), "explained": explained}
         pw = pts[valid] @ T[:3, :3].T + T[:3, 3]  # a Sim(3) T_wc folds its scale into the points
         focal = kf.intrinsics.fx / stride  # footprint = world distance / focal (a Sim(3) scale is in the distance)
+        before = len(self.gmap)
         self.gmap.add_from_pointmap(pw, col[valid], conf[valid], kf.id, cam_center=T[:3, 3], focal=focal,
                                     conf_threshold=self.cfg.confidence_threshold,
                                     voxel_size=self.cfg.voxel_size or None,
                                     init_opacity=self.cfg.init_opacity, init_scale=self.cfg.init_scale,
                                     optimizer=self._optimizer)
         self.appended += 1
+        seeded = len(self.gmap) - before
+        self.seeding = {"keyframe": int(kf.id), "candidates": int((conf > 0).sum()), "explained": explained,
+                        "seeded": seeded}
+        self.seeded_total += seeded
+        self.explained_total += explained
         self.enforce_budget(protect=int(kf.id))
         view = MapView(kf.id, "keyframe", torch.as_tensor(img, device=self.device).float() / 255.0, T, intr,
                        kf.frame_index, self._view_mask(seen, intr))
@@ -301,6 +308,15 @@ class Mapper:
         removed = self.gmap.prune(keep, self._optimizer)
         self.budget_pruned += removed
         return removed
+
+    def growth(self) -> dict:
+        """How the map grows: the budget (``max_gaussians``, 0: none) and the Gaussians it pruned, the Gaussians the
+        keyframes seeded and the pointmap samples they left out because the map already explained them (totals), and
+        the last keyframe's seeding (``candidates``: its pointmap samples with confidence, ``explained``,
+        ``seeded``)."""
+        return {"max_gaussians": int(self.cfg.max_gaussians), "budget_pruned": int(self.budget_pruned),
+                "seeded": int(self.seeded_total), "explained": int(self.explained_total),
+                "last_keyframe": dict(self.seeding) or None}
 
     def add_mapping_frame(self, frame_index: int, image: np.ndarray, T_wc, intrinsics: Intrinsics,
                           valid: np.ndarray | None = None) -> MapView:
@@ -646,7 +662,11 @@ class Mapper:
         return {"tensors": tensors, "meta": {"map": self.gmap.metadata(), "views": views,
                                              "keyframe_order": list(self.keyframe_order), "iteration": self.iteration,
                                              "densify_enabled": self.densify_enabled,
-                                             "pose_scale": self._pose_scale}}
+                                             "pose_scale": self._pose_scale,
+                                             "growth": {"budget_pruned": self.budget_pruned,
+                                                        "seeded": self.seeded_total,
+                                                        "explained": self.explained_total,
+                                                        "last_keyframe": self.seeding}}}
 
     def load_state_dict(self, state: dict) -> None:
         tensors, meta = state["tensors"], state["meta"]
@@ -676,3 +696,8 @@ class Mapper:
             self._register(view)  # pose deltas (and nothing else: the exposures are loaded) for the restored views
         self.iteration = int(meta.get("iteration", 0))
         self.densify_enabled = bool(meta.get("densify_enabled", self.densify_enabled))
+        growth = meta.get("growth") or {}  # absent in checkpoints older than the counters
+        self.budget_pruned = int(growth.get("budget_pruned", 0))
+        self.seeded_total = int(growth.get("seeded", 0))
+        self.explained_total = int(growth.get("explained", 0))
+        self.seeding = dict(growth.get("last_keyframe") or {})

@@ -291,6 +291,7 @@ class SlamSystem(Workers, Readers, Checkpoints):
             "dropped": dropped,
             "backpressure": backpressure,
             "map_lag": self.map_lag(),
+            "map_growth": self._mapper.growth(),
             "worker_errors": errors,
             "backends": self.backends(),
             "text_queries": {"available": reason is None, "reason": reason},

@@ -558,7 +558,8 @@ class Session:
             worker_errors=list(st.get("worker_errors", [])), backends=dict(st.get("backends", {})),
             text_queries=dict(st.get("text_queries", {})), device=st.get("device"), error=self.error,
             final_refinement=st.get("final_refinement"), scale_levels=self.cfg.semantics.scale_levels,
-            storage_error=self.storage_error, recovery=self.recovery, map_lag=st.get("map_lag"))
+            storage_error=self.storage_error, recovery=self.recovery, map_lag=st.get("map_lag"),
+            map_growth=st.get("map_growth"))
 
     def done_message(self) -> P.DoneMessage:
         i = self.info()

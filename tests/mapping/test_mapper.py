@@ -232,6 +232,7 @@ def test_a_keyframe_seeds_only_where_the_map_does_not_explain_its_view():
     n0, new, seeding = added(cfg, noisy(plane_keyframe(1, _offset(0.1), seed=1)))
     assert n0 == 32 * 24 and new <= 0.15 * n0, (n0, new)
     assert seeding["explained"] >= 0.8 * n0 and seeding["candidates"] == n0
+    assert seeding["seeded"] == new and seeding["keyframe"] == 1
     # without the test every keyframe seeds wherever it sees (up to the voxel de-duplication)
     _, new_all, _ = added(cfg.model_copy(update={"seed_unexplained": False}),
                           noisy(plane_keyframe(1, _offset(0.1), seed=1)))
@@ -253,6 +254,12 @@ def test_map_budget_drops_the_least_opaque_gaussians_but_never_the_new_keyframes
         assert len(m.gmap) <= cap
         assert int((m.gmap.keyframe_ids == k).sum()) == 32 * 24  # the new keyframe is whole
     assert m.budget_pruned == 3 * 32 * 24 - len(m.gmap)
+    growth = m.growth()
+    assert growth["max_gaussians"] == cap and growth["budget_pruned"] == m.budget_pruned
+    assert growth["seeded"] == 3 * 32 * 24 and growth["last_keyframe"]["seeded"] == 32 * 24
+    m2 = Mapper(MappingConfig(map_resolution=32, max_gaussians=cap), feature_dim=0)
+    m2.load_state_dict(m.state_dict())  # a restored map keeps its counters
+    assert m2.growth() == growth
     kept = m.gmap.means
     assert not any(bool((kept == p).all(dim=1).any()) for p in faint)
 

@@ -146,6 +146,9 @@ def test_stream_render_query_export_finalize(server, frames):
     assert info["state"] == "active" and info["frames_tracked"] == len(posed) and info["keyframes"] >= 1
     lag = info["map_lag"]  # how far the map is behind the tracker, from the engine
     assert lag["keyframes_made"] == info["keyframes"] and 0 <= lag["keyframes_inserted"] <= lag["keyframes_made"]
+    growth = info["map_growth"]  # how the map grows: what the keyframes seeded, left out, and the budget pruned
+    assert growth["max_gaussians"] > 0 and growth["budget_pruned"] == 0
+    assert growth["seeded"] > 0 and growth["last_keyframe"]["candidates"] >= growth["last_keyframe"]["explained"]
     T_last = posed[-1]["T_wc"]
     for output, channels in (("rgb", 3), ("depth", 1), ("features", 3)):
         r = httpx.post(f"{server.url}/v1/sessions/{sid}/render", headers=h, timeout=120,
