@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from . import bench_device, bench_render, bench_semantics, bench_track, config, eval, run, synth, weights
+from . import bench_device, bench_mapping, bench_render, bench_semantics, bench_track, config, eval, run, synth, weights
 from .bench_semantics import BENCH_SEGMENTERS
 
 __all__ = ["BENCH_SEGMENTERS", "build_parser", "main"]
@@ -22,12 +22,15 @@ def build_parser() -> argparse.ArgumentParser:
         command.add_parser(sub)
     bench = sub.add_parser("bench", help="benchmarks (print numbers, assert nothing)")
     bsub = bench.add_subparsers(dest="bench_command", required=True)
-    for command in (bench_render, bench_track, bench_semantics, bench_device):
+    for command in (bench_render, bench_track, bench_semantics, bench_device, bench_mapping):
         command.add_parser(bsub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:2] == ["bench", "mapping"]:  # its own parser (python -m omgs_engine.bench.mapping), all arguments to it
+        return bench_mapping.main(argv[2:])
     args = build_parser().parse_args(argv)
     from ..allocator import tune_allocator
 

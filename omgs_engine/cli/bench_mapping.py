@@ -1,4 +1,4 @@
-"""``python -m omgs_engine.bench.mapping``: mapping quality with GT poses and depth (:mod:`omgs_engine.bench.mapping`),
+"""``omgs bench mapping`` (or ``python -m omgs_engine.bench.mapping``): mapping quality with GT poses and depth (:mod:`omgs_engine.bench.mapping`),
 and the map-fidelity ladder, warp and lag measurements (:mod:`omgs_engine.bench.fidelity`)."""
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ def provenance(argv: list[str] | None = None) -> dict:
                                 check=False).stdout.strip() or None
     except OSError:
         commit = None
-    cmd = "python -m omgs_engine.bench.mapping " + " ".join(sys.argv[1:] if argv is None else argv)
+    cmd = "omgs bench mapping " + " ".join(sys.argv[1:] if argv is None else argv)
     return {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), "commit": commit,
             "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} cores, torch threads "
                        f"{torch.get_num_threads()}, load {' '.join(f'{x:.1f}' for x in os.getloadavg())}",
@@ -39,6 +39,14 @@ def _emit(result: dict, path: str | None, argv: list[str] | None) -> None:
         Path(path).write_text(json.dumps(result, indent=1, default=float))
 
 
+def add_parser(bsub) -> None:
+    """``omgs bench mapping`` in ``omgs bench --help``; :func:`omgs_engine.cli.main` hands its arguments to
+    :func:`main`, which has its own parser (``omgs bench mapping --help``)."""
+    bsub.add_parser("mapping", add_help=False,
+                    help="mapping quality with GT poses and depth; --ladder, --lag, --warp, --growth "
+                         "(omgs bench mapping --help)")
+
+
 def _size(text: str) -> tuple[int, int]:
     w, h = (int(x) for x in text.lower().split("x"))
     return w, h
@@ -53,7 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     from ..bench import mapping
     from ..config import OmgsConfig, apply_overrides
 
-    p = argparse.ArgumentParser(description=mapping.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="omgs bench mapping", description=mapping.__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", default="synthetic:0")
     p.add_argument("--size", default="160x120")
     p.add_argument("--frames", type=int, default=60)

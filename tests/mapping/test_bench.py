@@ -46,3 +46,17 @@ def test_gsplat_backend_without_cuda_is_one_clear_error(capsys):
     assert main(["bench", "render", "--gaussians", "100", "--size", "32x24", "--backend", "gsplat"]) == 2
     err = capsys.readouterr().err
     assert "--backend gsplat needs CUDA" in err and "Traceback" not in err
+
+
+def test_omgs_bench_mapping_runs_the_mapping_bench(tmp_path, capsys):
+    """``omgs bench mapping`` is the mapping bench's own command line, listed in ``omgs bench --help``."""
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "--help"])
+    assert exc.value.code == 0 and "mapping" in capsys.readouterr().out
+    out = tmp_path / "m.json"
+    assert main(["bench", "mapping", "--data", "synthetic:0", "--size", "32x24", "--frames", "6",
+                 "--keyframe-every", "3", "--set", "iterations_per_keyframe=2", "--set", "final_iterations=2",
+                 "--json-out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["command"].startswith("omgs bench mapping --data synthetic:0")
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == result
