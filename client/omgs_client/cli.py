@@ -426,13 +426,29 @@ def _finish_upload(args, c: OmgsClient, info, out_dir: Path, k, result: dict) ->
     traj_path = c.save_trajectory(sid, out_dir / "trajectory.txt")
     map_path = c.export_map(sid, out_dir / "map.ply")
     session_json = out_dir / "session.json"
+    poses = sum(1 for line in traj_path.read_text().splitlines() if line.strip() and not line.startswith("#"))
     result.update({"state": info.state, "keyframes": info.keyframes, "gaussians": info.gaussians,
-                   "trajectory": str(traj_path), "map": str(map_path), "map_bytes": map_path.stat().st_size})
+                   "trajectory": str(traj_path), "trajectory_poses": poses, "map": str(map_path),
+                   "map_bytes": map_path.stat().st_size})
     session_json.write_text(json.dumps({**result, "session": info.model_dump(mode="json")}, indent=2,
                                        default=_json_default))
     _emit(args, result, f"session {sid} ready: {info.keyframes} keyframes, {info.gaussians} Gaussians\n"
-                        f"  trajectory: {traj_path}\n  map:        {map_path}\n  summary:    {session_json}")
+                        f"  trajectory: {traj_path} ({_poses_note(poses, result)})\n  map:        {map_path}\n"
+                        f"  summary:    {session_json}")
     return EXIT_OK
+
+
+def _poses_note(poses: int, result: dict) -> str:
+    """How many frames the trajectory poses, and why it can hold more than the stream answered as tracked: frames
+    answered ``initializing`` (before the two-view initialisation found its parallax) are posed afterwards against
+    the first map."""
+    done = result.get("done") or {}
+    received = done.get("frames_received")
+    note = f"{poses} poses" if received is None else f"{poses} poses of {received} frames"
+    waited = (result.get("tracking_status") or {}).get("initializing", 0)
+    if waited and poses > done.get("frames_tracked", poses):
+        note += f"; the {waited} frames answered 'initializing' were posed after the initialisation"
+    return note
 
 
 def finalize_with_progress(args, c: OmgsClient, sid: str):

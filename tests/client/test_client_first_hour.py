@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from client_live_server import API_KEY, ServerProcess, write_scene_video
+from client_live_server import API_KEY
 from omgs_client import OmgsClient, open_source
 from omgs_client.cli import build_parser
 
@@ -45,8 +45,9 @@ def _cli(server, *argv: str, key: str = API_KEY, timeout: float = 300, **kw) -> 
                           capture_output=True, text=True, timeout=timeout, **kw)
 
 
-def _in_pty(cmd: list[str], timeout: float = 300) -> tuple[int, str]:
-    """Run ``cmd`` with stderr on a pseudo-terminal (progress bars show only on a terminal); (rc, stderr text)."""
+def _in_pty(cmd: list[str], timeout: float = 300) -> tuple[int, str, str]:
+    """Run ``cmd`` with stderr on a pseudo-terminal (progress bars show only on a terminal); (rc, stderr text,
+    stdout text)."""
     master, slave = pty.openpty()
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 160, 0, 0))  # a 0-column terminal shows no bar
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=slave, text=True)
@@ -66,39 +67,26 @@ def _in_pty(cmd: list[str], timeout: float = 300) -> tuple[int, str]:
         elif proc.poll() is not None:
             break
     os.close(master)
-    proc.communicate(timeout=30)
-    return proc.returncode, b"".join(chunks).decode(errors="replace")
-
-
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    srv = ServerProcess(tmp_path_factory.mktemp("omgs-data"))
-    try:
-        yield srv
-    finally:
-        srv.stop()
-
-
-@pytest.fixture(scope="module")
-def video(tmp_path_factory) -> tuple[Path, Path]:
-    return write_scene_video(tmp_path_factory.mktemp("video"), N_FRAMES, W, H)
+    out, _ = proc.communicate(timeout=30)
+    return proc.returncode, b"".join(chunks).decode(errors="replace"), out
 
 
 @pytest.fixture(scope="module")
 def uploaded(server, video, tmp_path_factory):
-    """One upload through the CLI with stderr on a terminal, a 2 s refinement budget and a timestamps file."""
+    """One upload through the CLI with stderr on a terminal, an 8 s refinement budget and a timestamps file: (summary,
+    output folder, what it printed (stderr, then stdout), timestamps, seconds)."""
     out = tmp_path_factory.mktemp("upload")
     path, yaml = video
     stamps = 1305031229.5 + 0.04 * np.arange(N_FRAMES)
     ts_file = out.parent / "times.txt"
     ts_file.write_text("# timestamp filename\n" + "".join(f"{t:.6f} rgb/{i}.png\n" for i, t in enumerate(stamps)))
     t0 = time.monotonic()
-    rc, err = _in_pty([_exe("omgs-client"), "upload", str(path), "--intrinsics", str(yaml), "--out", str(out),
+    rc, err, stdout = _in_pty([_exe("omgs-client"), "upload", str(path), "--intrinsics", str(yaml), "--out", str(out),
                        "--timestamps", str(ts_file), "--refine-seconds", "8", *FAST, *ENDLESS,
                        "--server", server.url, "--api-key", API_KEY])
     assert rc == 0, err[-3000:] + server.log_tail()
     summary = json.loads((out / "session.json").read_text())
-    return summary, out, err, stamps, time.monotonic() - t0
+    return summary, out, err + stdout, stamps, time.monotonic() - t0
 
 
 def _sid(uploaded) -> str:
@@ -119,6 +107,18 @@ def test_upload_shows_refinement_progress_and_keeps_to_the_budget(uploaded):
     # the budget is checked before each iteration: it is overrun by one iteration at most
     assert 8.0 <= fr["seconds_elapsed"] < 8.0 + 30.0
     assert "stopped by the 8 s budget" in err
+
+
+def test_the_summary_counts_every_posed_frame(uploaded):
+    """Frames answered 'initializing' (before the two-view initialisation) are posed afterwards against the first
+    map: the summary says how many poses the trajectory holds, and why that is more than the frames tracked live."""
+    summary, out, err, _, _ = uploaded
+    lines = [ln for ln in (out / "trajectory.txt").read_text().splitlines() if ln.strip()]
+    assert summary["trajectory_poses"] == len(lines) == N_FRAMES
+    assert f"({N_FRAMES} poses of {N_FRAMES} frames" in err
+    waited = summary["tracking_status"].get("initializing", 0)
+    assert summary["done"]["frames_tracked"] <= N_FRAMES - waited
+    assert (f"the {waited} frames answered 'initializing' were posed after the initialisation" in err) == (waited > 0)
 
 
 def test_session_status_reports_progress_while_refining(server, video):
@@ -263,7 +263,7 @@ def test_depth_preview_next_to_the_16_bit_depth(server, uploaded, tmp_path):
 
 
 def test_render_shows_that_it_is_waiting(server, uploaded, tmp_path):
-    rc, err = _in_pty([_exe("omgs-client"), "render", _sid(uploaded), "--width", "320", "--out",
+    rc, err, _ = _in_pty([_exe("omgs-client"), "render", _sid(uploaded), "--width", "320", "--out",
                        str(tmp_path / "big.png"), "--server", server.url, "--api-key", API_KEY])
     assert rc == 0 and "rendering rgb 320x240 on the server" in err
     assert cv2.imread(str(tmp_path / "big.png")).shape == (240, 320, 3)
