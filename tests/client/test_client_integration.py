@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from client_live_server import API_KEY, CuttableProxy, ServerProcess, write_scene_video
+from client_live_server import API_KEY, CuttableProxy
 from omgs_client import FrameStreamer, OmgsClient, TextQueriesUnavailable, open_source
 from omgs_client.cli import main as cli_main
 
@@ -29,20 +29,6 @@ N_FRAMES, W, H = 30, 160, 120
 # on a shared CPU, and these tests are about the client, not map quality.
 FAST = {"mapping": {"iterations_per_keyframe": 3, "final_iterations": 3}}
 FAST_SETS = [a for k, v in FAST["mapping"].items() for a in ("--set", f"mapping.{k}={v}")]
-
-
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    srv = ServerProcess(tmp_path_factory.mktemp("omgs-data"))
-    try:
-        yield srv
-    finally:
-        srv.stop()
-
-
-@pytest.fixture(scope="module")
-def video(tmp_path_factory) -> tuple[Path, Path]:
-    return write_scene_video(tmp_path_factory.mktemp("video"), N_FRAMES, W, H)
 
 
 @pytest.fixture
