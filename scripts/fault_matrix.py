@@ -27,6 +27,8 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
+from script_support import free_port, synthetic_jpegs
+
 ROOT = Path(__file__).resolve().parents[1]
 KEY = "fault-matrix-key"
 #: (crash point, the hit to die on, what the client does: stream / finalize / delete / restore)
@@ -48,12 +50,6 @@ def _env() -> dict:
     env["PYTHONPATH"] = os.pathsep.join(paths + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
     env.pop("OMGS_FAULT", None)
     return env
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Zygote:
@@ -111,7 +107,7 @@ class _Forked:
 class Server:
     def __init__(self, data_dir: Path, fake: bool, zygote: Zygote | None = None):
         self.data_dir, self.fake, self.zygote = data_dir, fake, zygote
-        self.port = _free_port()
+        self.port = free_port()
         self.proc: subprocess.Popen | None = None
         self.log_path = data_dir.parent / "server.log"
         self.url = f"http://127.0.0.1:{self.port}"
@@ -167,16 +163,7 @@ class Server:
 
 
 def make_frames(n: int, w: int = 160, h: int = 120):
-    import cv2
-
-    from omgs_engine.datasets.synthetic import render_sequence
-
-    out = []
-    for f in render_sequence(0, frames=n, width=w, height=h):
-        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(f.image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 92])
-        out.append((f.timestamp, buf.tobytes()))
-    K = f.intrinsics
-    return out, {"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy, "width": K.width, "height": K.height}
+    return synthetic_jpegs(n, w, h)
 
 
 def _msg(seq: int, ts: float, img: bytes) -> bytes:

@@ -28,6 +28,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import httpx
+from script_support import synthetic_jpegs
 
 ROOT = Path(__file__).resolve().parents[1]
 OPENAPI = ROOT / "openapi" / "openapi.json"
@@ -82,25 +83,12 @@ class FuzzFailure(AssertionError):
         super().__init__(f"{len(failures)} fuzz failure(s):\n" + "\n\n".join(lines))
 
 
-def _synthetic_frames(n: int) -> tuple[list[tuple[float, bytes]], dict]:
-    import cv2
-
-    from omgs_engine.datasets.synthetic import render_sequence
-
-    out = []
-    for f in render_sequence(0, frames=n, width=W, height=H):
-        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(f.image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 92])
-        out.append((f.timestamp, buf.tobytes()))
-    K = f.intrinsics
-    return out, {"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy, "width": K.width, "height": K.height}
-
-
 def make_session(url: str, key: str, frames: int = 6) -> str:
     """A session with ``frames`` synthetic frames streamed into it (so the map is not empty)."""
     import msgpack
     from websockets.sync.client import connect
 
-    seq_frames, K = _synthetic_frames(max(1, frames))
+    seq_frames, K = synthetic_jpegs(max(1, frames), W, H)
     h = {"Authorization": f"Bearer {key}"}
     r = httpx.post(url + "/v1/sessions", json={"name": "fuzz", "intrinsics": K}, headers=h, timeout=120)
     r.raise_for_status()

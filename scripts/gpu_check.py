@@ -35,6 +35,8 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
+from script_support import start_server
+
 ROOT = Path(__file__).resolve().parents[1]
 SCHEMA_VERSION = 1
 STEPS = ("cuda_tests", "gsplat_parity", "bench_render", "mast3r", "server", "run_tum")  # run_tum last: the longest
@@ -331,15 +333,8 @@ def step_mast3r(args) -> dict:
             "pose_check": check, "timed_default_matcher": timed, "peak_gpu_mb": _peak_gpu_mb()}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def step_server(args) -> dict:
     """A real omgs-server on ``device``; the SDK streams a short sequence, renders a view and asks a point query."""
-    import httpx
     import numpy as np
     from omgs_client import OmgsClient
     from omgs_client.errors import BadRequest
@@ -347,29 +342,12 @@ def step_server(args) -> dict:
     from omgs_engine.datasets.synthetic import render_sequence
 
     key = "gpu-check-key"
-    port = _free_port()
     data_dir = Path(args.work) / "server-data"
     log_path = Path(args.work) / "server.log"
     env = {**_env(args.dry_run), "OMGS_API_KEYS": key}
-    cmd = [sys.executable, "-m", "omgs_server.cli", "--host", "127.0.0.1", "--port", str(port), "--device",
-           args.device, "--data-dir", str(data_dir)]
-    with open(log_path, "wb") as log:
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
-    url = f"http://127.0.0.1:{port}"
+    proc, url = start_server(data_dir, log_path, env, device=args.device, timeout=60, cwd=ROOT)
     res: dict = {"device": args.device}
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            if proc.poll() is not None:
-                raise RuntimeError(f"omgs-server exited with {proc.returncode}")
-            try:
-                if httpx.get(url + "/healthz", timeout=1.0).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError("omgs-server did not answer /healthz in 60 s")
-            time.sleep(0.2)
         n, (w, h) = (4, (96, 72)) if args.dry_run else (30, (640, 480))
         frames = list(render_sequence(seed=1, frames=n, width=w, height=h))
         K = frames[0].intrinsics

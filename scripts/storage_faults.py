@@ -25,6 +25,8 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
+from script_support import synthetic_jpegs
+
 ROOT = Path(__file__).resolve().parents[1]
 for p in (ROOT, ROOT / "server", ROOT / "client"):
     sys.path.insert(0, str(p))
@@ -33,15 +35,9 @@ for p in (ROOT, ROOT / "server", ROOT / "client"):
 def build(d: Path, frames: int) -> tuple[bytes, bytes, int]:
     """A store with ``frames`` records of real JPEG frames; (index before the last record, full log, start of the
     last record)."""
-    import cv2
-
-    from omgs_engine.datasets.synthetic import render_sequence
     from omgs_server.store import SessionStore
 
-    imgs = []
-    for f in render_sequence(0, frames=frames, width=80, height=60):
-        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(f.image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 92])
-        imgs.append(buf.tobytes())
+    imgs = [jpg for _, jpg in synthetic_jpegs(frames, 80, 60)[0]]
     s = SessionStore(d, fsync=False, create=True)
     s.set_meta(owner="o")
     for i, img in enumerate(imgs[:-1]):
