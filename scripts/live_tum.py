@@ -7,8 +7,11 @@
 Live (default): starts its own CPU ``omgs-server`` on a free loopback port (temporary data directory), creates a
 ``live`` session with the dataset's intrinsics, and streams the frames through the SDK's ``FrameStreamer`` at
 ``--fps`` (JPEG, the frames undistorted on the client as ``omgs-client`` does). The answers are counted by status,
-the skipped ones by reason, and the seqs that were skipped are recorded (the drop pattern of this run). The result
-depends on the machine's load (a loaded machine skips more frames): the JSON keeps the load average.
+the skipped ones by reason, and the seqs that were skipped are recorded (the drop pattern of this run). Beside the
+stream a watcher samples the map twice a second (keyframes, Gaussians, ``map_lag``: keyframes made / inserted, seconds
+behind, the longest insertion delay) and, when half the frames are sent, renders the newest pose of the trajectory
+(time, coverage, PSNR against that frame): the map a live client sees mid-stream. The result depends on the machine's
+load (a loaded machine skips more frames): the JSON keeps the load average.
 
 ``--emulate-drop K``: no server. The frames a live run would skip are dropped offline (every K-th frame, or
 ``--drop-seqs`` read from a live run's JSON) and the rest go straight to the classical frontend with the live mode's
@@ -25,14 +28,16 @@ import argparse
 import json
 import os
 import platform
-import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections import Counter
 from datetime import datetime, timezone
 from pathlib import Path
+
+from script_support import start_server
 
 
 def machine() -> dict:
@@ -116,14 +121,42 @@ def emulate(frames, drop: set[int], ba_delay: int | None, overrides: list[str]) 
     return {"status": dict(status), "lost_seqs": lost, "dropped": len(drop)}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def _watch_map(url: str, key: str, sid: str, stop, mid, frames_by_ts: dict, rows: list, mid_render: dict) -> None:
+    """Twice a second (a thread beside the stream): the session's keyframes, Gaussians and map lag (``map_lag``). Once ``mid`` is set (half the
+    frames sent): a render at the newest pose the trajectory holds, timed, with its coverage (pixels the map's depth
+    reaches) and its PSNR against that frame (undistorted, as sent), both at 160x120: does a live client see the
+    current view's surroundings?"""
+    import numpy as np
+    from omgs_client import OmgsClient
+
+    t0 = time.monotonic()
+    with OmgsClient(url, api_key=key) as c:
+        while not stop.wait(0.5):
+            info = c.get_session(sid)
+            lag = info.map_lag.model_dump() if info.map_lag is not None else {}
+            rows.append({"s": round(time.monotonic() - t0, 1), "keyframes": info.keyframes,
+                         "gaussians": info.gaussians, **lag})
+            if mid.is_set() and not mid_render:
+                traj = c.trajectory(sid)
+                if not len(traj):
+                    continue
+                ts, T = float(traj.timestamps[-1]), traj.matrices()[-1]
+                t1 = time.monotonic()
+                rgb = c.render(sid, T, 160, 120, output="rgb")
+                depth = c.render(sid, T, 160, 120, output="depth")
+                mid_render.update({"at_s": round(t1 - t0, 1), "render_ms": round((time.monotonic() - t1) * 1e3, 1),
+                                   "coverage": round(float((depth > 0).mean()), 3), "keyframes": info.keyframes})
+                index, image = frames_by_ts.get(round(ts, 6), (None, None))
+                if image is not None:
+                    import cv2
+
+                    small = cv2.resize(image, (160, 120), interpolation=cv2.INTER_AREA).astype(np.float64)
+                    mse = float(np.mean((rgb.astype(np.float64) - small) ** 2))
+                    mid_render.update({"frame_index": index,
+                                       "psnr": round(10 * np.log10(255.0 ** 2 / max(mse, 1e-9)), 2)})
 
 
 def live(frames, fps: float, overrides: list[str], jpeg_quality: int) -> dict:
-    import httpx
     from omgs_client import OmgsClient
 
     from omgs_engine.camera import Undistorter
@@ -143,23 +176,9 @@ def live(frames, fps: float, overrides: list[str], jpeg_quality: int) -> dict:
         node[last] = yaml.safe_load(val)
     tmp = tempfile.TemporaryDirectory(prefix="omgs-live-tum-")
     key = "live-tum-key"
-    port = _free_port()
-    exe = Path(sys.executable).with_name("omgs-server")
-    cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "omgs_server.cli"]
-    log = open(Path(tmp.name) / "server.log", "wb")  # noqa: SIM115 (closed in the finally below)
-    proc = subprocess.Popen(cmd + ["--host", "127.0.0.1", "--port", str(port), "--device", "cpu", "--data-dir",
-                                   str(Path(tmp.name) / "data"), "--log-level", "warning"],
-                            env={**os.environ, "OMGS_API_KEYS": key}, stdout=log, stderr=subprocess.STDOUT)
-    url = f"http://127.0.0.1:{port}"
+    proc, url = start_server(Path(tmp.name) / "data", Path(tmp.name) / "server.log", {"OMGS_API_KEYS": key},
+                             ["--log-level", "warning"])
     try:
-        for _ in range(600):
-            try:
-                if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.2)
-        else:
-            raise RuntimeError("the server did not start")
         status: Counter = Counter()
         skipped: list[int] = []
         posed_missing = 0
@@ -167,17 +186,31 @@ def live(frames, fps: float, overrides: list[str], jpeg_quality: int) -> dict:
             sess = c.create_session("live-tum", mode="live", config=config or None,
                                     intrinsics={"fx": kp.fx, "fy": kp.fy, "cx": kp.cx, "cy": kp.cy,
                                                 "width": kp.width, "height": kp.height})
-            with c.stream(sess.session_id, jpeg_quality=jpeg_quality) as st:
-                seq_of: dict[int, int] = {}
-                t0 = time.monotonic()
-                for n, f in enumerate(frames):
-                    wait = t0 + n / fps - time.monotonic()
-                    if wait > 0:
-                        time.sleep(wait)
-                    img = f.image if und is None else und(f.image)
-                    seq_of[st.send(img, float(f.timestamp))] = int(f.index)
-                st.end(timeout=600)
-                answers = list(st.answers(timeout=5))
+            sent = {}  # timestamp -> (frame index, the image as sent), for the watcher's mid-stream render
+            stop, mid, rows, mid_render = threading.Event(), threading.Event(), [], {}
+            watcher = threading.Thread(target=_watch_map, args=(url, key, sess.session_id, stop, mid, sent, rows,
+                                                                mid_render), daemon=True)
+            watcher.start()
+            try:
+                with c.stream(sess.session_id, jpeg_quality=jpeg_quality) as st:
+                    seq_of: dict[int, int] = {}
+                    t0 = time.monotonic()
+                    for n, f in enumerate(frames):
+                        wait = t0 + n / fps - time.monotonic()
+                        if wait > 0:
+                            time.sleep(wait)
+                        img = f.image if und is None else und(f.image)
+                        sent[round(float(f.timestamp), 6)] = (int(f.index), img)
+                        seq_of[st.send(img, float(f.timestamp))] = int(f.index)
+                        if n == len(frames) // 2:
+                            mid.set()
+                    lag_last_frame = c.get_session(sess.session_id).map_lag
+                    st.end(timeout=600)
+                    answers = list(st.answers(timeout=5))
+            finally:
+                stop.set()
+                watcher.join(timeout=60)
+            lag_end = c.get_session(sess.session_id).map_lag
             for a in answers:
                 if a.kind == "skipped":
                     status[f"skipped_{a.reason}"] += 1
@@ -189,15 +222,19 @@ def live(frames, fps: float, overrides: list[str], jpeg_quality: int) -> dict:
                 else:
                     status["error"] += 1
             c.delete_session(sess.session_id)
+        dump = (lambda m: None if m is None else m.model_dump())
         return {"status": dict(status), "skipped_seqs": sorted(skipped), "answers": len(answers),
-                "non_skipped_without_pose": posed_missing}
+                "non_skipped_without_pose": posed_missing,
+                "map": {"max_insert_delay_s": None if lag_end is None else lag_end.max_insert_delay_s,
+                        "after_last_frame": dump(lag_last_frame), "after_end": dump(lag_end),
+                        "max_seconds_behind": max((r.get("seconds_behind", 0.0) for r in rows), default=None),
+                        "mid_stream_render": mid_render or None, "samples": rows}}
     finally:
         proc.terminate()
         try:
             proc.wait(20)
         except subprocess.TimeoutExpired:
             proc.kill()
-        log.close()
         tmp.cleanup()
 
 

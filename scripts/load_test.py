@@ -35,12 +35,7 @@ import cv2
 import httpx
 import msgpack
 import numpy as np
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from script_support import start_server
 
 
 def _rss_mb(pid: int) -> float | None:
@@ -219,23 +214,9 @@ MATRIX_UPLOAD = 2
 
 def _start_server(tmp: Path, key: str, sessions: int, extra: list[str] = ()):
     """A CPU-mode ``omgs-server`` on a free loopback port, data under ``tmp``; (process, url) once it answers."""
-    port = _free_port()
-    exe = Path(sys.executable).with_name("omgs-server")
-    cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "omgs_server.cli"]
-    log = open(tmp / "server.log", "wb")
-    proc = subprocess.Popen(cmd + ["--host", "127.0.0.1", "--port", str(port), "--device", "cpu",
-                                   "--data-dir", str(tmp / "data"), "--log-level", "warning", *extra],
-                            env={**os.environ, "OMGS_API_KEYS": key, "OMGS_MAX_SESSIONS": str(max(8, sessions))},
-                            stdout=log, stderr=subprocess.STDOUT)
-    url = f"http://127.0.0.1:{port}"
-    for _ in range(600):
-        try:
-            if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                return proc, url
-        except httpx.HTTPError:
-            time.sleep(0.2)
-    proc.kill()
-    raise RuntimeError("server did not start")
+    return start_server(tmp / "data", tmp / "server.log",
+                        {"OMGS_API_KEYS": key, "OMGS_MAX_SESSIONS": str(max(8, sessions))},
+                        ["--log-level", "warning", *extra])
 
 
 def _percentile(x: list[float], q: float) -> float | None:
@@ -302,7 +283,7 @@ def run_matrix(args) -> int:
     jpgs, K = _frames(args.unique_frames, args.width, args.height, args.quality)
     key = "load-test-key"
     configs = []
-    for live in MATRIX_LIVE:
+    for live in args.matrix_live:
         with tempfile.TemporaryDirectory(prefix="omgs-matrix-") as tmp:
             proc, url = _start_server(Path(tmp), key, live + MATRIX_UPLOAD)
             try:
@@ -422,6 +403,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "benchmarks" / "results"
                                         / "load_matrix.json"), help="--matrix: where the JSON goes")
     p.add_argument("--notes", default="", help="--matrix: a note kept in the JSON (e.g. what else ran)")
+    p.add_argument("--matrix-live", type=int, nargs="+", default=list(MATRIX_LIVE), metavar="N",
+                   help="--matrix: the live-session counts to run (default 1 2 4), each with 2 upload sessions")
     args = p.parse_args(argv)
     if args.matrix:
         return run_matrix(args)
