@@ -121,7 +121,8 @@ def emulate(frames, drop: set[int], ba_delay: int | None, overrides: list[str]) 
     return {"status": dict(status), "lost_seqs": lost, "dropped": len(drop)}
 
 
-def _watch_map(url: str, key: str, sid: str, stop, mid, frames_by_ts: dict, rows: list, mid_render: dict) -> None:
+def _watch_map(url: str, key: str, sid: str, stop, mid, frames_by_ts: dict, rows: list, mid_render: dict,
+               save_dir: str | None = None) -> None:
     """Twice a second (a thread beside the stream): the session's keyframes, Gaussians and map lag (``map_lag``). Once ``mid`` is set (half the
     frames sent): a render at the newest pose the trajectory holds, timed, with its coverage (pixels the map's depth
     reaches) and its PSNR against that frame (undistorted, as sent), both at 160x120: does a live client see the
@@ -154,9 +155,13 @@ def _watch_map(url: str, key: str, sid: str, stop, mid, frames_by_ts: dict, rows
                     mse = float(np.mean((rgb.astype(np.float64) - small) ** 2))
                     mid_render.update({"frame_index": index,
                                        "psnr": round(10 * np.log10(255.0 ** 2 / max(mse, 1e-9)), 2)})
+                    if save_dir:  # render | frame side by side, RGB -> BGR for OpenCV
+                        Path(save_dir).mkdir(parents=True, exist_ok=True)
+                        pair = np.concatenate([rgb, small.astype(np.uint8)], axis=1)[..., ::-1]
+                        cv2.imwrite(str(Path(save_dir) / f"mid_stream_{index:04d}.png"), pair)
 
 
-def live(frames, fps: float, overrides: list[str], jpeg_quality: int) -> dict:
+def live(frames, fps: float, overrides: list[str], jpeg_quality: int, save_dir: str | None = None) -> dict:
     from omgs_client import OmgsClient
 
     from omgs_engine.camera import Undistorter
@@ -189,7 +194,7 @@ def live(frames, fps: float, overrides: list[str], jpeg_quality: int) -> dict:
             sent = {}  # timestamp -> (frame index, the image as sent), for the watcher's mid-stream render
             stop, mid, rows, mid_render = threading.Event(), threading.Event(), [], {}
             watcher = threading.Thread(target=_watch_map, args=(url, key, sess.session_id, stop, mid, sent, rows,
-                                                                mid_render), daemon=True)
+                                                                mid_render, save_dir), daemon=True)
             watcher.start()
             try:
                 with c.stream(sess.session_id, jpeg_quality=jpeg_quality) as st:
@@ -251,6 +256,8 @@ def main(argv: list[str] | None = None) -> int:
                     "a JPEG round trip (--jpeg-quality), as live mode sends them")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--json", default=None, help="write the result here")
+    ap.add_argument("--save-render", default=None, metavar="DIR",
+                    help="live: write the mid-stream render beside its frame (PNG) into DIR")
     args = ap.parse_args(argv)
     w, h = (int(v) for v in args.size.lower().split("x"))
     m0 = machine()
@@ -269,7 +276,8 @@ def main(argv: list[str] | None = None) -> int:
         result = {"mode": "emulated", "jpeg": args.jpeg, "ba_delay": args.ba_delay, **emulate(frames, drop, args.ba_delay,
                                                                           args.overrides)}
     else:
-        result = {"mode": "live", "fps": args.fps, **live(frames, args.fps, args.overrides, args.jpeg_quality)}
+        result = {"mode": "live", "fps": args.fps, **live(frames, args.fps, args.overrides, args.jpeg_quality,
+                                                             args.save_render)}
     m0["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
     doc = {"name": "live_tum", "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "commit": commit(),
            "machine": m0, "command": " ".join(["python", "scripts/live_tum.py", *(argv or sys.argv[1:])]),
