@@ -16,6 +16,7 @@ from omgs_engine.config import OmgsConfig, load_config
 from . import faults
 from .errors import ApiError, validation_message
 from .placement import make_placement
+from .priority import LiveFirst
 from .limits import KeyLimits
 from .session import Session
 from .settings import ServerSettings
@@ -28,6 +29,7 @@ log = logging.getLogger("omgs.server")
 class SessionManager:
     def __init__(self, settings: ServerSettings):
         self.settings = settings
+        self.live_first = LiveFirst(settings.live_first_wait_s)  # live frames before upload frames (priority.py)
         self.data_dir = Path(settings.data_dir).resolve()
         self.base_cfg = load_config(settings.engine_config) if settings.engine_config else OmgsConfig()
         self._sessions: dict[str, Session] = {}
@@ -62,7 +64,8 @@ class SessionManager:
                     continue
                 cfg = session_config(self.base_cfg, meta.get("mode", "upload"), meta.get("config") or {})
                 sess = Session(d.name, meta["owner"], store, self.settings, cfg, self.settings.device, meta,
-                               on_answer=self.on_answer, placement=self.placement)
+                               on_answer=self.on_answer, placement=self.placement,
+                               live_first=self.live_first)
                 self._sessions[d.name] = sess
                 sess.start(restore=True)
                 log.info("session %s found: restoring (%d answers stored)", d.name, sum(sess.counts.values()))
@@ -150,7 +153,7 @@ class SessionManager:
                 raise ApiError(503, "storage_error", f"the session could not be stored ({exc}): the server's data "
                                "directory takes no writes; retry later", headers={"Retry-After": "30"}) from None
             sess = Session(sid, owner, store, self.settings, cfg, self.settings.device, meta,
-                           on_answer=self.on_answer, placement=self.placement)
+                           on_answer=self.on_answer, placement=self.placement, live_first=self.live_first)
             sess.start(restore=False).result()
         except BaseException:
             with self._lock:

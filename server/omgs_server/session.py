@@ -34,6 +34,7 @@ from omgs_engine.frame import Frame
 from . import faults
 from .images import ImageError, decode_rgb
 from .placement import EngineLost, LocalPlacement, Placement
+from .priority import LiveFirst
 from .settings import ServerSettings
 from .store import SessionStore, StorageError
 
@@ -121,8 +122,10 @@ class Session:
 
     def __init__(self, session_id: str, owner: str, store: SessionStore, settings: ServerSettings,
                  cfg: OmgsConfig, device: str, meta: dict[str, Any],
-                 on_answer: Callable[[str, Answer], None] | None = None, placement: Placement | None = None):
+                 on_answer: Callable[[str, Answer], None] | None = None, placement: Placement | None = None,
+                 live_first: LiveFirst | None = None):
         self.id = session_id
+        self.live_first = live_first or LiveFirst(0.0)  # the server's, shared by its sessions (see priority.py)
         self.placement: Placement = placement or LocalPlacement()
         self.owner = owner
         self.store = store
@@ -381,7 +384,8 @@ class Session:
             frame = self._to_frame(msg, self.frames_pushed)
             t_push = time.perf_counter()
             try:
-                result = self._engine_do(lambda engine: engine.push(frame))
+                with (self.live_first.live_frame() if self.mode == "live" else self.live_first.upload_frame()):
+                    result = self._engine_do(lambda engine: engine.push(frame))
             except ValueError as exc:
                 raise FrameError("frame_rejected", str(exc)) from None
             pushed[0] = True

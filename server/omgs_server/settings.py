@@ -48,6 +48,10 @@ class ServerSettings(BaseSettings):
                                "reached -> new sessions 403 and new frames error key_storage_limit")
     key_max_fps: float = Field(0.0, ge=0, description="frames per second one API key may stream over all its "
                                "sessions (0: no limit); live: over it -> skipped/rate_limit, upload: reads paced")
+    live_first_wait_s: float = Field(1.0, ge=0, description="an upload session's frame waits while a live "
+                                     "session's frame is being tracked, at most this long, and while live sessions "
+                                     "stream one upload frame is tracked at a time (live frames are skipped when "
+                                     "late, upload clients wait anyway); 0: no priority")
     checkpoint_every: int = Field(100, ge=1, description="engine checkpoint every N pushed frames (and at "
                                   "finalize / end of stream)")
     fsync: bool = Field(True, description="fsync the frame log and SQLite on every answer (power-loss safe); "
