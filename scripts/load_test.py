@@ -242,7 +242,9 @@ async def _matrix_run(url: str, key: str, args, jpgs, K, live: int, upload: int,
                 try:
                     infos = (await http.get("/v1/sessions")).json()["sessions"]
                     queues.append({"t": round(time.perf_counter() - t0, 1),
-                                   "depths": [i.get("queue_depths", {}) for i in infos]})
+                                   "depths": [i.get("queue_depths", {}) for i in infos],
+                                   "keyframes": [i.get("keyframes", 0) for i in infos],
+                                   "gaussians": [i.get("gaussians", 0) for i in infos]})
                 except (httpx.HTTPError, ValueError, KeyError):
                     pass
                 await asyncio.sleep(1.0)
