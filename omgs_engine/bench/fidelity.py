@@ -1,6 +1,6 @@
 """The map-fidelity ladder: where held-out PSNR is lost between the truth and ``omgs run``.
 
-    python -m omgs_engine.bench.mapping --ladder --data tum:../shared/data/tum_fr1_rpy_200 --frames 200
+    omgs bench mapping --ladder --data tum:../shared/data/tum_fr1_rpy_200 --frames 200
 
 One frontend pass (the classical frontend on the frames as ``omgs run`` feeds it: resized to
 ``system.track_long_side``) fixes the keyframes, the mapping frames (every ``mapping.mapping_frame_every``-th frame

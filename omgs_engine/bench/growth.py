@@ -1,6 +1,6 @@
 """Map growth on a revisiting walk: does the map grow with the scene or with time?
 
-    python -m omgs_engine.bench.mapping --growth --data "synthetic:0?frames=1000&size=160x120&path=revisit"
+    omgs bench mapping --growth --data "synthetic:0?frames=1000&size=160x120&path=revisit"
 
 The synthetic ``revisit`` walk goes along its arc for the first half of the frames and back over it for the second
 half, so after the first pass the room has been seen. The frames go through a synchronous :class:`SlamSystem` (the

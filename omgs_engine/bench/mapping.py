@@ -1,7 +1,7 @@
 """Mapping quality with ground-truth poses and GT-depth initialisation: held-out PSNR / SSIM.
 
-    python -m omgs_engine.bench.mapping --data synthetic:0 --size 160x120 --frames 60
-    python -m omgs_engine.bench.mapping --data tum:../shared/data/tum_fr1_rpy_200 --size 160x120 --frames 100
+    omgs bench mapping --data synthetic:0 --size 160x120 --frames 60
+    omgs bench mapping --data tum:../shared/data/tum_fr1_rpy_200 --size 160x120 --frames 100
 
 Every ``--keyframe-every``-th frame is a keyframe (its GT depth back-projected is its pointmap, GT pose its pose;
 pixels without sensor depth take the nearest valid depth unless ``--no-fill-holes``);
