@@ -21,8 +21,8 @@ and resampled (nearest) to each view's ``intrinsics.width x height`` on first us
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from collections.abc import Iterable
-from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -37,24 +37,47 @@ from .query import Selection, label_by_text, point_query, relevancy, relevancy_m
 from .scales import mask_sizes, scale_levels
 from .segmenters import GraphSegmenter, Segmenter
 
+#: keyframes whose masks stay cached at the mapping resolution, about 4 MB each at 160x120 (the mapping window holds
+#: mapping.window_keyframes, 8, and a few older ones); another keyframe's are made again when a view of it is drawn
+#: (18 ms for 150 masks at 160x120), so a long session's memory no longer grows by this cache per keyframe
+CACHED_KEYFRAMES = 32
 
-@dataclass
+
 class KeyframeSemantics:
     """What one keyframe contributes. masks [N, h, w] bool at the segmentation resolution, sizes [N] (3D, world
-    units), embeddings [N, D] unit rows (zero rows: no target) or None, labels [h, w] int (-1 unlabelled) or None."""
+    units), embeddings [N, D] unit rows (zero rows: no target) or None, labels [h, w] int (-1 unlabelled) or None.
 
-    id: int
-    masks: np.ndarray
-    sizes: np.ndarray
-    embeddings: Tensor | None
-    labels: np.ndarray | None
-    _cache: dict = field(default_factory=dict, repr=False)
+    The masks are kept bit-packed (8x smaller: they were the largest thing a session held per keyframe, about 3 MB
+    at 160x120) and unpacked by :attr:`masks` and by :meth:`at`, whose result at the mapping resolution is cached
+    until :meth:`drop_cache` (the module keeps the caches of the keyframes used last only)."""
+
+    def __init__(self, id: int, masks: np.ndarray, sizes: np.ndarray, embeddings: Tensor | None,
+                 labels: np.ndarray | None):
+        masks = np.asarray(masks, dtype=bool)
+        if masks.ndim != 3:
+            raise ValueError(f"masks must be [N, h, w], got {masks.shape}")
+        self.id, self.sizes, self.embeddings, self.labels = id, sizes, embeddings, labels
+        self.mask_shape: tuple[int, int, int] = masks.shape
+        self._packed = np.packbits(masks.reshape(len(masks), -1), axis=1)
+        self._cache: dict = {}
+
+    def __len__(self) -> int:
+        """The number of masks."""
+        return self.mask_shape[0]
+
+    @property
+    def masks(self) -> np.ndarray:
+        n, h, w = self.mask_shape
+        return np.unpackbits(self._packed, axis=1, count=h * w).reshape(n, h, w).astype(bool)
+
+    def drop_cache(self) -> None:
+        self._cache = {}
 
     def at(self, width: int, height: int, device: torch.device) -> dict[str, Tensor]:
         """Masks as [N, height*width] bool, the covered-pixel index [K], labels [height*width] on ``device``."""
         key = (width, height, str(device))
         if key not in self._cache:
-            n, h, w = self.masks.shape
+            n, h, w = self.mask_shape
             ys = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
             xs = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
             m = self.masks[:, ys[:, None], xs[None, :]].reshape(n, -1)
@@ -88,6 +111,7 @@ class SemanticModule:
         self.device = torch.device(device)
         self.lr = float(cfg.head_lr)
         self.keyframes: dict[int, KeyframeSemantics] = {}
+        self._cached: OrderedDict[int, KeyframeSemantics] = OrderedDict()  # keyframes whose at() cache is kept
         self.levels: np.ndarray | None = None
         self._gen = torch.Generator(device="cpu").manual_seed(seed)
         d = cfg.feature_dim
@@ -236,11 +260,15 @@ class SemanticModule:
         if getattr(view, "kind", "keyframe") != "keyframe" or out.feature is None:
             return {}
         ks = self.keyframes.get(int(view.id))
-        if ks is None or len(ks.masks) == 0:
+        if ks is None or len(ks) == 0:
             return {}
         h, w, d = out.feature.shape
         dev = out.feature.device
         data = ks.at(w, h, dev)
+        self._cached[ks.id] = ks  # the caches at the mapping resolution: of the keyframes used last only
+        self._cached.move_to_end(ks.id)
+        while len(self._cached) > CACHED_KEYFRAMES:
+            self._cached.popitem(last=False)[1].drop_cache()
         feat = out.feature.reshape(-1, d)
         cfg = self.cfg
         terms: dict[str, Tensor] = {}

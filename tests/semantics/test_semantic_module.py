@@ -268,3 +268,37 @@ def test_a_depth_aware_segmenter_gets_the_keyframe_depth_and_intrinsics(rng):
     assert seen["shape"] == img.shape and np.array_equal(seen["depth"], depth) and seen["intrinsics"] == k
     assert len(ks.masks) > 0 and np.isfinite(ks.sizes).all()
     assert isinstance(build_segmenter(SemanticsConfig(segmenter="graph_depth")), DepthGraphSegmenter)
+
+
+def test_keyframe_masks_are_packed_and_only_the_last_used_stay_cached(monkeypatch):
+    """A keyframe's masks are kept bit-packed and come back exact; the module keeps the mapping-resolution cache of
+    the CACHED_KEYFRAMES keyframes used last only, and a dropped cache is made again the same."""
+    from omgs_engine.semantics import module as sm
+
+    rng = np.random.default_rng(3)
+    masks = rng.random((7, 12, 20)) > 0.6
+    ks = sm.KeyframeSemantics(0, masks, np.ones(7), None, None)
+    assert len(ks) == 7 and ks._packed.nbytes * 8 >= masks.size > ks._packed.nbytes * 7
+    assert np.array_equal(ks.masks, masks)
+    first = {k: v.clone() for k, v in ks.at(10, 6, torch.device("cpu")).items()}
+    ks.drop_cache()
+    again = ks.at(10, 6, torch.device("cpu"))
+    assert all(torch.equal(first[k], again[k]) for k in first)
+
+    monkeypatch.setattr(sm, "CACHED_KEYFRAMES", 2)
+    mod = _module()
+    for i in range(3):
+        mod.commit_keyframe(sm.KeyframeSemantics(i, masks, rng.uniform(0.1, 2.0, 7), None, None))
+
+    class _View:
+        kind = "keyframe"
+
+        def __init__(self, i):
+            self.id = i
+
+    class _Out:
+        feature = torch.zeros(6, 10, mod.cfg.feature_dim)
+
+    for i in range(3):
+        mod.loss_terms(_Out(), _View(i))
+    assert [bool(mod.keyframes[i]._cache) for i in range(3)] == [False, True, True]
