@@ -320,6 +320,30 @@ def run_matrix(args) -> int:
     return 0
 
 
+def matrix_table(paths: list[str]) -> str:
+    """The markdown table of one or more ``--matrix`` JSON documents (docs/reliability.md), one block per document:
+    per configuration and session the frames and latencies, per configuration the server's RSS (its peak, its
+    growth over the second half of the samples) and the keyframes and deepest mapping queue of all sessions."""
+    lines = ["| run | live + upload | mode | sent | pose | skipped | errors | pose p50 / p99 ms | seconds | "
+             "server RSS max MiB | RSS growth, 2nd half MiB | keyframes at the end | max mapping queue |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for path in paths:
+        doc = json.loads(Path(path).read_text())
+        tag = f"{doc['date'][:10]} `{doc['commit'][:7]}`"
+        for cfg in doc["configs"]:
+            last = cfg["queue_depths"][-1] if cfg["queue_depths"] else {}
+            kfs = sum(last.get("keyframes", [])) if "keyframes" in last else None
+            for n, srow in enumerate(cfg["sessions"]):
+                head = (f"| {tag} | {cfg['live_sessions']} + {cfg['upload_sessions']} " if n == 0 else "|  |  ")
+                tail = (f"| {cfg['rss_mb_max']:.0f} | {cfg['rss_mb_second_half_growth']:.0f} | "
+                        f"{'' if kfs is None else kfs} | {cfg['max_queue_depths']['mapping']} |" if n == 0
+                        else "|  |  |  |  |")
+                lines.append(f"{head}| {srow['mode']} | {srow['sent']} | {srow['pose']} | {srow['skipped']} | "
+                             f"{srow['errors']} | {srow['pose_latency_ms_p50']} / {srow['pose_latency_ms_p99']} | "
+                             f"{srow['seconds']} {tail}")
+    return "\n".join(lines)
+
+
 def _write_json(args, runs: list[dict], argv) -> None:
     import platform
     from datetime import datetime, timezone
@@ -407,7 +431,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--notes", default="", help="--matrix: a note kept in the JSON (e.g. what else ran)")
     p.add_argument("--matrix-live", type=int, nargs="+", default=list(MATRIX_LIVE), metavar="N",
                    help="--matrix: the live-session counts to run (default 1 2 4), each with 2 upload sessions")
+    p.add_argument("--table", nargs="+", default=None, metavar="JSON",
+                   help="print the markdown table of --matrix JSON documents (docs/reliability.md) and exit")
     args = p.parse_args(argv)
+    if args.table:
+        print(matrix_table(args.table))
+        return 0
     if args.matrix:
         return run_matrix(args)
 
