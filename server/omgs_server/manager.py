@@ -188,8 +188,15 @@ PATH_KEYS = frozenset({"weights_dir", "checkpoint", "retrieval_checkpoint", "sam
 
 
 # what a mode changes in the engine before the session's own overrides: a live session answers a phone, so the
-# frame after a keyframe does not wait for that keyframe's bundle adjustment (it is applied when it is done)
-MODE_DEFAULTS: dict[str, dict] = {"live": {"tracking": {"classical": {"wait_for_ba": False}}}, "upload": {}}
+# frame after a keyframe does not wait for that keyframe's bundle adjustment (it is applied when it is done), and a
+# frame that makes a keyframe while the keyframe queue is full waits at most 0.5 s for room, not 5 s (a live stream
+# skips the frames that arrive meanwhile, so waiting longer only freezes the answers; the queue may then pass
+# system.keyframe_queue, counted as keyframe_overflows). Measured with scripts/load_test.py --matrix --matrix-live 2
+# --seconds 30 (2 live + 2 upload sessions, 2 cores), one pair of runs: live p99 0.96-0.99 s instead of 2.7-5.3 s,
+# 168 / 202 frames of 900 tracked instead of 93 / 117 (docs/reliability.md)
+MODE_DEFAULTS: dict[str, dict] = {"live": {"tracking": {"classical": {"wait_for_ba": False}},
+                                           "system": {"keyframe_queue_wait_s": 0.5}},
+                                  "upload": {}}
 
 
 def session_config(base: OmgsConfig, mode: str, overrides: dict) -> OmgsConfig:
