@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+if str(REPO / "scripts") not in sys.path:  # the tests use the scripts' shared helpers (scripts/script_support.py)
+    sys.path.append(str(REPO / "scripts"))
 SHARED_DATA = Path(os.environ.get("OMGS_SHARED_DATA", REPO.parent / "shared" / "data"))
 TUM_RPY = SHARED_DATA / "tum_fr1_rpy_200"
 

@@ -8,20 +8,14 @@ import select
 import socket
 import struct
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
 import httpx
+from script_support import free_port, server_command
 
 API_KEY = "testkey"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class ServerProcess:
@@ -32,8 +26,7 @@ class ServerProcess:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.log_path = data_dir.parent / f"server-{self.port}.log"
-        exe = Path(sys.executable).with_name("omgs-server")
-        cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "omgs_server"]
+        cmd = server_command()
         env = {**os.environ, "OMGS_API_KEYS": API_KEY, "OMGS_FSYNC": "false"}
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen([*cmd, "--host", "127.0.0.1", "--port", str(self.port), "--device", "cpu",

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 
 import cv2
@@ -88,9 +87,7 @@ def load_script(name: str):
     """``scripts/<name>.py`` as a module (the scripts are no package): the tests run the same code as the script."""
     import importlib.util
 
-    scripts = Path(__file__).resolve().parents[2] / "scripts"
-    if str(scripts) not in sys.path:  # the scripts import their shared helpers (scripts/script_support.py)
-        sys.path.append(str(scripts))
+    scripts = Path(__file__).resolve().parents[2] / "scripts"  # on sys.path (tests/conftest.py): their helpers
     spec = importlib.util.spec_from_file_location(name, scripts / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

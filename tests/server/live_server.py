@@ -4,24 +4,12 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import httpx
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def server_command() -> list[str]:
-    exe = Path(sys.executable).with_name("omgs-server")
-    return [str(exe)] if exe.is_file() else [sys.executable, "-m", "omgs_server.cli"]
+from script_support import free_port, server_command
 
 
 class ServerProcess:

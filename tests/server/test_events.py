@@ -4,13 +4,13 @@ scoping, and the SDK's sync and async iterators against a real uvicorn server (f
 from __future__ import annotations
 
 import asyncio
-import socket
 import threading
 import time
 
 import httpx
 import msgpack
 import pytest
+from script_support import free_port
 from websockets.sync.client import connect
 
 from .conftest import AUTH, END, K320, KEY, OTHER_KEY, frame_msg, jpeg
@@ -95,12 +95,6 @@ def test_events_need_the_owner_key(make_client):
     assert r.status_code == 409 and r.json()["detail"]["code"] == "session_not_ready"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def live_url(tmp_path, fake_engine):
     """A real uvicorn server (its own thread) on the fake engine: SSE needs a real HTTP server to stream."""
@@ -109,7 +103,7 @@ def live_url(tmp_path, fake_engine):
     from omgs_server.settings import ServerSettings
 
     settings = ServerSettings(data_dir=tmp_path / "data", api_keys=f"{KEY},{OTHER_KEY}", fsync=False)
-    port = _free_port()
+    port = free_port()
     server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning"))
     t = threading.Thread(target=server.run, daemon=True)
     t.start()
@@ -204,7 +198,7 @@ def test_iterators_say_when_the_server_cannot_be_reached():
     from omgs_client import AsyncOmgsClient, OmgsClient
     from omgs_client.errors import ConnectionFailed
 
-    url = f"http://127.0.0.1:{_free_port()}"  # nothing listens there
+    url = f"http://127.0.0.1:{free_port()}"  # nothing listens there
     with OmgsClient(url, api_key=KEY) as c, pytest.raises(ConnectionFailed, match="cannot reach"):
         next(iter(c.events("abc")))
 
