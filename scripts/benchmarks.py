@@ -129,6 +129,10 @@ TABLES: dict[str, Table] = {
                        "Text queries on held-out views of synthetic scenes mapped with GT poses and depth; region "
                        "embeddings from the evaluation-only oracle (`docs/evaluation.md`: not CLIP). Means over the "
                        "seeds; d mIoU = setting - full on the same seed."),
+    "live_map": Table("The map during a live stream (`scripts/live_tum.py`)", "TUM fr1/rpy's 200 frames streamed "
+                      "live at 30 fps (320x240 JPEG) to a CPU-mode server it starts itself; twice a second the session's "
+                      "map lag is read, and half-way through the stream the newest pose is rendered (coverage: the "
+                      "share of its pixels the map reaches)."),
     "server": Table("Server under load (`scripts/load_test.py`)", "One live session streaming 320x240 JPEGs at 30 "
                     "fps on loopback to a CPU-mode server it starts itself; latency is client-measured, frame sent -> "
                     "pose received."),
@@ -222,6 +226,19 @@ BENCHES: list[Bench] = [
           headlines=(Headline("whole system offline, TUM fr1/rpy: ATE RMSE", "ate_rmse_m", ".2f", 100.0, " cm"),
                      Headline("whole system offline, TUM fr1/rpy: held-out PSNR over valid pixels", "psnr_valid",
                               ".2f", unit=" dB", target=">= 22 dB"))),
+    Bench("live_tum_map", "live_map", "TUM fr1/rpy, 200 frames live at 30 fps",
+          f"python scripts/live_tum.py --data {SHARED_DATA_DEFAULT}/tum_fr1_rpy_200 --json {{tmp}}/live.json",
+          (Col("tracked", "result.status.tracking"), Col("skipped", "result.status.skipped_stale"),
+           Col("keyframes made", "result.map.after_last_frame.keyframes_made"),
+           Col("in the map at the last frame", "result.map.after_last_frame.keyframes_inserted"),
+           Col("most seconds behind", "result.map.max_seconds_behind", ".1f"),
+           Col("longest insertion delay s", "result.map.max_insert_delay_s", ".2f"),
+           Col("mid-stream render coverage", "result.map.mid_stream_render.coverage", ".2f"),
+           Col("render ms", "result.map.mid_stream_render.render_ms", ".0f")),
+          output="file:{tmp}/live.json", note="varies from run to run by a factor of two or three (the threads' "
+          "timing on 2 cores): docs/notes/2026-12-20-live-map-lag.md",
+          headlines=(Headline("live map: longest keyframe insertion delay, TUM at 30 fps through the server",
+                              "result.map.max_insert_delay_s", ".2f", unit=" s", target="<= 1 s"),)),
     Bench("map_growth", "growth", "map growth, synthetic walk out and back, 1,000 frames, 160x120",
           "python -m omgs_engine.bench.mapping --growth --data \"synthetic:0?frames=1000&size=160x120&path=revisit\" "
           "--set system.track_long_side=null --set semantics.enabled=false --set mapping.iterations_per_keyframe=10",
