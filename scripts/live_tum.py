@@ -123,10 +123,10 @@ def emulate(frames, drop: set[int], ba_delay: int | None, overrides: list[str]) 
 
 def _watch_map(url: str, key: str, sid: str, stop, mid, frames_by_ts: dict, rows: list, mid_render: dict,
                save_dir: str | None = None) -> None:
-    """Twice a second (a thread beside the stream): the session's keyframes, Gaussians and map lag (``map_lag``). Once ``mid`` is set (half the
-    frames sent): a render at the newest pose the trajectory holds, timed, with its coverage (pixels the map's depth
-    reaches) and its PSNR against that frame (undistorted, as sent), both at 160x120: does a live client see the
-    current view's surroundings?"""
+    """Twice a second (a thread beside the stream): the session's keyframes, Gaussians and map lag (``map_lag``).
+    Once ``mid`` is set (half the frames sent): a render at the newest pose the trajectory holds, timed, with its
+    coverage (pixels the map's depth reaches) and its PSNR against that frame (undistorted, as sent), both at
+    160x120: does a live client see the current view's surroundings?"""
     import numpy as np
     from omgs_client import OmgsClient
 

@@ -1,5 +1,6 @@
-"""``omgs bench mapping`` (or ``python -m omgs_engine.bench.mapping``): mapping quality with GT poses and depth (:mod:`omgs_engine.bench.mapping`),
-and the map-fidelity ladder, warp and lag measurements (:mod:`omgs_engine.bench.fidelity`)."""
+"""``omgs bench mapping`` (or ``python -m omgs_engine.bench.mapping``): mapping quality with GT poses and depth
+(:mod:`omgs_engine.bench.mapping`), and the map-fidelity ladder, warp and lag measurements
+(:mod:`omgs_engine.bench.fidelity`)."""
 
 from __future__ import annotations
 

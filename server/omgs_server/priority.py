@@ -3,9 +3,10 @@
 A live session answers a camera that does not wait: a frame it cannot track in time is skipped, so every millisecond
 an upload frame takes from it is lost to the phone. An upload session's client waits for its window anyway. In one
 server process all sessions share the cores and the GIL, and an upload session always has a frame ready, so without
-a rule the uploads take most of the CPU (measured with ``scripts/load_test.py --matrix --matrix-live 1 --seconds 30``: 1 live + 2
-uploads on 2 cores, the live session tracked 96 of 900 frames at 30 fps; 225 with this rule). The rule: an upload frame waits while any live frame is in the engine (at most ``max_wait_s``, so
-uploads always progress), and while live sessions stream, only one upload frame is tracked at a time.
+a rule the uploads take most of the CPU (measured with ``scripts/load_test.py --matrix --matrix-live 1 --seconds
+30``: 1 live + 2 uploads on 2 cores, the live session tracked 96 of 900 frames at 30 fps; 225 with this rule). The
+rule: an upload frame waits while any live frame is in the engine (at most ``max_wait_s``, so uploads always
+progress), and while live sessions stream, only one upload frame is tracked at a time.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ class LiveFirst:
         self._cv = threading.Condition()
         self._live = 0  # live frames in the engine now
         self._live_until = 0.0  # live sessions count as streaming until then (1 s after their last frame)
-        self._upload_busy = False
+        self._uploads = 0  # upload frames in the engine now (more than one only past a wait's deadline)
         self.upload_waits = 0
         self.upload_wait_s = 0.0
 
@@ -49,19 +50,19 @@ class LiveFirst:
         deadline = t0 + self.max_wait_s
         with self._cv:
             waited = False
-            while (self._live or (self._upload_busy and time.monotonic() < self._live_until)) \
+            while (self._live or (self._uploads and time.monotonic() < self._live_until)) \
                     and time.monotonic() < deadline:
                 waited = True
                 self._cv.wait(timeout=max(0.0, min(0.05, deadline - time.monotonic())))
             if waited:
                 self.upload_waits += 1
                 self.upload_wait_s += time.monotonic() - t0
-            self._upload_busy = True
+            self._uploads += 1
         try:
             yield
         finally:
             with self._cv:
-                self._upload_busy = False
+                self._uploads -= 1
                 self._cv.notify_all()
 
 
