@@ -106,7 +106,13 @@ class ClassicalTrackingConfig(_Cfg):
     reacquire_radius_px: float = Field(8.0, gt=0, description="a reacquired point must lie this close to its projection")
     keyframe_min_tracked_ratio: float = Field(0.6, gt=0, le=1, description="new keyframe when tracked/ref falls below")
     keyframe_min_parallax_deg: float = Field(3.0, gt=0, description="new keyframe when the baseline subtends this")
-    keyframe_max_interval: int = Field(20, ge=1, description="a keyframe at least every N frames")
+    keyframe_max_interval: int = Field(20, ge=1, description="a keyframe at least every N frames whose view no "
+                                       "keyframe covers (below)")
+    keyframe_revisit_angle_deg: float = Field(5.0, ge=0, description="a keyframe covers the frame when its baseline "
+                                              "subtends less than keyframe_min_parallax_deg and its viewing direction "
+                                              "is within this angle: the parallax and interval rules then make no "
+                                              "new keyframe, so a camera that revisits a place or stands still adds "
+                                              "none (0 = off: only the last keyframe is compared, as before)")
     triangulation_min_parallax_deg: float = Field(1.0, gt=0, description="new map points need this ray angle")
     triangulation_max_err_px: float = Field(2.0, gt=0)
     ba_window: int = Field(8, ge=2, description="keyframes in the local bundle adjustment")

@@ -24,16 +24,34 @@ class KeyframePolicy:
         n_tracked = int((self.trk_mp >= 0).sum())
         if n_tracked < self.cfg.keyframe_min_tracked_ratio * max(self.ref_kf_tracked, 1):
             return True
-        if index - self.last_kf_index >= self.cfg.keyframe_max_interval:
-            return True
+        interval = index - self.last_kf_index >= self.cfg.keyframe_max_interval
         kf = self.kfs[self.kf_order[-1]]
         # translation parallax: baseline over median scene depth, as an angle
         base = np.linalg.norm(T_wc[:3, 3] - kf.T_wc[:3, 3])
-        if kf.median_depth > 0:
-            ang = np.degrees(np.arctan2(base, kf.median_depth))
-            if ang >= self.cfg.keyframe_min_parallax_deg:
-                return True
-        return False
+        parallax = kf.median_depth > 0 and np.degrees(np.arctan2(base, kf.median_depth)) >= \
+            self.cfg.keyframe_min_parallax_deg
+        if not (interval or parallax):
+            return False
+        return self.cfg.keyframe_revisit_angle_deg <= 0 or self._covering_keyframe(T_wc) is None
+
+    def _covering_keyframe(self, T_wc: np.ndarray) -> int | None:
+        """The keyframe that already sees what a frame at ``T_wc`` sees, if any: its baseline to the frame subtends
+        less than ``keyframe_min_parallax_deg`` (over its own median depth) and its rotation to the frame is under
+        ``keyframe_revisit_angle_deg``. A revisit or a camera that stands still is then covered, and the
+        parallax and interval rules add no keyframe (the tracked-ratio and relocalisation rules still do); the map,
+        the semantics and their memory grow with the places seen, not with time. -> the keyframe id, or None."""
+        ids = [k for k in self.kf_order if self.kfs[k].median_depth > 0]
+        if not ids:
+            return None
+        T = np.stack([self.kfs[k].T_wc for k in ids])
+        base = np.linalg.norm(T[:, :3, 3] - T_wc[:3, 3], axis=1)
+        depth = np.array([self.kfs[k].median_depth for k in ids])
+        near = np.degrees(np.arctan2(base, depth)) < self.cfg.keyframe_min_parallax_deg
+        # the whole rotation between the two cameras (a roll about the optical axis counts too)
+        cos = (np.einsum("kij,ij->k", T[:, :3, :3], T_wc[:3, :3]) - 1.0) / 2.0
+        aligned = cos > np.cos(np.radians(self.cfg.keyframe_revisit_angle_deg))
+        hit = np.flatnonzero(near & aligned)
+        return int(ids[hit[np.argmin(base[hit])]]) if len(hit) else None
 
     def _insert_keyframe(self, frame: Frame, image: np.ndarray, gray: np.ndarray,
                          T_wc: np.ndarray) -> tuple[Keyframe, dict[int, np.ndarray]]:
