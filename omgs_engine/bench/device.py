@@ -184,7 +184,8 @@ __all__ = ["corrupt", "device_benchmark", "run_answers"]
 
 def focal_benchmark(frames, cfg, max_frames: int = 80) -> dict[str, Any]:
     """The focal length estimated from the first ``max_frames`` frames with the intrinsics withheld, against the
-    calibrated one, and the ATE (Sim(3)) of the frontend run with the estimate against the calibrated run."""
+    calibrated one, and the ATE (Sim(3)) of the frontend run with the estimate against the calibrated run; and the
+    run whose bundle adjustments refine the estimate (``refined``: the focal length after the final adjustment)."""
     from ..eval.trajectory import ate
     from ..tracking import make_frontend
     from ..tracking.focal import estimate_focal
@@ -202,10 +203,18 @@ def focal_benchmark(frames, cfg, max_frames: int = 80) -> dict[str, Any]:
     out["rel_error_fx"] = est.f / K.fx - 1.0
     gt_t = np.array([f.timestamp for f in frames])
     gt_T = np.stack([f.gt_T_wc for f in frames])
-    for name, k in (("calibrated", K), ("estimated", replace(K, fx=est.f, fy=est.f,
-                                                             cx=(K.width - 1) / 2.0, cy=(K.height - 1) / 2.0))):
+    K_est = replace(K, fx=est.f, fy=est.f, cx=(K.width - 1) / 2.0, cy=(K.height - 1) / 2.0)
+    sigma = max(est.std, cfg.system.focal_prior_rel_std * est.f)  # what SlamSystem gives the frontend
+    for name, k, refine in (("calibrated", K, False), ("estimated", K_est, False), ("refined", K_est, True)):
         fe = make_frontend(cfg, k)
+        if refine:
+            if not hasattr(fe, "refine_focal"):
+                continue
+            fe.refine_focal(est.f, sigma)
         run = run_tracking([replace(f, intrinsics=k) for f in frames], fe)
+        if refine:
+            out["refined"] = fe.focal_refined
+            out["rel_error_fx_refined"] = None if fe.focal_refined is None else fe.focal_refined["f"] / K.fx - 1.0
         traj = fe.trajectory()
         close = getattr(fe, "close", None)
         if close is not None:
@@ -217,6 +226,8 @@ def focal_benchmark(frames, cfg, max_frames: int = 80) -> dict[str, Any]:
         out[f"status_{name}"] = run["status"]
     if out.get("ate_sim3_m_calibrated") and out.get("ate_sim3_m_estimated") is not None:
         out["ate_ratio_estimated_over_calibrated"] = out["ate_sim3_m_estimated"] / out["ate_sim3_m_calibrated"]
+    if out.get("ate_sim3_m_calibrated") and out.get("ate_sim3_m_refined") is not None:
+        out["ate_ratio_refined_over_calibrated"] = out["ate_sim3_m_refined"] / out["ate_sim3_m_calibrated"]
     return out
 
 

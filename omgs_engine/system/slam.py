@@ -200,9 +200,19 @@ class SlamSystem(Workers, Readers, Checkpoints):
             f = ready[-1]
         return self._track_one(f)
 
+    def _refine_estimated_focal(self) -> None:
+        """An estimated focal length is refined in the frontend's bundle adjustments (``system.focal_refine``), under
+        a prior of the estimate and ``focal_prior_rel_std`` of it (at least the estimate's standard error)."""
+        info = None if self._focal is None else self._focal.info
+        refine = getattr(self._frontend, "refine_focal", None)
+        if not (info and info.get("estimated") and self.cfg.system.focal_refine and refine is not None):
+            return
+        refine(info["f"], max(float(info["std"]), self.cfg.system.focal_prior_rel_std * info["f"]))
+
     def _track_one(self, f: Frame) -> TrackResult:
         if self._frontend is None:
             self._frontend = make_frontend(self.cfg, f.intrinsics, device=self.device)
+            self._refine_estimated_focal()
         f, verdict = self._answers.screen(f)
         with self.timings.time("tracking"):
             try:
@@ -298,8 +308,19 @@ class SlamSystem(Workers, Readers, Checkpoints):
             "semantics": None if self._semantics is None else self._semantics.status(),
             "final_refinement": self.final_refinement,
             "device": self._answers.status(),
-            "intrinsics_estimate": None if self._focal is None else dict(self._focal.info),
+            "intrinsics_estimate": self._intrinsics_estimate(),
         }
+
+    def _intrinsics_estimate(self) -> dict[str, Any] | None:
+        """The focal estimate (``FocalBuffer.info``) and, once a bundle adjustment refined it, ``refined``: the focal
+        length the frontend tracks with now, its standard error and the count of adjustments that refined it."""
+        if self._focal is None:
+            return None
+        out = dict(self._focal.info)
+        refined = getattr(self._frontend, "focal_refined", None)
+        if refined is not None:
+            out["refined"] = dict(refined)
+        return out
 
     def trajectory(self) -> list[tuple[int, float, np.ndarray]]:
         """(frame index, timestamp, T_wc) of every frame the frontend posed, in the session's world."""

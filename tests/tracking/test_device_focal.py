@@ -110,3 +110,83 @@ def test_session_holds_frames_back_then_tracks_with_the_estimate(turning):
     out = [still.add(Frame(i, i / 30.0, images[0], guess)) for i in range(6)][-1]
     assert still.info["state"] == "fallback" and "too little camera motion" in still.info["reason"]
     assert out[0].intrinsics == guess
+
+
+@pytest.fixture(scope="module")
+def walk():
+    from omgs_engine.datasets.synthetic import render_sequence
+
+    return list(render_sequence(0, 60, 320, 240))
+
+
+def _tracked(frames, K, refine: bool):
+    from dataclasses import replace
+
+    from omgs_engine.config import ClassicalTrackingConfig
+    from omgs_engine.eval.trajectory import ate
+    from omgs_engine.tracking.classical import ClassicalFrontend
+
+    fe = ClassicalFrontend(ClassicalTrackingConfig(), K)
+    if refine:
+        fe.refine_focal(K.fx, 0.1 * K.fx)
+    for f in frames:
+        fe.track(replace(f, intrinsics=K))
+    fe.flush()
+    traj = fe.trajectory()
+    err = ate(np.array([t for _, t, _ in traj]), np.stack([T for _, _, T in traj]),
+              np.array([f.timestamp for f in frames]), np.stack([f.gt_T_wc for f in frames])).ate_rmse_m
+    return fe, err
+
+
+@pytest.mark.parametrize("error", [0.08, -0.06])
+def test_bundle_adjustment_refines_an_estimated_focal_length(walk, error):
+    """The frontend told that its focal length is an estimate (8 % high, 6 % low) refines it in every bundle
+    adjustment: it ends within 1 % of the truth, and the trajectory is more accurate than with the estimate held."""
+    from dataclasses import replace
+
+    K_true = walk[0].intrinsics
+    K = replace(K_true, fx=K_true.fx * (1 + error), fy=K_true.fy * (1 + error))
+    held, err_held = _tracked(walk, K, refine=False)
+    fe, err = _tracked(walk, K, refine=True)
+    assert held.focal_refined is None and held.K[0, 0] == K.fx
+    assert fe.focal_refined["adjustments"] >= 3
+    assert fe.focal_refined["f"] == pytest.approx(K_true.fx, rel=0.01)
+    assert fe.K[0, 0] == fe.intrinsics.fx == fe.focal_refined["f"]
+    assert 0 < fe.focal_refined["std"] < 0.02 * K_true.fx
+    assert err < 0.8 * err_held
+    # a checkpoint keeps the refined camera and the prior
+    from omgs_engine.config import ClassicalTrackingConfig
+    from omgs_engine.tracking.classical import ClassicalFrontend
+
+    again = ClassicalFrontend(ClassicalTrackingConfig(), K)
+    again.load_state_dict(fe.state_dict())
+    assert again.K[0, 0] == fe.K[0, 0] and again.focal_prior == fe.focal_prior
+    assert again.focal_refined == fe.focal_refined
+    with pytest.raises(ValueError, match="positive and finite"):
+        again.refine_focal(float("nan"), 1.0)
+
+
+def test_a_session_without_intrinsics_reports_the_refined_focal_length():
+    """SlamSystem with ``estimate_focal``: the status reports the estimate and, once bundle adjustment refined it,
+    the focal length the frontend tracks with. This walk barely turns, so its estimate is poor (two frame pairs,
+    about 23 % high; let through with a loose ``focal_max_rel_std``): the adjustments bring it close."""
+    from dataclasses import replace
+
+    from omgs_engine.config import OmgsConfig
+    from omgs_engine.datasets.synthetic import render_sequence
+    from omgs_engine.system import SlamSystem
+
+    seq = list(render_sequence(0, 50, 160, 120))
+    guess = replace(seq[0].intrinsics, fx=1.3 * seq[0].intrinsics.fx, fy=1.3 * seq[0].intrinsics.fx)
+    cfg = OmgsConfig().merged({"mapping": {"map_resolution": 40, "iterations_per_keyframe": 1, "final_iterations": 1},
+                               "semantics": {"enabled": False},
+                               "system": {"track_long_side": None, "synchronous": True, "estimate_focal": True,
+                                          "focal_frames": 30, "focal_max_rel_std": 0.5}})
+    with SlamSystem(cfg) as system:
+        for f in seq:
+            system.push(replace(f, intrinsics=guess))
+        est = system.status()["intrinsics_estimate"]
+    true_f = seq[0].intrinsics.fx
+    assert est["estimated"] and abs(est["f"] / true_f - 1) > 0.1  # the estimate alone is far off
+    assert est["refined"]["adjustments"] >= 1
+    assert abs(est["refined"]["f"] / true_f - 1) < 0.5 * abs(est["f"] / true_f - 1)

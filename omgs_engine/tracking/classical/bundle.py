@@ -26,6 +26,8 @@ class BundleResult:
     initial_cost: float
     final_cost: float
     iterations: int
+    K: np.ndarray | None = None  # the refined intrinsics, when the focal length was free (``focal_prior``)
+    focal_std: float | None = None  # its standard error from the final normal equations, pixels
 
 
 def huber_cost(r: np.ndarray, delta: float) -> np.ndarray:
@@ -51,12 +53,17 @@ class _Scatter:
 
 def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt_idx: np.ndarray, uv: np.ndarray,
                   K: np.ndarray, fixed: np.ndarray, huber_px: float = 2.0, iterations: int = 10,
-                  outlier_px: float = 4.0) -> BundleResult:
-    """Jointly refine free camera poses and all points.
+                  outlier_px: float = 4.0, focal_prior: tuple[float, float] | None = None) -> BundleResult:
+    """Jointly refine free camera poses and all points (and the focal length with ``focal_prior``).
 
     poses: [C, 4, 4] view matrices T_cw. points: [P, 3] world. cam_idx, pt_idx: [O] int, one row per observation uv [O, 2].
     fixed: [C] bool, cameras held still (they fix the gauge: the oldest keyframe and the frame of reference of the
     map; with two fixed cameras the scale is fixed too). Points seen by no free camera still move.
+    focal_prior: (f0, sigma) pixels: the focal length shared by all cameras is one more unknown (fx free, fy / fx
+    kept, the principal point held), with a Gaussian prior of mean f0 and standard deviation sigma (an estimate and
+    its uncertainty; the residuals count in pixels, so sigma weighs the prior against one pixel of reprojection
+    error). It enters the reduced camera system as a last row and column coupled to every camera and point; the
+    result's ``K`` and ``focal_std`` carry it.
     """
     poses = poses.astype(np.float64).copy()
     points = points.astype(np.float64).copy()
@@ -65,60 +72,78 @@ def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt
     col = -np.ones(C, int)
     col[free] = np.arange(free.sum())
     nc = int(free.sum())
-    fx, fy = K[0, 0], K[1, 1]
+    fx, fy = float(K[0, 0]), float(K[1, 1])
+    aspect = fy / fx
+    nf = 1 if focal_prior is not None else 0
+    n = 6 * nc + nf  # the reduced system: free cameras, then the focal length
     free_idx = np.flatnonzero(free)
     scatter_pt = _Scatter(pt_idx, P)
     obs_free = free[cam_idx]
     ci, pj = col[cam_idx[obs_free]], pt_idx[obs_free]
     scatter_cam = _Scatter(ci, nc)
 
-    def residuals(ps: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def residuals(ps: np.ndarray, X: np.ndarray, f: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         R, t = ps[cam_idx, :3, :3], ps[cam_idx, :3, 3]
         p = (R @ X[pt_idx][:, :, None])[..., 0] + t
         z = p[:, 2]
         valid = z > 1e-6
         zs = np.where(valid, z, 1.0)
-        r = np.stack([fx * p[:, 0] / zs + K[0, 2], fy * p[:, 1] / zs + K[1, 2]], 1) - uv
+        r = np.stack([f * p[:, 0] / zs + K[0, 2], f * aspect * p[:, 1] / zs + K[1, 2]], 1) - uv
         r[~valid] = 0.0
         return r, p, valid
 
-    def cost(ps: np.ndarray, X: np.ndarray) -> float:
-        r, _, valid = residuals(ps, X)
+    def cost(ps: np.ndarray, X: np.ndarray, f: float) -> float:
+        r, _, valid = residuals(ps, X, f)
         e = np.linalg.norm(r, axis=1)
-        return float(huber_cost(e[valid], huber_px).sum() + (~valid).sum() * huber_px * 50.0)
+        prior = 0.5 * ((f - focal_prior[0]) / focal_prior[1]) ** 2 if nf else 0.0
+        return float(huber_cost(e[valid], huber_px).sum() + (~valid).sum() * huber_px * 50.0 + prior)
 
     lam = 1e-3
-    c0 = cur = cost(poses, points)
+    f = fx
+    c0 = cur = cost(poses, points, f)
     it = 0
+    S = None
     for it in range(1, iterations + 1):
-        r, p, valid = residuals(poses, points)
+        r, p, valid = residuals(poses, points, f)
         e = np.linalg.norm(r, axis=1)
         w = np.where(e <= huber_px, 1.0, huber_px / np.maximum(e, 1e-12)) * valid
-        Jp = projection_jacobian_point(np.where(valid[:, None], p, [0, 0, 1.0]), fx, fy) @ poses[cam_idx, :3, :3]
-        Jc = projection_jacobian_pose(np.where(valid[:, None], p, [0, 0, 1.0]), fx, fy)
+        p_ok = np.where(valid[:, None], p, [0, 0, 1.0])
+        Jp = projection_jacobian_point(p_ok, f, f * aspect) @ poses[cam_idx, :3, :3]
+        Jc = projection_jacobian_pose(p_ok, f, f * aspect)
         JpT_w = (Jp * w[:, None, None]).transpose(0, 2, 1)  # [O, 3, 2]
         Hpp = scatter_pt(JpT_w @ Jp)  # [P, 3, 3]
         bp = scatter_pt((JpT_w @ r[:, :, None])[..., 0])  # [P, 3]
-        Hcc = np.zeros((6 * nc, 6 * nc))
-        bc = np.zeros(6 * nc)
-        Hcp = np.zeros((nc, 6, P, 3))
+        Hcc = np.zeros((n, n))
+        bc = np.zeros(n)
+        Hcp = np.zeros((n, P, 3))
         if nc:
             JcT_w = (Jc[obs_free] * w[obs_free, None, None]).transpose(0, 2, 1)  # [F, 6, 2]
             hcc = scatter_cam(JcT_w @ Jc[obs_free])  # [nc, 6, 6]
             for c in range(nc):
                 Hcc[6 * c: 6 * c + 6, 6 * c: 6 * c + 6] = hcc[c]
-            bc = scatter_cam((JcT_w @ r[obs_free, :, None])[..., 0]).reshape(-1)
+            bc[:6 * nc] = scatter_cam((JcT_w @ r[obs_free, :, None])[..., 0]).reshape(-1)
             # one observation per (camera, point) pair, so plain assignment accumulates nothing twice
-            Hcp[ci, :, pj] = JcT_w @ Jp[obs_free]
-        Hcp_p = Hcp.reshape(6 * nc, P, 3).transpose(1, 0, 2)  # [P, 6C, 3], for the batched products
-        Hcp_flat = Hcp.reshape(6 * nc, 3 * P)
+            hcp = np.zeros((nc, 6, P, 3))
+            hcp[ci, :, pj] = JcT_w @ Jp[obs_free]
+            Hcp[:6 * nc] = hcp.reshape(6 * nc, P, 3)
+        if nf:
+            Jf = np.stack([p_ok[:, 0] / p_ok[:, 2], aspect * p_ok[:, 1] / p_ok[:, 2]], 1) * valid[:, None]  # [O, 2]
+            wJf = Jf * w[:, None]
+            Hcc[-1, -1] = float((wJf * Jf).sum()) + 1.0 / focal_prior[1] ** 2
+            bc[-1] = float((wJf * r).sum()) + (f - focal_prior[0]) / focal_prior[1] ** 2
+            if nc:
+                hcf = scatter_cam((JcT_w @ Jf[obs_free, :, None])[..., 0]).reshape(-1)  # [6 nc]
+                Hcc[:6 * nc, -1] = Hcc[-1, :6 * nc] = hcf
+            Hcp[-1] = scatter_pt((Jp.transpose(0, 2, 1) @ wJf[:, :, None])[..., 0])  # [P, 3]
+        Hcp_p = Hcp.transpose(1, 0, 2)  # [P, n, 3], for the batched products
+        Hcp_flat = Hcp.reshape(n, 3 * P)
         improved = False
         for _ in range(6):
             Hpp_d = Hpp + lam * (np.diagonal(Hpp, axis1=1, axis2=2)[:, :, None] * np.eye(3) + 1e-9 * np.eye(3))
             Hpp_inv = np.linalg.inv(Hpp_d)
-            if nc:
-                A = Hcc + lam * np.diag(np.diag(Hcc)) + 1e-9 * np.eye(6 * nc)
-                W = (Hcp_p @ Hpp_inv).transpose(1, 0, 2).reshape(6 * nc, -1)  # Hcp Hpp^-1, [6C, 3P]
+            if n:
+                A = Hcc + lam * np.diag(np.diag(Hcc)) + 1e-9 * np.eye(n)
+                W = (Hcp_p @ Hpp_inv).transpose(1, 0, 2).reshape(n, -1)  # Hcp Hpp^-1, [n, 3P]
                 S = A - W @ Hcp_flat.T
                 g = bc - W @ bp.reshape(-1)
                 try:
@@ -132,11 +157,12 @@ def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt
                 dX = -(Hpp_inv @ bp[:, :, None])[..., 0]
             new_poses = poses.copy()
             if nc:
-                new_poses[free_idx] = orthonormalize(se3_exp_batch(dc.reshape(nc, 6)) @ poses[free_idx])
+                new_poses[free_idx] = orthonormalize(se3_exp_batch(dc[:6 * nc].reshape(nc, 6)) @ poses[free_idx])
             new_points = points + dX
-            nxt = cost(new_poses, new_points)
+            new_f = f + float(dc[-1]) if nf else f
+            nxt = cost(new_poses, new_points, new_f) if new_f > 0 else np.inf
             if nxt < cur:
-                poses, points = new_poses, new_points
+                poses, points, f = new_poses, new_points, new_f
                 rel = (cur - nxt) / max(cur, 1e-12)
                 cur, improved = nxt, True
                 lam = max(lam / 10, 1e-7)
@@ -144,9 +170,18 @@ def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt
             lam *= 10
         if not improved or rel < 1e-6:
             break
-    r, _, valid = residuals(poses, points)
+    r, _, valid = residuals(poses, points, f)
     inlier = valid & (np.linalg.norm(r, axis=1) < outlier_px)
-    return BundleResult(poses, points, inlier, c0, cur, it)
+    K_out, f_std = None, None
+    if nf:
+        K_out = np.array(K, np.float64).copy()
+        K_out[0, 0], K_out[1, 1] = f, f * aspect
+        if S is not None:
+            try:  # the marginal variance of f: the last diagonal entry of the inverse reduced system
+                f_std = float(np.sqrt(max(np.linalg.inv(S)[-1, -1], 0.0)))
+            except np.linalg.LinAlgError:
+                f_std = None
+    return BundleResult(poses, points, inlier, c0, cur, it, K_out, f_std)
 
 
 __all__ = ["BundleResult", "bundle_adjust", "huber_cost"]

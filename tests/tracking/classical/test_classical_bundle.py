@@ -56,3 +56,32 @@ def test_bundle_adjust_flags_outliers(rng):
     assert not res.inlier[bad].any()
     assert res.inlier[np.setdiff1d(np.arange(len(uv)), bad)].mean() > 0.99
     assert np.abs(res.poses - poses).max() < 5e-3  # the robust loss kept the outliers from pulling the poses
+
+
+def test_bundle_adjust_refines_the_focal_length(rng):
+    """An uncalibrated camera's focal estimate 10 % off (330 px for 300): with the focal length free under a loose
+    prior the adjustment recovers it with the poses; a tight prior holds it where the estimate was."""
+    X = np.stack([rng.uniform(-2, 2, 200), rng.uniform(-1.5, 1.5, 200), rng.uniform(3, 6, 200)], 1)
+    poses = np.stack([make_pose(so3_exp(np.array([0.02 * i, -0.08 * i, 0.03 * i])), [-0.1 * i, 0.03 * i, 0.0])
+                      for i in range(6)])
+    ci, pi, uv = [], [], []
+    for c in range(len(poses)):
+        p, _ = project(poses[c], X, K)
+        ci += [c] * len(X)
+        pi += list(range(len(X)))
+        uv.append(p)
+    ci, pi, uv = np.array(ci), np.array(pi), np.concatenate(uv) + rng.normal(0, 0.2, (len(ci), 2))
+    K_guess = K.copy()
+    K_guess[0, 0] = K_guess[1, 1] = 330.0
+    fixed = np.array([True, True, False, False, False, False])
+    noisy = poses.copy()
+    noisy[2:] = np.stack([se3_exp(rng.normal(0, 0.005, 6)) @ p for p in poses[2:]])
+    res = bundle_adjust(noisy, X + rng.normal(0, 0.05, X.shape), ci, pi, uv, K_guess, fixed, iterations=40,
+                        focal_prior=(330.0, 100.0))
+    assert res.K is not None and abs(res.K[0, 0] / 300.0 - 1) < 0.005
+    assert res.K[1, 1] == res.K[0, 0] and res.K[0, 2] == K[0, 2]  # square pixels kept, principal point held
+    assert 0 < res.focal_std < 3.0
+    assert np.abs(res.poses - poses).max() < 5e-3
+    held = bundle_adjust(noisy, X, ci, pi, uv, K_guess, fixed, iterations=40, focal_prior=(330.0, 0.01))
+    assert abs(held.K[0, 0] - 330.0) < 0.1
+    assert bundle_adjust(noisy, X, ci, pi, uv, K_guess, fixed, iterations=5).K is None  # the default: K as given

@@ -21,7 +21,8 @@ class LocalAdjustment:
         problem = self._ba_problem()
         return {} if problem is None else self._ba_apply(problem, self._solve_ba(problem))
 
-    def _ba_problem(self, window: list[int] | None = None, iterations: int | None = None) -> dict[str, Any] | None:
+    def _ba_problem(self, window: list[int] | None = None, iterations: int | None = None,
+                    final: bool = False) -> dict[str, Any] | None:
         """The local bundle adjustment's input, copied out of the map (None when the window sees under 10 points).
 
         The window is the last ``ba_window`` keyframes; every ``wide_ba_every`` keyframes it widens to the last
@@ -41,8 +42,11 @@ class LocalAdjustment:
         cams = others + window
         fixed = np.array([k in others for k in cams], bool)
         fixed[len(others)] = True  # the oldest keyframe of the window
-        if self.cfg.ba_fix_two and len(others) == 0 and len(window) > 2:
-            fixed[1] = True  # no outer anchor: hold the scale with the second keyframe too
+        if self.cfg.ba_fix_two and len(others) == 0 and len(window) > 2 and not (final and self.focal_prior):
+            # no outer anchor: hold the scale with the second keyframe too. Not in the final adjustment while the
+            # focal length is free: the two keyframes' relative rotation was found with the first estimate and,
+            # held, would hold the focal length near it (the scale is then left to the damping)
+            fixed[1] = True
         cam_pos = {k: i for i, k in enumerate(cams)}
         ci, pi, uvs = [], [], []
         for j, p in enumerate(pids):
@@ -53,12 +57,13 @@ class LocalAdjustment:
                     uvs.append(uv)
         return {"cams": cams, "fixed": fixed, "pids": pids, "ci": np.array(ci), "pi": np.array(pi),
                 "uv": np.array(uvs), "poses": np.stack([self.kfs[k].T_cw for k in cams]),
-                "X0": self.map.points_of(pids), "iterations": iterations or self.cfg.ba_iterations}
+                "X0": self.map.points_of(pids), "iterations": iterations or self.cfg.ba_iterations,
+                "K": self.K.copy(), "focal_prior": self.focal_prior}
 
     def _solve_ba(self, p: dict[str, Any]):
         """A pure function of the problem (safe in the background thread)."""
-        return bundle_adjust(p["poses"], p["X0"], p["ci"], p["pi"], p["uv"], self.K, p["fixed"], self.cfg.huber_px,
-                             p["iterations"], self.cfg.ba_outlier_px)
+        return bundle_adjust(p["poses"], p["X0"], p["ci"], p["pi"], p["uv"], p["K"], p["fixed"], self.cfg.huber_px,
+                             p["iterations"], self.cfg.ba_outlier_px, focal_prior=p["focal_prior"])
 
     def _ba_apply(self, p: dict[str, Any], res) -> dict[int, np.ndarray]:
         """Write a bundle adjustment's result into the map -> {keyframe id: new Sim(3) T_wc} of the moved ones."""
@@ -81,6 +86,8 @@ class LocalAdjustment:
                 moved[k] = kf.sim3_T_wc()
         for j, pid in enumerate(pids):
             self.map.xyz[int(pid)] = res.points[j]
+        if res.K is not None:
+            self._set_focal(res.K, res.focal_std)
         # drop outlier observations and points left with fewer than two
         for (c, j), ok in zip(zip(ci, pi), res.inlier):
             if not ok:
@@ -98,7 +105,7 @@ class LocalAdjustment:
         (motion-only, robust), against the adjusted map -> moved keyframes. Frames with too few surviving points keep
         their keyframe-relative pose."""
         self.refined = True
-        problem = self._ba_problem(window=list(self.kf_order), iterations=self.cfg.final_ba_iterations)
+        problem = self._ba_problem(window=list(self.kf_order), iterations=self.cfg.final_ba_iterations, final=True)
         moved = self._ba_apply(problem, self._solve_ba(problem)) if problem is not None else {}
         kf_frames = {self.kfs[k].frame_index for k in self.kf_order}
         n_refined = 0

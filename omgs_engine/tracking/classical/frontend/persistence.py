@@ -28,7 +28,9 @@ class StatePersistence:
                                 "last_kf_index": self.last_kf_index, "lost": self.lost,
                                 "ref_kf_tracked": self.ref_kf_tracked, "lost_since": self.lost_since,
                                 "refined": self.refined, "prev_ts": self.prev_ts, "prev2_ts": self.prev2_ts,
-                                "intrinsics": self.source_intrinsics.to_dict()}),
+                                "intrinsics": self.source_intrinsics.to_dict(),
+                                "focal_prior": self.focal_prior, "focal_refined": self.focal_refined,
+                                "K": self.K.tolist()}),
             "trk_uv": self.trk_uv, "trk_id": self.trk_id, "trk_mp": self.trk_mp,
             "trk_first_kf": np.array([[t, k, u, v] for t, (k, u, v) in self.trk_first_kf.items()],
                                      np.float64).reshape(-1, 4),
@@ -117,6 +119,14 @@ class StatePersistence:
                                    "T_rel": np.asarray(state["frames.T_rel"][j], np.float64),
                                    "rho": float(state["frames.rho"][j]), "source": sources[j]}
         self.refined = bool(meta.get("refined", False))
+        fp = meta.get("focal_prior")
+        self.focal_prior = None if fp is None else (float(fp[0]), float(fp[1]))
+        self.focal_refined = None
+        self.intrinsics = self.source_intrinsics.undistorted()
+        self.K = self.intrinsics.K
+        if meta.get("focal_refined") is not None:  # the camera as the adjustments left it
+            self._set_focal(np.array(meta["K"], np.float64), meta["focal_refined"].get("std"))
+            self.focal_refined = dict(meta["focal_refined"])
         if "frame_obs.index" in state:
             ends = np.cumsum(state["frame_obs.count"])
             for i, a, b in zip(state["frame_obs.index"], ends - state["frame_obs.count"], ends):
