@@ -273,6 +273,10 @@ class SessionInfo(BaseModel):
                                    "engine starts)")
     map_growth: MapGrowth | None = Field(None, description="how the map grows: seeded, explained, the budget and what "
                                          "it pruned (None before the engine starts)")
+    intrinsics_estimate: dict[str, Any] | None = Field(
+        None, description="with system.estimate_focal: the focal length estimated from the first frames (f, std, "
+        "rel_std, pairs, models, state 'collecting' / 'estimated' / 'fallback' with the reason) and, once bundle "
+        "adjustment refined it, 'refined' (f, std, adjustments): the focal length tracked with now. None otherwise")
 
 
 class SessionList(BaseModel):

@@ -563,7 +563,7 @@ class Session:
             text_queries=dict(st.get("text_queries", {})), device=st.get("device"), error=self.error,
             final_refinement=st.get("final_refinement"), scale_levels=self.cfg.semantics.scale_levels,
             storage_error=self.storage_error, recovery=self.recovery, map_lag=st.get("map_lag"),
-            map_growth=st.get("map_growth"))
+            map_growth=st.get("map_growth"), intrinsics_estimate=st.get("intrinsics_estimate"))
 
     def done_message(self) -> P.DoneMessage:
         i = self.info()

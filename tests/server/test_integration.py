@@ -249,6 +249,23 @@ def test_bad_input_keeps_the_session_alive(server, frames):
     assert r.status_code == 401 and r.json()["detail"]["code"] == "unauthorized"
 
 
+def test_a_session_that_estimates_its_focal_length_reports_it(server, frames):
+    """A session created with ``system.estimate_focal`` (an uncalibrated camera) holds its first frames back,
+    answers them once the estimate is made, and its status says what was estimated (or why it fell back)."""
+    seq_frames, K = frames
+    guess = {**K, "fx": 1.3 * K["fx"], "fy": 1.3 * K["fx"]}
+    sid = _create(server, guess, config={**CHEAP, "system": {"estimate_focal": True, "focal_frames": 20,
+                                                              "focal_max_rel_std": 0.5}})
+    _, answers, _ = _stream(server, sid, [(i, _msg(i, ts, img)) for i, (ts, img) in enumerate(seq_frames)],
+                            end=False)
+    assert sorted(a["seq"] for a in answers) == list(range(N))
+    est = httpx.get(f"{server.url}/v1/sessions/{sid}", headers=server.headers).json()["intrinsics_estimate"]
+    assert est["state"] == "estimated" and est["frames"] == 20 and est["given_fx"] == pytest.approx(guess["fx"])
+    assert 0 < est["f"] < guess["fx"] and est["rel_std"] > 0
+    plain = _create(server, K)
+    assert httpx.get(f"{server.url}/v1/sessions/{plain}", headers=server.headers).json()["intrinsics_estimate"] is None
+
+
 # with --engine ray this passes too (the restarted server makes new actors: 110 s on the 2-core CI machine), so it is
 # left to OMGS_RAY_RESTART_TEST=1 to keep CI short; the engine's own loss under ray is tests/server/test_ray.py's
 _RAY_RESTART = pytest.mark.skipif(os.environ.get("OMGS_RAY_RESTART_TEST") != "1",
