@@ -407,6 +407,11 @@ class SystemConfig(_Cfg):
                                        "estimate (at least the estimate's own standard error, which on real frames "
                                        "understates its error: 0.7 % against a 6.5 % error on the TUM fr1/rpy "
                                        "clip); loose, so that the adjustments decide")
+    focal_principal_sigma_px: float | None = Field(None, gt=0, description="with focal_refine: also refine the "
+                                                   "principal point, under a prior at the image centre with this "
+                                                   "standard deviation (pixels); None holds it at the centre. Off: "
+                                                   "on the TUM fr1/rpy clip it moved the wrong way (8 px: ATE "
+                                                   "better, 16 px: worse than holding it)")
 
 
 class OmgsConfig(_Cfg):

@@ -210,7 +210,7 @@ def focal_benchmark(frames, cfg, max_frames: int = 80) -> dict[str, Any]:
         if refine:
             if not hasattr(fe, "refine_focal"):
                 continue
-            fe.refine_focal(est.f, sigma)
+            fe.refine_focal(est.f, sigma, cfg.system.focal_principal_sigma_px)
         run = run_tracking([replace(f, intrinsics=k) for f in frames], fe)
         if refine:
             out["refined"] = fe.focal_refined

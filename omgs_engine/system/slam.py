@@ -207,7 +207,8 @@ class SlamSystem(Workers, Readers, Checkpoints):
         refine = getattr(self._frontend, "refine_focal", None)
         if not (info and info.get("estimated") and self.cfg.system.focal_refine and refine is not None):
             return
-        refine(info["f"], max(float(info["std"]), self.cfg.system.focal_prior_rel_std * info["f"]))
+        refine(info["f"], max(float(info["std"]), self.cfg.system.focal_prior_rel_std * info["f"]),
+               self.cfg.system.focal_principal_sigma_px)
 
     def _track_one(self, f: Frame) -> TrackResult:
         if self._frontend is None:

@@ -53,7 +53,8 @@ class _Scatter:
 
 def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt_idx: np.ndarray, uv: np.ndarray,
                   K: np.ndarray, fixed: np.ndarray, huber_px: float = 2.0, iterations: int = 10,
-                  outlier_px: float = 4.0, focal_prior: tuple[float, float] | None = None) -> BundleResult:
+                  outlier_px: float = 4.0, focal_prior: tuple[float, float] | None = None,
+                  principal_prior: tuple[float, float, float] | None = None) -> BundleResult:
     """Jointly refine free camera poses and all points (and the focal length with ``focal_prior``).
 
     poses: [C, 4, 4] view matrices T_cw. points: [P, 3] world. cam_idx, pt_idx: [O] int, one row per observation uv [O, 2].
@@ -63,7 +64,8 @@ def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt
     kept, the principal point held), with a Gaussian prior of mean f0 and standard deviation sigma (an estimate and
     its uncertainty; the residuals count in pixels, so sigma weighs the prior against one pixel of reprojection
     error). It enters the reduced camera system as a last row and column coupled to every camera and point; the
-    result's ``K`` and ``focal_std`` carry it.
+    result's ``K`` and ``focal_std`` carry it. principal_prior: (cx0, cy0, sigma) pixels, with ``focal_prior``: the
+    principal point is free too, under a Gaussian prior (a phone's is near the image centre).
     """
     poses = poses.astype(np.float64).copy()
     points = points.astype(np.float64).copy()
@@ -74,37 +76,44 @@ def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt
     nc = int(free.sum())
     fx, fy = float(K[0, 0]), float(K[1, 1])
     aspect = fy / fx
-    nf = 1 if focal_prior is not None else 0
-    n = 6 * nc + nf  # the reduced system: free cameras, then the focal length
+    nf = 0 if focal_prior is None else (3 if principal_prior is not None else 1)  # f, then cx, cy
+    n = 6 * nc + nf  # the reduced system: free cameras, then the intrinsics
+    mean, sig = np.zeros(0), np.zeros(0)
+    if nf:
+        pp = principal_prior if principal_prior is not None else (0.0, 0.0, 1.0)
+        mean = np.array([focal_prior[0], pp[0], pp[1]])[:nf]
+        sig = np.array([focal_prior[1], pp[2], pp[2]])[:nf]
     free_idx = np.flatnonzero(free)
     scatter_pt = _Scatter(pt_idx, P)
     obs_free = free[cam_idx]
     ci, pj = col[cam_idx[obs_free]], pt_idx[obs_free]
     scatter_cam = _Scatter(ci, nc)
 
-    def residuals(ps: np.ndarray, X: np.ndarray, f: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def residuals(ps: np.ndarray, X: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         R, t = ps[cam_idx, :3, :3], ps[cam_idx, :3, 3]
         p = (R @ X[pt_idx][:, :, None])[..., 0] + t
         z = p[:, 2]
         valid = z > 1e-6
         zs = np.where(valid, z, 1.0)
-        r = np.stack([f * p[:, 0] / zs + K[0, 2], f * aspect * p[:, 1] / zs + K[1, 2]], 1) - uv
+        r = np.stack([q[0] * p[:, 0] / zs + q[1], q[0] * aspect * p[:, 1] / zs + q[2]], 1) - uv
         r[~valid] = 0.0
         return r, p, valid
 
-    def cost(ps: np.ndarray, X: np.ndarray, f: float) -> float:
-        r, _, valid = residuals(ps, X, f)
+    def cost(ps: np.ndarray, X: np.ndarray, q: np.ndarray) -> float:
+        r, _, valid = residuals(ps, X, q)
         e = np.linalg.norm(r, axis=1)
-        prior = 0.5 * ((f - focal_prior[0]) / focal_prior[1]) ** 2 if nf else 0.0
+        prior = 0.5 * float((((q[:nf] - mean) / sig) ** 2).sum())
         return float(huber_cost(e[valid], huber_px).sum() + (~valid).sum() * huber_px * 50.0 + prior)
 
     lam = 1e-3
+    q = np.array([fx, K[0, 2], K[1, 2]], np.float64)  # the intrinsics: f (fx; fy = aspect f), cx, cy
     f = fx
-    c0 = cur = cost(poses, points, f)
+    c0 = cur = cost(poses, points, q)
     it = 0
     S = None
     for it in range(1, iterations + 1):
-        r, p, valid = residuals(poses, points, f)
+        r, p, valid = residuals(poses, points, q)
+        f = q[0]
         e = np.linalg.norm(r, axis=1)
         w = np.where(e <= huber_px, 1.0, huber_px / np.maximum(e, 1e-12)) * valid
         p_ok = np.where(valid[:, None], p, [0, 0, 1.0])
@@ -127,14 +136,18 @@ def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt
             hcp[ci, :, pj] = JcT_w @ Jp[obs_free]
             Hcp[:6 * nc] = hcp.reshape(6 * nc, P, 3)
         if nf:
-            Jf = np.stack([p_ok[:, 0] / p_ok[:, 2], aspect * p_ok[:, 1] / p_ok[:, 2]], 1) * valid[:, None]  # [O, 2]
-            wJf = Jf * w[:, None]
-            Hcc[-1, -1] = float((wJf * Jf).sum()) + 1.0 / focal_prior[1] ** 2
-            bc[-1] = float((wJf * r).sum()) + (f - focal_prior[0]) / focal_prior[1] ** 2
+            Ji = np.zeros((len(uv), 2, 3))  # d residual / d (f, cx, cy)
+            Ji[:, 0, 0], Ji[:, 1, 0] = p_ok[:, 0] / p_ok[:, 2], aspect * p_ok[:, 1] / p_ok[:, 2]
+            Ji[:, 0, 1] = Ji[:, 1, 2] = 1.0
+            Ji = Ji[:, :, :nf] * valid[:, None, None]
+            JiT_w = (Ji * w[:, None, None]).transpose(0, 2, 1)  # [O, nf, 2]
+            Hcc[6 * nc:, 6 * nc:] = (JiT_w @ Ji).sum(0) + np.diag(1.0 / sig ** 2)
+            bc[6 * nc:] = (JiT_w @ r[:, :, None])[..., 0].sum(0) + (q[:nf] - mean) / sig ** 2
             if nc:
-                hcf = scatter_cam((JcT_w @ Jf[obs_free, :, None])[..., 0]).reshape(-1)  # [6 nc]
-                Hcc[:6 * nc, -1] = Hcc[-1, :6 * nc] = hcf
-            Hcp[-1] = scatter_pt((Jp.transpose(0, 2, 1) @ wJf[:, :, None])[..., 0])  # [P, 3]
+                hci = scatter_cam(JcT_w @ Ji[obs_free]).reshape(6 * nc, nf)  # [6 nc, nf]
+                Hcc[:6 * nc, 6 * nc:] = hci
+                Hcc[6 * nc:, :6 * nc] = hci.T
+            Hcp[6 * nc:] = scatter_pt(Jp.transpose(0, 2, 1) @ (Ji * w[:, None, None])).transpose(2, 0, 1)  # [nf, P, 3]
         Hcp_p = Hcp.transpose(1, 0, 2)  # [P, n, 3], for the batched products
         Hcp_flat = Hcp.reshape(n, 3 * P)
         improved = False
@@ -159,10 +172,11 @@ def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt
             if nc:
                 new_poses[free_idx] = orthonormalize(se3_exp_batch(dc[:6 * nc].reshape(nc, 6)) @ poses[free_idx])
             new_points = points + dX
-            new_f = f + float(dc[-1]) if nf else f
-            nxt = cost(new_poses, new_points, new_f) if new_f > 0 else np.inf
+            new_q = q.copy()
+            new_q[:nf] += dc[6 * nc:]
+            nxt = cost(new_poses, new_points, new_q) if new_q[0] > 0 else np.inf
             if nxt < cur:
-                poses, points, f = new_poses, new_points, new_f
+                poses, points, q = new_poses, new_points, new_q
                 rel = (cur - nxt) / max(cur, 1e-12)
                 cur, improved = nxt, True
                 lam = max(lam / 10, 1e-7)
@@ -170,15 +184,16 @@ def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt
             lam *= 10
         if not improved or rel < 1e-6:
             break
-    r, _, valid = residuals(poses, points, f)
+    r, _, valid = residuals(poses, points, q)
+    f = q[0]
     inlier = valid & (np.linalg.norm(r, axis=1) < outlier_px)
     K_out, f_std = None, None
     if nf:
         K_out = np.array(K, np.float64).copy()
-        K_out[0, 0], K_out[1, 1] = f, f * aspect
+        K_out[0, 0], K_out[1, 1], K_out[0, 2], K_out[1, 2] = f, f * aspect, q[1], q[2]
         if S is not None:
-            try:  # the marginal variance of f: the last diagonal entry of the inverse reduced system
-                f_std = float(np.sqrt(max(np.linalg.inv(S)[-1, -1], 0.0)))
+            try:  # the marginal variance of f: its diagonal entry of the inverse reduced system
+                f_std = float(np.sqrt(max(np.linalg.inv(S)[6 * nc, 6 * nc], 0.0)))
             except np.linalg.LinAlgError:
                 f_std = None
     return BundleResult(poses, points, inlier, c0, cur, it, K_out, f_std)

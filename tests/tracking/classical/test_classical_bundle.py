@@ -85,3 +85,29 @@ def test_bundle_adjust_refines_the_focal_length(rng):
     held = bundle_adjust(noisy, X, ci, pi, uv, K_guess, fixed, iterations=40, focal_prior=(330.0, 0.01))
     assert abs(held.K[0, 0] - 330.0) < 0.1
     assert bundle_adjust(noisy, X, ci, pi, uv, K_guess, fixed, iterations=5).K is None  # the default: K as given
+
+
+def test_bundle_adjust_refines_the_principal_point_with_the_focal_length(rng):
+    """With ``principal_prior`` the principal point is free too: a guess 8 px off in each direction (and the focal
+    length 5 % off) comes back to the truth from cameras that turn about all three axes."""
+    X = np.stack([rng.uniform(-2, 2, 300), rng.uniform(-1.5, 1.5, 300), rng.uniform(3, 6, 300)], 1)
+    poses = np.stack([make_pose(so3_exp(np.array([0.06 * np.sin(i), -0.08 * i, 0.05 * np.cos(i)])),
+                                [-0.1 * i, 0.03 * i, 0.01 * i]) for i in range(8)])
+    ci, pi, uv = [], [], []
+    for c in range(len(poses)):
+        p, _ = project(poses[c], X, K)
+        ci += [c] * len(X)
+        pi += list(range(len(X)))
+        uv.append(p)
+    ci, pi, uv = np.array(ci), np.array(pi), np.concatenate(uv) + rng.normal(0, 0.2, (len(ci), 2))
+    K_guess = K.copy()
+    K_guess[0, 0] = K_guess[1, 1] = 315.0
+    K_guess[0, 2], K_guess[1, 2] = 168.0, 112.0
+    fixed = np.zeros(len(poses), bool)
+    fixed[0] = True
+    res = bundle_adjust(poses, X, ci, pi, uv, K_guess, fixed, iterations=60, focal_prior=(315.0, 30.0),
+                        principal_prior=(168.0, 112.0, 20.0))
+    np.testing.assert_allclose(res.K[:2, 2], K[:2, 2], atol=1.0)
+    assert abs(res.K[0, 0] / 300.0 - 1) < 0.005
+    held = bundle_adjust(poses, X, ci, pi, uv, K_guess, fixed, iterations=60, focal_prior=(315.0, 30.0))
+    np.testing.assert_array_equal(held.K[:2, 2], K_guess[:2, 2])  # without the prior it is held

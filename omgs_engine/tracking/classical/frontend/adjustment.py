@@ -58,12 +58,13 @@ class LocalAdjustment:
         return {"cams": cams, "fixed": fixed, "pids": pids, "ci": np.array(ci), "pi": np.array(pi),
                 "uv": np.array(uvs), "poses": np.stack([self.kfs[k].T_cw for k in cams]),
                 "X0": self.map.points_of(pids), "iterations": iterations or self.cfg.ba_iterations,
-                "K": self.K.copy(), "focal_prior": self.focal_prior}
+                "K": self.K.copy(), "focal_prior": self.focal_prior, "principal_prior": self.principal_prior}
 
     def _solve_ba(self, p: dict[str, Any]):
         """A pure function of the problem (safe in the background thread)."""
         return bundle_adjust(p["poses"], p["X0"], p["ci"], p["pi"], p["uv"], p["K"], p["fixed"], self.cfg.huber_px,
-                             p["iterations"], self.cfg.ba_outlier_px, focal_prior=p["focal_prior"])
+                             p["iterations"], self.cfg.ba_outlier_px, focal_prior=p["focal_prior"],
+                             principal_prior=p["principal_prior"])
 
     def _ba_apply(self, p: dict[str, Any], res) -> dict[int, np.ndarray]:
         """Write a bundle adjustment's result into the map -> {keyframe id: new Sim(3) T_wc} of the moved ones."""

@@ -69,6 +69,7 @@ class ClassicalFrontend(FrontendState, ImageInput, TrackSet, Initialiser, FrameT
         self.K = self.intrinsics.K
         # (f0, sigma) once refine_focal() is called: the focal length is then free in every bundle adjustment
         self.focal_prior: tuple[float, float] | None = None
+        self.principal_prior: tuple[float, float, float] | None = None  # (cx0, cy0, sigma) when it is free too
         self.focal_refined: dict[str, Any] | None = None  # the last adjustment's focal length, its std, their count
         self.klt = KLTTracker(cfg.klt_window, cfg.klt_levels, cfg.klt_fb_threshold_px)
         self.orb = OrbMatcher(cfg.orb_features)
@@ -85,23 +86,30 @@ class ClassicalFrontend(FrontendState, ImageInput, TrackSet, Initialiser, FrameT
         self._ba_idle.set()
         self._reset()
 
-    def refine_focal(self, f0: float, sigma: float) -> None:
+    def refine_focal(self, f0: float, sigma: float, principal_sigma: float | None = None) -> None:
         """The intrinsics are an estimate (an uncalibrated camera): from now on every bundle adjustment also refines
-        the focal length (square pixels, the principal point held), under a Gaussian prior of mean ``f0`` and
-        standard deviation ``sigma`` pixels; frames and keyframes that follow use the refined value."""
-        if not (np.isfinite(f0) and f0 > 0 and np.isfinite(sigma) and sigma > 0):
-            raise ValueError(f"focal prior must be positive and finite, got f0={f0!r}, sigma={sigma!r}")
+        the focal length (square pixels), under a Gaussian prior of mean ``f0`` and standard deviation ``sigma``
+        pixels, and with ``principal_sigma`` the principal point too (prior: the current one, that standard
+        deviation in pixels; else it is held); frames and keyframes that follow use the refined values."""
+        ok = np.isfinite(f0) and f0 > 0 and np.isfinite(sigma) and sigma > 0
+        if not ok or (principal_sigma is not None and not (np.isfinite(principal_sigma) and principal_sigma > 0)):
+            raise ValueError(f"focal prior must be positive and finite, got f0={f0!r}, sigma={sigma!r}, "
+                             f"principal_sigma={principal_sigma!r}")
         with self._lock:
             self.focal_prior = (float(f0), float(sigma))
+            self.principal_prior = None if principal_sigma is None else \
+                (float(self.K[0, 2]), float(self.K[1, 2]), float(principal_sigma))
 
     def _set_focal(self, K: np.ndarray, std: float | None) -> None:
         """A bundle adjustment refined the focal length: the frontend's camera from now on."""
         from dataclasses import replace
 
         self.K = np.array(K, np.float64)
-        self.intrinsics = replace(self.intrinsics, fx=float(K[0, 0]), fy=float(K[1, 1]))
+        self.intrinsics = replace(self.intrinsics, fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]),
+                                  cy=float(K[1, 2]))
         n = (self.focal_refined or {}).get("adjustments", 0) + 1
-        self.focal_refined = {"f": float(K[0, 0]), "std": std, "adjustments": n}
+        self.focal_refined = {"f": float(K[0, 0]), "std": std, "adjustments": n, "cx": float(K[0, 2]),
+                              "cy": float(K[1, 2])}
 
     def track(self, frame: Frame) -> TrackResult:
         """Track one frame (frames must come in order) -> its TrackResult."""

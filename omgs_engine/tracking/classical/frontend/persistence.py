@@ -30,6 +30,7 @@ class StatePersistence:
                                 "refined": self.refined, "prev_ts": self.prev_ts, "prev2_ts": self.prev2_ts,
                                 "intrinsics": self.source_intrinsics.to_dict(),
                                 "focal_prior": self.focal_prior, "focal_refined": self.focal_refined,
+                                "principal_prior": self.principal_prior,
                                 "K": self.K.tolist()}),
             "trk_uv": self.trk_uv, "trk_id": self.trk_id, "trk_mp": self.trk_mp,
             "trk_first_kf": np.array([[t, k, u, v] for t, (k, u, v) in self.trk_first_kf.items()],
@@ -121,6 +122,8 @@ class StatePersistence:
         self.refined = bool(meta.get("refined", False))
         fp = meta.get("focal_prior")
         self.focal_prior = None if fp is None else (float(fp[0]), float(fp[1]))
+        pp = meta.get("principal_prior")
+        self.principal_prior = None if pp is None else (float(pp[0]), float(pp[1]), float(pp[2]))
         self.focal_refined = None
         self.intrinsics = self.source_intrinsics.undistorted()
         self.K = self.intrinsics.K
