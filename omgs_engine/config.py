@@ -362,6 +362,9 @@ class DevicePriorConfig(_Cfg):
     max_speed_mps: float = Field(5.0, gt=0, description="a device pose implying a faster move than this from the "
                                  "previous accepted one is a wild jump (rejected)")
     max_turn_dps: float = Field(1000.0, gt=0, description="the same for the turn rate, degrees per second")
+    max_gravity_change_deg: float = Field(10.0, gt=0, description="a device's world keeps its gravity: a frame's "
+                                          "gravity further than this from the session's is ignored (its device pose "
+                                          "is still used) and counted")
 
 
 class SystemConfig(_Cfg):

@@ -43,12 +43,18 @@ class PoseAnswerer:
         self.counts = {"device_used": 0, "device_down_weighted": 0, "device_rejected": 0, "device_carried": 0,
                        "provisional": 0}
         self.last_reason: str | None = None
+        # the gravity the device reports in its world: the sum of the accepted unit vectors, their count, and the
+        # frames whose gravity disagreed with it (status()["gravity"]: the session's "down" and "up")
+        self.gravity_sum = np.zeros(3)
+        self.gravity_frames = 0
+        self.gravity_ignored = 0
 
     def state_dict(self) -> dict[str, Any]:
         return {"alignment": self.alignment.state_dict(), "device_world": self.device_world,
                 "last_device": None if self.last_device is None else [float(self.last_device[0]),
                                                                       np.asarray(self.last_device[1])],
-                "carrying": self.carrying, "counts": dict(self.counts), "last_reason": self.last_reason}
+                "carrying": self.carrying, "counts": dict(self.counts), "last_reason": self.last_reason,
+                "gravity": [self.gravity_sum.tolist(), self.gravity_frames, self.gravity_ignored]}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.alignment.load_state_dict(state["alignment"])
@@ -58,6 +64,25 @@ class PoseAnswerer:
         self.carrying = bool(state["carrying"])
         self.counts.update(state["counts"])
         self.last_reason = state["last_reason"]
+        g_sum, n, ignored = state.get("gravity", [[0.0, 0.0, 0.0], 0, 0])
+        self.gravity_sum, self.gravity_frames, self.gravity_ignored = np.asarray(g_sum, np.float64), int(n), int(ignored)
+
+    def _gravity(self, g: np.ndarray | None) -> str | None:
+        """An accepted device pose's gravity joins the session's (unit vectors averaged) -> why it was ignored, if
+        it was: a device's world keeps its gravity, so one far from the session's is a bad reading."""
+        if g is None:
+            return None
+        g = np.asarray(g, np.float64) / np.linalg.norm(g)
+        if self.gravity_frames:
+            mean = self.gravity_sum / np.linalg.norm(self.gravity_sum)
+            angle = float(np.degrees(np.arccos(np.clip(g @ mean, -1.0, 1.0))))
+            if angle > self.cfg.max_gravity_change_deg:
+                self.gravity_ignored += 1
+                return f"gravity ignored: {angle:.1f} degrees from the session's (limit " \
+                       f"{self.cfg.max_gravity_change_deg:g})"
+        self.gravity_sum += g
+        self.gravity_frames += 1
+        return None
 
     # ------------------------------------------------------------------------------------------------ per frame
 
@@ -81,12 +106,14 @@ class PoseAnswerer:
             self.last_reason = reason or "rejected"
             return replace(f, device=None), {"device_pose": "rejected", "device_pose_reason": self.last_reason}
         self.last_device = (float(f.timestamp), np.asarray(d.T_wc, np.float64))
+        g_reason = self._gravity(d.gravity)
+        extra = {"gravity_reason": g_reason} if g_reason else {}
         if d.weight < 1.0:
             self.counts["device_down_weighted"] += 1
             self.last_reason = d.reason
-            return f, {"device_pose": "down_weighted", "device_pose_reason": d.reason}
+            return f, {"device_pose": "down_weighted", "device_pose_reason": d.reason, **extra}
         self.counts["device_used"] += 1
-        return f, {"device_pose": "used"}
+        return f, {"device_pose": "used", **extra}
 
     def answer(self, f: Frame, result: TrackResult, verdict: dict[str, Any],
                estimates: dict[int, np.ndarray] | None = None) -> TrackResult:
@@ -173,6 +200,10 @@ class PoseAnswerer:
                                **self.counts, "last_reason": self.last_reason}
         if self.device_world:
             out["alignment"] = self.alignment.status()
+        if self.gravity_frames:
+            down = self.gravity_sum / np.linalg.norm(self.gravity_sum)
+            out["gravity"] = {"down": down.tolist(), "up": (-down).tolist(), "frames": self.gravity_frames,
+                              "ignored": self.gravity_ignored}
         return out
 
 

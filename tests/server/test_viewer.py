@@ -249,6 +249,35 @@ def test_text_query_answers_with_a_model(page, server, scene):
     assert not page.errors, page.errors
 
 
+def test_the_plots_look_down_the_device_gravity(page, server):
+    """A session whose frames carry device poses with gravity (ARKit's world: y up): the viewer's plots take the
+    device's up, not the OpenCV world's -y, and the rotation they use turns that up onto the plots' -y."""
+    from omgs_client.sources import DeviceSample
+    from omgs_engine.datasets.synthetic import render_sequence
+
+    seq = list(render_sequence(1, frames=12, width=W, height=H))
+    k = seq[0].intrinsics
+    with OmgsClient(server.url, api_key=KEY) as c:
+        sid = c.create_session(name="viewer-gravity", config=NO_TEXT_MODEL,
+                               intrinsics={"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width,
+                                           "height": k.height}).session_id
+    with FrameStreamer(f"{server.ws_url}/v1/sessions/{sid}/stream", api_key=KEY) as st:
+        for f in seq:
+            st.send(f.image, f.timestamp, device=DeviceSample(tuple(f.gt_T_wc.ravel()), gravity=(0.0, -9.81, 0.0)))
+        st.end(timeout=300)
+    info = httpx.get(f"{server.url}/v1/sessions/{sid}", headers=server.headers).json()
+    assert info["device"]["gravity"]["up"] == pytest.approx([0.0, 1.0, 0.0]) and info["device"]["gravity"]["frames"] == 12
+    _open(page, server, sid)
+    for plot in ("#traj-top", "#traj-3d"):
+        page.wait_for_function(f"document.querySelector('{plot}').dataset.up === '0.000,1.000,0.000'",
+                               timeout=30_000)
+    turned = page.evaluate("""async () => { const g = await import('/viewer/geometry.js');
+        return [[0, 1, 0], [0.6, 0, 0.8], [0, 0, -1]].map((u) => g.apply3(g.alignUp(u), u)); }""")
+    for v in turned:
+        assert v == pytest.approx([0.0, -1.0, 0.0], abs=1e-9)
+    assert not page.errors, page.errors
+
+
 def test_docs_are_served_offline(page, server):
     """/docs and /redoc load their scripts and styles from this server only, and Swagger UI renders the API."""
     page.goto(server.url + "/docs")

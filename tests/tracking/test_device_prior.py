@@ -181,3 +181,26 @@ def test_provisional_pose_while_initialising_without_a_device():
     assert off.answer(_frame(3, None), r, {}).T_wc is None
     tracked = pa.answer(_frame(4, None), TrackResult(4, 0.13, np.eye(4), TrackStatus.TRACKING), {})
     assert not tracked.info["provisional"] and tracked.info["pose_source"] == "tracked"
+
+
+def test_the_device_gravity_gives_the_session_its_up_and_a_bad_reading_is_ignored():
+    """Frames whose device poses carry gravity (ARKit's world: y up, gravity [0, -1, 0], with a little noise): the
+    status reports the session's down and up; one reading 90 degrees off is ignored with the reason, its pose used."""
+    pa = PoseAnswerer(DevicePriorConfig())
+    rng = np.random.default_rng(0)
+    for i in range(10):
+        g = np.array([0.0, -9.81, 0.0]) + 0.05 * rng.normal(size=3)
+        f, v = pa.screen(Frame(i, i / 30.0, np.zeros((4, 4, 3), np.uint8), Intrinsics(4, 4, 2, 2, 4, 4),
+                               device=DevicePose(np.eye(4), g, 1.0, None)))
+        assert v == {"device_pose": "used"}
+    _, v = pa.screen(Frame(10, 10 / 30.0, np.zeros((4, 4, 3), np.uint8), Intrinsics(4, 4, 2, 2, 4, 4),
+                           device=DevicePose(np.eye(4), np.array([1.0, 0.0, 0.0]), 1.0, None)))
+    assert v["device_pose"] == "used" and "90.0 degrees" in v["gravity_reason"]
+    g = pa.status()["gravity"]
+    assert g["frames"] == 10 and g["ignored"] == 1
+    np.testing.assert_allclose(g["up"], [0.0, 1.0, 0.0], atol=0.01)
+    np.testing.assert_allclose(g["down"], -np.array(g["up"]))
+    again = PoseAnswerer(DevicePriorConfig())
+    again.load_state_dict(pa.state_dict())
+    assert again.status()["gravity"] == g
+    assert PoseAnswerer(DevicePriorConfig()).status() is None  # no device, no gravity

@@ -155,9 +155,10 @@ async function refreshMap() {
   mapBusy = true;
   const sid = state.sid;
   try {
-    const [traj, kfs] = await Promise.all([api.trajectory(sid), api.keyframes(sid)]);
+    const [traj, kfs, info] = await Promise.all([api.trajectory(sid), api.keyframes(sid), api.session(sid)]);
     if (sid !== state.sid) return;
     state.traj = traj;
+    state.up = info.device?.gravity?.up ?? null; // the device's gravity, once frames carried it
     const last = traj.length ? traj[traj.length - 1].t : -Infinity;
     state.tail = state.tail.filter((p) => p.t > last);
     state.keyframes = kfs.keyframes;
@@ -172,8 +173,8 @@ async function refreshMap() {
 
 function drawPaths() {
   const poses = state.traj.concat(state.tail);
-  plotTop.set({ poses, keyframes: state.keyframes, K: state.K });
-  plot3d.set({ poses, keyframes: state.keyframes, K: state.K });
+  plotTop.set({ poses, keyframes: state.keyframes, K: state.K, up: state.up ?? null });
+  plot3d.set({ poses, keyframes: state.keyframes, K: state.K, up: state.up ?? null });
 }
 
 /** The latest frame and a render from its pose: one request pair at a time, at most twice a second. */

@@ -37,6 +37,22 @@ export function rotY(a) {
   return [c, 0, s, 0, 1, 0, -s, 0, c];
 }
 
+/**
+ * The rotation (3x3 row-major) that turns the direction `up` into the plots' up, -y (the OpenCV world of a session
+ * without a device). null or a zero vector: the identity.
+ */
+export function alignUp(up) {
+  const n = up ? norm(up) : 0;
+  if (!n) return [1, 0, 0, 0, 1, 0, 0, 0, 1];
+  const u = scale(up, 1 / n), t = [0, -1, 0];
+  const c = dot(u, t);
+  if (c < -1 + 1e-9) return [1, 0, 0, 0, -1, 0, 0, 0, -1]; // up is +y: half a turn about x
+  const v = cross(u, t);
+  const K = [0, -v[2], v[1], v[2], 0, -v[0], -v[1], v[0], 0];
+  const K2 = mul3(K, K);
+  return [1, 0, 0, 0, 1, 0, 0, 0, 1].map((e, i) => e + K[i] + K2[i] / (1 + c));
+}
+
 export function pose(R, t) {
   return [R[0], R[1], R[2], t[0], R[3], R[4], R[5], t[1], R[6], R[7], R[8], t[2], 0, 0, 0, 1];
 }

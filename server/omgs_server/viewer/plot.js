@@ -1,7 +1,8 @@
-// The trajectory and the keyframe frusta on 2D canvases: a top view (looking down the start camera's -y, "up" in
-// the OpenCV convention) and a 3D view with its own orbit (drag), zoom (wheel / pinch).
+// The trajectory and the keyframe frusta on 2D canvases: a top view (looking down the world's "up": the device's
+// gravity when the session has one, else -y of the OpenCV convention) and a 3D view with its own orbit (drag), zoom
+// (wheel / pinch).
 
-import { frustum, position, sub, rotY, rotX, mul3, apply3 } from "./geometry.js";
+import { alignUp, frustum, position, sub, rotY, rotX, mul3, apply3 } from "./geometry.js";
 
 const COLORS = { path: "#2b8cbe", latest: "#e34a33", frustum: "#31a354", box: "#d95f0e", grid: "#e6e6e6" };
 
@@ -35,6 +36,8 @@ export class TrajectoryPlot {
     this.keyframes = [];
     this.K = null;
     this.box = null;
+    this.up = null;
+    this.align = alignUp(null); // world -> plot: the world's up onto the plots' -y
     this.yaw = 0.6;
     this.pitch = 0.5;
     this.zoom = 1;
@@ -42,7 +45,12 @@ export class TrajectoryPlot {
     new ResizeObserver(() => this.draw()).observe(canvas);
   }
 
-  set({ poses, keyframes, K, box }) {
+  set({ poses, keyframes, K, box, up }) {
+    if (up !== undefined) {
+      this.up = up;
+      this.align = alignUp(up);
+      this.canvas.dataset.up = up ? up.map((v) => v.toFixed(3)).join(",") : "";
+    }
     if (poses !== undefined) this.poses = poses;
     if (keyframes !== undefined) this.keyframes = keyframes;
     if (K !== undefined) this.K = K;
@@ -108,8 +116,9 @@ export class TrajectoryPlot {
     const [w, h] = fitCanvas(this.canvas);
     const ctx = this.canvas.getContext("2d");
     ctx.clearRect(0, 0, w, h);
-    const pts = this.poses.map((p) => position(p.T));
-    const kfPts = this.keyframes.map((k) => position(k.T_wc));
+    const A = (p) => apply3(this.align, p); // world -> plot coordinates (up is -y)
+    const pts = this.poses.map((p) => A(position(p.T)));
+    const kfPts = this.keyframes.map((k) => A(position(k.T_wc)));
     const { centre, radius } = bounds(pts.concat(kfPts));
     const size = radius * 0.15;
     const proj = this.#projector(w, h, centre, radius);
@@ -136,8 +145,8 @@ export class TrajectoryPlot {
       ctx.lineWidth = 1.2 * r;
       for (const kf of this.keyframes) {
         const { c, corners } = frustum(kf.T_wc, this.K, size);
-        const pc = proj(c);
-        const pk = corners.map(proj);
+        const pc = proj(A(c));
+        const pk = corners.map((q) => proj(A(q)));
         for (let i = 0; i < 4; i++) {
           line(ctx, pc, pk[i]);
           line(ctx, pk[i], pk[(i + 1) % 4]);
@@ -176,11 +185,14 @@ export class TrajectoryPlot {
       const c = (i) => [i & 1 ? hi[0] : lo[0], i & 2 ? hi[1] : lo[1], i & 4 ? hi[2] : lo[2]];
       ctx.strokeStyle = COLORS.box;
       ctx.lineWidth = 2 * r;
-      for (let i = 0; i < 8; i++) for (const bit of [1, 2, 4]) if (!(i & bit)) line(ctx, proj(c(i)), proj(c(i | bit)));
+      for (let i = 0; i < 8; i++) {
+        for (const bit of [1, 2, 4]) if (!(i & bit)) line(ctx, proj(A(c(i))), proj(A(c(i | bit))));
+      }
     }
     ctx.fillStyle = "#555";
     ctx.font = `${11 * r}px sans-serif`;
-    ctx.fillText(this.kind === "top" ? "top view (x right, z up)" : "3D (drag to orbit, wheel to zoom)", 6 * r, 14 * r);
+    const top = this.up ? "top view (looking down the device's gravity)" : "top view (x right, z up)";
+    ctx.fillText(this.kind === "top" ? top : "3D (drag to orbit, wheel to zoom)", 6 * r, 14 * r);
   }
 }
 
