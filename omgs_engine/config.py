@@ -404,8 +404,9 @@ class SystemConfig(_Cfg):
     focal_frames: int = Field(30, ge=5, description="frames buffered for the focal-length estimate")
     focal_max_rel_std: float = Field(0.1, gt=0, description="an estimate less certain than this (relative standard "
                                      "error) is not used: the given intrinsics stay (reported as a fallback)")
-    focal_refine: bool = Field(True, description="with an estimated focal length, every bundle adjustment of the "
-                               "classical frontend refines it (the estimate is the prior); the status reports it")
+    focal_refine: bool = Field(True, description="with an estimated focal length, the classical frontend's bundle "
+                               "adjustments refine it: local ones by small steps (half the PnP gate at the image "
+                               "corner), the final one under the estimate's loose prior; the status reports it")
     focal_prior_rel_std: float = Field(0.1, gt=0, description="the prior's standard deviation relative to the "
                                        "estimate (at least the estimate's own standard error, which on real frames "
                                        "understates its error: 0.7 % against a 6.5 % error on the TUM fr1/rpy "

@@ -185,8 +185,13 @@ def test_a_session_without_intrinsics_reports_the_refined_focal_length():
     with SlamSystem(cfg) as system:
         for f in seq:
             system.push(replace(f, intrinsics=guess))
+        live = system.status()["intrinsics_estimate"]
+        system.finish()
         est = system.status()["intrinsics_estimate"]
     true_f = seq[0].intrinsics.fx
     assert est["estimated"] and abs(est["f"] / true_f - 1) > 0.1  # the estimate alone is far off
-    assert est["refined"]["adjustments"] >= 1
+    # while streaming each adjustment only steps (0.5 % of f at this size, about 2 px at the corner), ...
+    assert live["refined"]["adjustments"] >= 3 and live["refined"]["f"] < est["f"]
+    # ... and the final one over every keyframe, under the estimate's loose prior, goes the rest of the way
+    assert est["refined"]["adjustments"] > live["refined"]["adjustments"]
     assert abs(est["refined"]["f"] / true_f - 1) < 0.5 * abs(est["f"] / true_f - 1)

@@ -58,7 +58,21 @@ class LocalAdjustment:
         return {"cams": cams, "fixed": fixed, "pids": pids, "ci": np.array(ci), "pi": np.array(pi),
                 "uv": np.array(uvs), "poses": np.stack([self.kfs[k].T_cw for k in cams]),
                 "X0": self.map.points_of(pids), "iterations": iterations or self.cfg.ba_iterations,
-                "K": self.K.copy(), "focal_prior": self.focal_prior, "principal_prior": self.principal_prior}
+                "K": self.K.copy(), "focal_prior": self._focal_prior_for(final), "principal_prior": self.principal_prior}
+
+    def _focal_prior_for(self, final: bool) -> tuple[float, float] | None:
+        """The focal length's prior in one adjustment (None: held). The final adjustment over every keyframe takes
+        the estimate's loose prior (``refine_focal``). A local one may only step from the current value: a random
+        walk whose standard deviation moves the image corner by half the PnP gate (``pnp_reprojection_px`` / 2 at
+        the half diagonal; 0.5 % at 320x240), so the map points outside its window, triangulated with the value
+        before, stay trackable (a free step lost tracking on fast rotation)."""
+        if self.focal_prior is None:
+            return None
+        if final:
+            return self.focal_prior
+        f = float(self.K[0, 0])
+        corner = 0.5 * float(np.hypot(self.intrinsics.width, self.intrinsics.height))
+        return f, f * 0.5 * self.cfg.pnp_reprojection_px / corner
 
     def _solve_ba(self, p: dict[str, Any]):
         """A pure function of the problem (safe in the background thread)."""
