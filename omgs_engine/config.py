@@ -208,6 +208,10 @@ class DensifyConfig(_Cfg):
     grad_threshold: float = Field(0.0002, gt=0, description="view-space positional gradient threshold")
     percent_dense: float = Field(0.01, gt=0, description="clone below / split above this fraction of scene extent")
     max_gaussians: int = Field(300_000, ge=1000)
+    recent_only: bool = Field(True, description="while frames stream, only the Gaussians of the mapping window's "
+                              "recent keyframes (mapping.window_keyframes) are cloned or split: density control "
+                              "refines what was just added, so the map does not grow with time where no keyframe is "
+                              "new (a revisit); the final refinement densifies every keyframe's")
 
 
 class MappingConfig(_Cfg):

@@ -42,14 +42,18 @@ class DensityControl:
         self.count[vis] += 1
 
     @torch.no_grad()
-    def step(self, gmap: GaussianMap, optimizer=None, prune_opacity: float = 0.005) -> dict:
-        """Clone small / split large high-gradient Gaussians, prune transparent ones. Returns the counts."""
+    def step(self, gmap: GaussianMap, optimizer=None, prune_opacity: float = 0.005,
+             eligible: Tensor | None = None) -> dict:
+        """Clone small / split large high-gradient Gaussians (only the ``eligible`` ones [N] bool, when given),
+        prune transparent ones. Returns the counts."""
         n = len(gmap)
         if self.grad_sum is None or self.grad_sum.shape[0] != n or n == 0:
             self.reset(n, gmap.means.device)
             return {"cloned": 0, "split": 0, "pruned": 0}
         avg = self.grad_sum / self.count.clamp_min(1)
         hot = avg >= self.cfg.grad_threshold
+        if eligible is not None:
+            hot &= eligible
         big = gmap.scales.max(dim=1).values > self.cfg.percent_dense * gmap.spatial_scale
         room = max(0, self.cfg.max_gaussians - n)
         clone = hot & ~big

@@ -400,6 +400,15 @@ class Mapper:
         mapping = [v.id for v in self.views.values() if v.kind == "mapping" and v.frame_index >= oldest]
         return [self.views[i] for i in chosen + mapping]
 
+    def _densify_eligible(self) -> torch.Tensor | None:
+        """While frames stream (``densify.recent_only``): the Gaussians of the window's recent keyframes, the only
+        ones density control may clone or split -> [N] bool, or None (all)."""
+        if not self.cfg.densify.recent_only:
+            return None
+        recent = self.keyframe_order[-self.cfg.window_keyframes:]
+        ids = torch.tensor(recent, dtype=self.gmap.keyframe_ids.dtype, device=self.gmap.keyframe_ids.device)
+        return torch.isin(self.gmap.keyframe_ids, ids)
+
     def _fitted_pose(self, view: MapView):
         """The view's pose for a training step: a tensor with the gradient of its pose delta under refinement."""
         if view.pose_delta is None or not torch.is_grad_enabled():
@@ -583,7 +592,7 @@ class Mapper:
                 if not grown:  # the densification statistics are per Gaussian of the map as it is now
                     self.density.accumulate(out, view.intrinsics.width, view.intrinsics.height)
                 if self.iteration % self.cfg.densify.interval == 0:
-                    self.density.step(self.gmap, self._optimizer, self.cfg.prune_opacity)
+                    self.density.step(self.gmap, self._optimizer, self.cfg.prune_opacity, self._densify_eligible())
             if self.iteration % self.cfg.prune_interval == 0:
                 self.prune()
         return True
@@ -608,7 +617,8 @@ class Mapper:
             psnrs.append(p)
             # schedules count the mapper's iterations over all calls (the system calls optimize(1) repeatedly)
             if self.densify_enabled and self.iteration % self.cfg.densify.interval == 0:
-                st = self.density.step(self.gmap, self._optimizer, self.cfg.prune_opacity)
+                st = self.density.step(self.gmap, self._optimizer, self.cfg.prune_opacity,
+                                       None if final else self._densify_eligible())
                 dens = {k: dens[k] + st[k] for k in dens}
             if self.iteration % self.cfg.prune_interval == 0:
                 pruned += self.prune()

@@ -177,3 +177,17 @@ def test_density_control_clones_small_splits_large_prunes_transparent():
     # 4 - 1 split original - 1 pruned + 1 clone + 2 split children
     assert len(g) == 5
     assert int((g.log_scales.detach()[:, 0] - math.log(0.5 / 1.6)).abs().lt(1e-5).sum()) == 2
+
+
+def test_density_control_touches_only_the_eligible_gaussians():
+    """``eligible`` (the recent keyframes' Gaussians while frames stream): a hot Gaussian outside it is neither
+    cloned nor split."""
+    g = GaussianMap(feature_dim=0)
+    g.add_from_pointmap(grid_points(2), np.zeros((4, 3)), np.ones(4), 0, cam_center=np.zeros(3), focal=100.0)
+    g.spatial_scale = 1.0
+    dc = DensityControl(DensifyConfig(grad_threshold=0.01, percent_dense=0.05))
+    dc.reset(4, "cpu")
+    dc.grad_sum[:] = 1.0  # all four hot, all small: all would be cloned
+    dc.count[:] = 1
+    st = dc.step(g, prune_opacity=0.005, eligible=torch.tensor([True, False, True, False]))
+    assert st == {"cloned": 2, "split": 0, "pruned": 0} and len(g) == 6

@@ -208,6 +208,37 @@ def test_schedules_count_iterations_across_optimize_calls(monkeypatch):
     assert len(m.gmap) <= n - 10
 
 
+def test_while_streaming_only_the_recent_keyframes_gaussians_are_densified(monkeypatch):
+    """``densify.recent_only``: the mapping window's recent keyframes' Gaussians are eligible for clone / split while
+    frames stream, every Gaussian in the final refinement; off, every Gaussian always."""
+    from omgs_engine.config import DensifyConfig
+
+    cfg = MappingConfig(map_resolution=32, window_keyframes=2, densify=DensifyConfig(enabled=True, interval=1))
+    m = Mapper(cfg, feature_dim=0)
+    for i in range(4):
+        m.add_keyframe(plane_keyframe(i, _offset(0.05 * i)))
+    seen = []
+    real_step = m.density.step
+
+    def step(gmap, *a, **k):
+        seen.append(a[2] if len(a) > 2 else k.get("eligible"))
+        owners.append(gmap.keyframe_ids.clone())
+        return real_step(gmap, *a, **k)
+
+    owners: list = []
+    monkeypatch.setattr(m.density, "step", step)
+    m.optimize(1)
+    eligible, kf_of = seen[-1], owners[-1]
+    assert eligible is not None and eligible.any() and len(eligible) == len(kf_of)
+    assert set(kf_of[eligible].tolist()) <= set(m.keyframe_order[-2:])
+    assert not eligible[torch.isin(kf_of, torch.tensor(m.keyframe_order[:2]))].any()
+    m.final_refine(1)
+    assert seen[-1] is None  # the final refinement densifies every keyframe's Gaussians
+    m.cfg = cfg.model_copy(update={"densify": DensifyConfig(enabled=True, interval=1, recent_only=False)})
+    m.optimize(1)
+    assert seen[-1] is None
+
+
 def _offset(dx: float, dy: float = 0.0) -> np.ndarray:
     T = np.eye(4)
     T[:3, 3] = (dx, dy, 0.0)
