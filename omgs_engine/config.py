@@ -112,7 +112,9 @@ class ClassicalTrackingConfig(_Cfg):
                                               "subtends less than keyframe_min_parallax_deg and its viewing direction "
                                               "is within this angle: the parallax and interval rules then make no "
                                               "new keyframe, so a camera that revisits a place or stands still adds "
-                                              "none (0 = off: only the last keyframe is compared, as before)")
+                                              "none (0 = off: only the last keyframe is compared). 5 is the parallax "
+                                              "threshold's order; 10 changed a keyframe of the TUM fr1/rpy clip and "
+                                              "its ATE (1.85 -> 1.98 cm), 5 leaves that clip unchanged")
     triangulation_min_parallax_deg: float = Field(1.0, gt=0, description="new map points need this ray angle")
     triangulation_max_err_px: float = Field(2.0, gt=0)
     ba_window: int = Field(8, ge=2, description="keyframes in the local bundle adjustment")

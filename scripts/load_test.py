@@ -320,24 +320,35 @@ def run_matrix(args) -> int:
     return 0
 
 
+def stream_rss_growth(cfg: dict) -> float | None:
+    """The server's RSS growth over the second half of the live stream (from ``seconds`` / 2 to ``seconds`` after
+    the start: every session still sends frames), from a configuration's samples; the growth over all samples
+    also counts the uploads' tail and their end-of-stream refinement. None without samples in both halves."""
+    t_end = float(cfg["seconds"])
+    inside = [(t, m) for t, m in cfg["rss_mb"] if t_end / 2 <= t <= t_end]
+    return round(inside[-1][1] - inside[0][1], 1) if len(inside) > 1 else None
+
+
 def matrix_table(paths: list[str]) -> str:
     """The markdown table of one or more ``--matrix`` JSON documents (docs/reliability.md), one block per document:
     per configuration and session the frames and latencies, per configuration the server's RSS (its peak, its
-    growth over the second half of the samples) and the keyframes and deepest mapping queue of all sessions."""
+    growth over the second half of the stream and over the second half of all samples), the most keyframes all
+    sessions held at once and the deepest mapping queue."""
     lines = ["| run | live + upload | mode | sent | pose | skipped | errors | pose p50 / p99 ms | seconds | "
-             "server RSS max MiB | RSS growth, 2nd half MiB | keyframes at the end | max mapping queue |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "server RSS max MiB | RSS growth, 2nd half of the stream MiB | RSS growth, 2nd half of all samples MiB | "
+             "keyframes, most at once | max mapping queue |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for path in paths:
         doc = json.loads(Path(path).read_text())
         tag = f"{doc['date'][:10]} `{doc['commit'][:7]}`"
         for cfg in doc["configs"]:
-            last = cfg["queue_depths"][-1] if cfg["queue_depths"] else {}
-            kfs = sum(last.get("keyframes", [])) if "keyframes" in last else None
+            kfs = max((sum(q["keyframes"]) for q in cfg["queue_depths"] if "keyframes" in q), default=None)
+            stream = stream_rss_growth(cfg)
             for n, srow in enumerate(cfg["sessions"]):
                 head = (f"| {tag} | {cfg['live_sessions']} + {cfg['upload_sessions']} " if n == 0 else "|  |  ")
-                tail = (f"| {cfg['rss_mb_max']:.0f} | {cfg['rss_mb_second_half_growth']:.0f} | "
-                        f"{'' if kfs is None else kfs} | {cfg['max_queue_depths']['mapping']} |" if n == 0
-                        else "|  |  |  |  |")
+                tail = (f"| {cfg['rss_mb_max']:.0f} | {'' if stream is None else f'{stream:.0f}'} | "
+                        f"{cfg['rss_mb_second_half_growth']:.0f} | {'' if kfs is None else kfs} | "
+                        f"{cfg['max_queue_depths']['mapping']} |" if n == 0 else "|  |  |  |  |  |")
                 lines.append(f"{head}| {srow['mode']} | {srow['sent']} | {srow['pose']} | {srow['skipped']} | "
                              f"{srow['errors']} | {srow['pose_latency_ms_p50']} / {srow['pose_latency_ms_p99']} | "
                              f"{srow['seconds']} {tail}")

@@ -28,6 +28,9 @@ class _SessionCollector:
         degraded = GaugeMetricFamily("omgs_storage_degraded", "sessions whose storage refuses writes now (their "
                                      "frames get storage_error answers)")
         failed = CounterMetricFamily("omgs_storage_errors", "store writes that failed (disk full, read-only, I/O)")
+        waits = CounterMetricFamily("omgs_upload_waits", "upload frames that waited for live frames (live frames "
+                                    "first, OMGS_LIVE_FIRST_WAIT_S)")
+        wait_s = CounterMetricFamily("omgs_upload_wait_seconds", "time upload frames waited for live frames")
         by_state: dict[str, int] = {}
         n_degraded = n_failed = 0
         for s in self.manager.all():
@@ -44,9 +47,13 @@ class _SessionCollector:
             sessions.add_metric([state], float(by_state.get(state, 0)))
         degraded.add_metric([], float(n_degraded))
         failed.add_metric([], float(n_failed))
+        waits.add_metric([], float(self.manager.live_first.upload_waits))
+        wait_s.add_metric([], float(self.manager.live_first.upload_wait_s))
         yield sessions
         yield degraded
         yield failed
+        yield waits
+        yield wait_s
         yield gaussians
         yield keyframes
         yield queues

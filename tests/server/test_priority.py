@@ -65,3 +65,22 @@ def test_while_live_sessions_stream_uploads_go_one_at_a_time_and_not_at_all_when
         t = _upload_started_after(off, started)
         t.join(5)
         assert len(started) == 1 and off.upload_waits == 0
+
+
+def test_the_waits_are_in_the_metrics(make_client):
+    """An upload frame that came while a live frame was in the engine waited for it, and /metrics says so."""
+    from .conftest import AUTH, K320, frame_msg, jpeg, unpack
+
+    c = make_client(live_first_wait_s=0.3)
+    gate = c.app.state.manager.live_first
+    sid = c.post("/v1/sessions", json={"intrinsics": K320, "mode": "upload"}, headers=AUTH).json()["session_id"]
+    with c.websocket_connect(f"/v1/sessions/{sid}/stream", headers=dict(AUTH)) as ws:
+        unpack(ws.receive_bytes())
+        with gate.live_frame():  # a live session's frame is being tracked
+            ws.send_bytes(frame_msg(0, jpeg()))
+            answer = unpack(ws.receive_bytes())
+    assert answer["type"] == "pose"
+    text = c.get("/metrics", headers=AUTH).text
+    values = {ln.split()[0]: float(ln.split()[1]) for ln in text.splitlines() if ln.startswith("omgs_upload_wait")}
+    assert values["omgs_upload_waits_total"] == 1
+    assert values["omgs_upload_wait_seconds_total"] >= 0.25

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -342,3 +344,30 @@ def test_noise_and_still_frames_never_raise_and_tracking_goes_on(sequence):
         assert sum(r.status == TrackStatus.LOST for r in back) <= 3
     finally:
         fe.close()
+
+
+def _replayed(frames: list[Frame], order: list[int]) -> list[Frame]:
+    """The frames in ``order`` as one stream: new indices and timestamps at 30 fps."""
+    return [dataclasses.replace(frames[j], index=i, timestamp=i / 30.0) for i, j in enumerate(order)]
+
+
+@pytest.mark.parametrize("revisit_deg", [5.0, 0.0])
+def test_a_revisit_or_a_camera_standing_still_adds_no_keyframe(sequence, revisit_deg):
+    """The path walked out, back and out again, then the camera held still: after the first pass every view is
+    covered by a keyframe, so the parallax and interval rules add none (``keyframe_revisit_angle_deg``); with the
+    rule off (0) they go on adding keyframes by time and by distance from the last one."""
+    n = len(sequence)
+    order = list(range(n)) + list(range(n - 2, 0, -1)) + list(range(n)) + [n - 1] * 60
+    stream = _replayed(sequence, order)
+    fe = ClassicalFrontend(ClassicalTrackingConfig(keyframe_revisit_angle_deg=revisit_deg), sequence[0].intrinsics)
+    made = [f.index for f in stream if fe.track(f).is_keyframe]
+    first_pass = [i for i in made if i < n]
+    later = [i for i in made if i >= n + 2]  # the turn itself may still add one
+    still = [i for i in made if i >= len(order) - 60]
+    assert len(first_pass) >= 4
+    if revisit_deg > 0:
+        assert len(later) <= 1 and still == []  # (the tracked-ratio rule may still add one where tracks thin out)
+        _, _, T_end = fe.trajectory()[-1]
+        np.testing.assert_allclose(T_end[:3, 3], fe.trajectory()[n - 1][2][:3, 3], atol=0.02)  # still on the path
+    else:
+        assert len(later) >= 6 and len(still) >= 2  # the way back, the second pass, the still camera (by time)
