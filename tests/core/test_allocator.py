@@ -50,13 +50,28 @@ def fake_libc(monkeypatch):
     return lib
 
 
-def test_tuning_sets_the_three_glibc_parameters_once(fake_libc):
+def test_tuning_sets_the_glibc_parameters_once(fake_libc, monkeypatch):
+    monkeypatch.delenv("OMGS_MALLOC_ARENAS", raising=False)
+    monkeypatch.setattr(allocator.os, "cpu_count", lambda: 2)
     assert tune_allocator() is True
     expected = {(allocator.M_MMAP_THRESHOLD, 32 << 20), (allocator.M_TRIM_THRESHOLD, 1 << 30),
-                (allocator.M_TOP_PAD, 64 << 20)}
-    assert set(fake_libc.calls) == expected and len(fake_libc.calls) == 3
+                (allocator.M_TOP_PAD, 64 << 20), (allocator.M_ARENA_MAX, 2)}
+    assert set(fake_libc.calls) == expected and len(fake_libc.calls) == 4
     assert tune_allocator() is True
-    assert len(fake_libc.calls) == 3  # the second call is answered from the first, mallopt is not called again
+    assert len(fake_libc.calls) == 4  # the second call is answered from the first, mallopt is not called again
+
+
+@pytest.mark.parametrize(("env", "cores", "want"), [(None, 16, 16), (None, 1, 2), ("3", 16, 3), ("0", 16, None),
+                                                    ("many", 4, 4)])
+def test_the_arena_cap_is_one_per_core_unless_told(fake_libc, monkeypatch, env, cores, want):
+    if env is None:
+        monkeypatch.delenv("OMGS_MALLOC_ARENAS", raising=False)
+    else:
+        monkeypatch.setenv("OMGS_MALLOC_ARENAS", env)
+    monkeypatch.setattr(allocator.os, "cpu_count", lambda: cores)
+    assert tune_allocator() is True
+    arenas = [v for p, v in fake_libc.calls if p == allocator.M_ARENA_MAX]
+    assert arenas == ([] if want is None else [want])
 
 
 @pytest.mark.parametrize("value", ["0", "false", "off", " No "])
