@@ -58,19 +58,19 @@ def test_bundle_adjust_flags_outliers(rng):
     assert np.abs(res.poses - poses).max() < 5e-3  # the robust loss kept the outliers from pulling the poses
 
 
+def _observed(rng, poses, X, noise_px: float = 0.2):
+    """Every point seen by every camera (through the true K), with pixel noise -> (cam_idx, pt_idx, uv)."""
+    uv = np.concatenate([project(T, X, K)[0] for T in poses]) + rng.normal(0, noise_px, (len(poses) * len(X), 2))
+    return np.repeat(np.arange(len(poses)), len(X)), np.tile(np.arange(len(X)), len(poses)), uv
+
+
 def test_bundle_adjust_refines_the_focal_length(rng):
     """An uncalibrated camera's focal estimate 10 % off (330 px for 300): with the focal length free under a loose
     prior the adjustment recovers it with the poses; a tight prior holds it where the estimate was."""
     X = np.stack([rng.uniform(-2, 2, 200), rng.uniform(-1.5, 1.5, 200), rng.uniform(3, 6, 200)], 1)
     poses = np.stack([make_pose(so3_exp(np.array([0.02 * i, -0.08 * i, 0.03 * i])), [-0.1 * i, 0.03 * i, 0.0])
                       for i in range(6)])
-    ci, pi, uv = [], [], []
-    for c in range(len(poses)):
-        p, _ = project(poses[c], X, K)
-        ci += [c] * len(X)
-        pi += list(range(len(X)))
-        uv.append(p)
-    ci, pi, uv = np.array(ci), np.array(pi), np.concatenate(uv) + rng.normal(0, 0.2, (len(ci), 2))
+    ci, pi, uv = _observed(rng, poses, X)
     K_guess = K.copy()
     K_guess[0, 0] = K_guess[1, 1] = 330.0
     fixed = np.array([True, True, False, False, False, False])
@@ -93,13 +93,7 @@ def test_bundle_adjust_refines_the_principal_point_with_the_focal_length(rng):
     X = np.stack([rng.uniform(-2, 2, 300), rng.uniform(-1.5, 1.5, 300), rng.uniform(3, 6, 300)], 1)
     poses = np.stack([make_pose(so3_exp(np.array([0.06 * np.sin(i), -0.08 * i, 0.05 * np.cos(i)])),
                                 [-0.1 * i, 0.03 * i, 0.01 * i]) for i in range(8)])
-    ci, pi, uv = [], [], []
-    for c in range(len(poses)):
-        p, _ = project(poses[c], X, K)
-        ci += [c] * len(X)
-        pi += list(range(len(X)))
-        uv.append(p)
-    ci, pi, uv = np.array(ci), np.array(pi), np.concatenate(uv) + rng.normal(0, 0.2, (len(ci), 2))
+    ci, pi, uv = _observed(rng, poses, X)
     K_guess = K.copy()
     K_guess[0, 0] = K_guess[1, 1] = 315.0
     K_guess[0, 2], K_guess[1, 2] = 168.0, 112.0
