@@ -253,6 +253,7 @@ def test_the_plots_look_down_the_device_gravity(page, server):
     """A session whose frames carry device poses with gravity (ARKit's world: y up): the viewer's plots take the
     device's up, not the OpenCV world's -y, and the rotation they use turns that up onto the plots' -y."""
     from omgs_client.sources import DeviceSample
+
     from omgs_engine.datasets.synthetic import render_sequence
 
     seq = list(render_sequence(1, frames=12, width=W, height=H))

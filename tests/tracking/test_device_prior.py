@@ -190,7 +190,7 @@ def test_the_device_gravity_gives_the_session_its_up_and_a_bad_reading_is_ignore
     rng = np.random.default_rng(0)
     for i in range(10):
         g = np.array([0.0, -9.81, 0.0]) + 0.05 * rng.normal(size=3)
-        f, v = pa.screen(Frame(i, i / 30.0, np.zeros((4, 4, 3), np.uint8), Intrinsics(4, 4, 2, 2, 4, 4),
+        _, v = pa.screen(Frame(i, i / 30.0, np.zeros((4, 4, 3), np.uint8), Intrinsics(4, 4, 2, 2, 4, 4),
                                device=DevicePose(np.eye(4), g, 1.0, None)))
         assert v == {"device_pose": "used"}
     _, v = pa.screen(Frame(10, 10 / 30.0, np.zeros((4, 4, 3), np.uint8), Intrinsics(4, 4, 2, 2, 4, 4),
