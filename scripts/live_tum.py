@@ -64,12 +64,14 @@ def delay_adjustments(frontend, frames_late: int) -> None:
     nothing forces it earlier (a keyframe and a blocking sync still wait for it): the timing of the adjustment thread
     under live mode, deterministic. An emulation hook for this script and the tests."""
     orig = frontend._sync
-    born: dict[int, int] = {}
+    born: dict[int, int] = {}  # keyframe id of the pending adjustment -> frames seen when it was first found pending
 
     def sync(block: bool = True) -> None:
         p = frontend._pending_ba
         if p is not None and not block:
-            submitted = born.setdefault(id(p), frontend.n_frames)
+            # keyed by the keyframe, not by id(p): a freed tuple's id is reused, which made the delay depend on
+            # the allocator (an adjustment applied early, now and then)
+            submitted = born.setdefault(int(p[2]), frontend.n_frames)
             if frontend.n_frames - submitted < frames_late:
                 return
             block = True

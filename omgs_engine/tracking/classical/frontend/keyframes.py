@@ -40,7 +40,8 @@ class KeyframePolicy:
         ``keyframe_revisit_angle_deg``. A revisit or a camera that stands still is then covered, and the
         parallax and interval rules add no keyframe (the tracked-ratio and relocalisation rules still do); the map,
         the semantics and their memory grow with the places seen, not with time. -> the keyframe id, or None."""
-        ids = [k for k in self.kf_order if self.kfs[k].median_depth > 0]
+        pending = self._pending_ba[2] if self._pending_ba is not None else None  # its pose and depth not yet settled
+        ids = [k for k in self.kf_order if k != pending and self.kfs[k].median_depth > 0]
         if not ids:
             return None
         T = np.stack([self.kfs[k].T_wc for k in ids])
