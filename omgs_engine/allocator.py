@@ -63,8 +63,9 @@ def tune_allocator() -> bool:
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
         params = [(M_MMAP_THRESHOLD, MMAP_THRESHOLD), (M_TRIM_THRESHOLD, TRIM_THRESHOLD), (M_TOP_PAD, TOP_PAD)]
-        if arena_max() > 0:
-            params.append((M_ARENA_MAX, arena_max()))
+        arenas = arena_max()
+        if arenas > 0:
+            params.append((M_ARENA_MAX, arenas))
         ok = all(libc.mallopt(param, value) == 1 for param, value in params)
     except (OSError, AttributeError) as exc:
         log.debug("malloc tuning unavailable: %s", exc)

@@ -74,8 +74,7 @@ class PoseAnswerer:
             return None
         g = np.asarray(g, np.float64) / np.linalg.norm(g)
         if self.gravity_frames:
-            mean = self.gravity_sum / np.linalg.norm(self.gravity_sum)
-            angle = float(np.degrees(np.arccos(np.clip(g @ mean, -1.0, 1.0))))
+            angle = float(np.degrees(np.arccos(np.clip(g @ self._down(), -1.0, 1.0))))
             if angle > self.cfg.max_gravity_change_deg:
                 self.gravity_ignored += 1
                 return f"gravity ignored: {angle:.1f} degrees from the session's (limit " \
@@ -83,6 +82,10 @@ class PoseAnswerer:
         self.gravity_sum += g
         self.gravity_frames += 1
         return None
+
+    def _down(self) -> np.ndarray:
+        """The session's gravity direction: the mean of the accepted unit vectors, normalised."""
+        return self.gravity_sum / np.linalg.norm(self.gravity_sum)
 
     # ------------------------------------------------------------------------------------------------ per frame
 
@@ -201,7 +204,7 @@ class PoseAnswerer:
         if self.device_world:
             out["alignment"] = self.alignment.status()
         if self.gravity_frames:
-            down = self.gravity_sum / np.linalg.norm(self.gravity_sum)
+            down = self._down()
             out["gravity"] = {"down": down.tolist(), "up": (-down).tolist(), "frames": self.gravity_frames,
                               "ignored": self.gravity_ignored}
         return out

@@ -107,7 +107,6 @@ def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt
 
     lam = 1e-3
     q = np.array([fx, K[0, 2], K[1, 2]], np.float64)  # the intrinsics: f (fx; fy = aspect f), cx, cy
-    f = fx
     c0 = cur = cost(poses, points, q)
     it = 0
     S = None
@@ -185,12 +184,11 @@ def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt
         if not improved or rel < 1e-6:
             break
     r, _, valid = residuals(poses, points, q)
-    f = q[0]
     inlier = valid & (np.linalg.norm(r, axis=1) < outlier_px)
     K_out, f_std = None, None
     if nf:
         K_out = np.array(K, np.float64).copy()
-        K_out[0, 0], K_out[1, 1], K_out[0, 2], K_out[1, 2] = f, f * aspect, q[1], q[2]
+        K_out[0, 0], K_out[1, 1], K_out[0, 2], K_out[1, 2] = q[0], q[0] * aspect, q[1], q[2]
         if S is not None:
             try:  # the marginal variance of f: its diagonal entry of the inverse reduced system
                 f_std = float(np.sqrt(max(np.linalg.inv(S)[6 * nc, 6 * nc], 0.0)))

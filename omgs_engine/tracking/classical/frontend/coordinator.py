@@ -27,6 +27,7 @@ from __future__ import annotations
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -67,7 +68,7 @@ class ClassicalFrontend(FrontendState, ImageInput, TrackSet, Initialiser, FrameT
         self.undistorter = Undistorter(intrinsics) if intrinsics.has_distortion else None
         self.intrinsics = intrinsics.undistorted()
         self.K = self.intrinsics.K
-        # (f0, sigma) once refine_focal() is called: the focal length is then free in every bundle adjustment
+        # (f0, sigma) once refine_focal() is called: the focal length then moves in the bundle adjustments
         self.focal_prior: tuple[float, float] | None = None
         self.principal_prior: tuple[float, float, float] | None = None  # (cx0, cy0, sigma) when it is free too
         self.focal_refined: dict[str, Any] | None = None  # the last adjustment's focal length, its std, their count
@@ -100,13 +101,15 @@ class ClassicalFrontend(FrontendState, ImageInput, TrackSet, Initialiser, FrameT
             self.principal_prior = None if principal_sigma is None else \
                 (float(self.K[0, 2]), float(self.K[1, 2]), float(principal_sigma))
 
-    def _set_focal(self, K: np.ndarray, std: float | None) -> None:
-        """A bundle adjustment refined the focal length: the frontend's camera from now on."""
-        from dataclasses import replace
-
+    def _use_camera(self, K: np.ndarray) -> None:
+        """The pinhole ``K`` [3, 3] becomes the frontend's camera (``K`` and ``intrinsics``)."""
         self.K = np.array(K, np.float64)
         self.intrinsics = replace(self.intrinsics, fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]),
                                   cy=float(K[1, 2]))
+
+    def _set_focal(self, K: np.ndarray, std: float | None) -> None:
+        """A bundle adjustment refined the focal length: the frontend's camera from now on, counted."""
+        self._use_camera(K)
         n = (self.focal_refined or {}).get("adjustments", 0) + 1
         self.focal_refined = {"f": float(K[0, 0]), "std": std, "adjustments": n, "cx": float(K[0, 2]),
                               "cy": float(K[1, 2])}

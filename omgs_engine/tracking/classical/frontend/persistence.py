@@ -124,12 +124,12 @@ class StatePersistence:
         self.focal_prior = None if fp is None else (float(fp[0]), float(fp[1]))
         pp = meta.get("principal_prior")
         self.principal_prior = None if pp is None else (float(pp[0]), float(pp[1]), float(pp[2]))
-        self.focal_refined = None
         self.intrinsics = self.source_intrinsics.undistorted()
         self.K = self.intrinsics.K
-        if meta.get("focal_refined") is not None:  # the camera as the adjustments left it
-            self._set_focal(np.array(meta["K"], np.float64), meta["focal_refined"].get("std"))
-            self.focal_refined = dict(meta["focal_refined"])
+        refined = meta.get("focal_refined")
+        self.focal_refined = None if refined is None else dict(refined)
+        if refined is not None:  # the camera as the adjustments left it
+            self._use_camera(np.array(meta["K"], np.float64))
         if "frame_obs.index" in state:
             ends = np.cumsum(state["frame_obs.count"])
             for i, a, b in zip(state["frame_obs.index"], ends - state["frame_obs.count"], ends):
