@@ -102,6 +102,10 @@ class ClassicalTrackingConfig(_Cfg):
                                           "below and no wait for a second agreeing solution")
     device_init_min_parallax_deg: float = Field(0.5, gt=0, description="median triangulation angle that suffices "
                                                 "once the device baseline is reached")
+    device_init_noise_sigmas: float = Field(3.0, ge=0, description="the device baseline must also exceed this many "
+                                            "standard deviations of its own noise (the device's position noise "
+                                            "estimated from the second differences of its track): a baseline a noisy "
+                                            "device only appears to have is not one. 0: the baseline alone decides")
     reacquire_keyframes: int = Field(3, ge=1, description="keyframes (closest viewing direction) searched")
     reacquire_radius_px: float = Field(8.0, gt=0, description="a reacquired point must lie this close to its projection")
     keyframe_min_tracked_ratio: float = Field(0.6, gt=0, le=1, description="new keyframe when tracked/ref falls below")

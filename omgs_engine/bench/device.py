@@ -148,6 +148,11 @@ def device_benchmark(frames, cfg, seed: int = 0, **corruption) -> dict[str, Any]
         fe = _ate(run["frontend_trajectory"], gt_of, "sim3")
         r["frontend_ate_sim3_m"] = None if fe is None else fe.ate_rmse_m
         r["frontend_true_scale"] = None if fe is None else fe.scale  # est -> GT
+        # the same on each half of the frontend's trajectory: how far one scale describes it at all (a monocular
+        # frontend's scale drifts; a scale error under that spread is not measurable on this clip)
+        ft = run["frontend_trajectory"]
+        halves = [_ate(h, gt_of, "sim3") for h in (ft[: len(ft) // 2], ft[len(ft) // 2:])]
+        r["frontend_true_scale_halves"] = [None if h is None else h.scale for h in halves]
         if name == "prior_on":
             st = run["status"]["alignment"]
             r["alignment_scale"] = st.get("scale")
@@ -257,3 +262,45 @@ def synthetic_turn_focal(seed: int = 3, frames: int = 30, width: int = 160, heig
 
 
 __all__ += ["synthetic_turn_focal"]
+
+
+def alignment_seeds(frames, cfg, seeds: int, **corruption) -> dict[str, Any]:
+    """The online alignment (:class:`~omgs_engine.tracking.prior.DeviceAlignment`, the session's settings) alone, over
+    ``seeds`` corruption seeds: the ground truth mapped by a known similarity stands for a perfect frontend, so what
+    is left is the estimator's own error against the device's noise, drift and jump. Per seed: the jump frames found
+    (against the true one), the error of the offset subtracted, the relative scale error; and a summary."""
+    from ..tracking.prior import DeviceAlignment
+
+    gt = np.stack([f.gt_T_wc for f in frames])
+    s_true, R0, t0 = 2.0, so3_exp(np.array([0.3, -0.2, 0.5])), np.array([0.1, 0.2, -0.3])
+    est = np.array(gt)  # est = A^-1 gt with A = (s_true, R0, t0): the frontend's world at half the metric scale
+    est[:, :3, :3] = np.einsum("ji,njk->nik", R0, gt[:, :3, :3])
+    est[:, :3, 3] = (gt[:, :3, 3] - t0) @ R0 / s_true
+    pc = cfg.system.device_prior
+    rows = []
+    for seed in range(seeds):
+        dev, meta = corrupt(gt, seed, **corruption)
+        al = DeviceAlignment(window=pc.window, min_pairs=pc.min_pairs, smooth=pc.smooth,
+                             max_scale_rel_std=pc.max_scale_rel_std)
+        for n in range(len(gt)):
+            al.add_pair(n, est[n], dev[n], 1.0)
+        k = meta["jump_frame"]
+        # the jump as the device poses carry it (mean over the frames after it minus before, noise and drift in)
+        true = (dev[k:, :3, 3] - gt[k:, :3, 3]).mean(0) - (dev[:k, :3, 3] - gt[:k, :3, 3]).mean(0)
+        found = [j["frame"] for j in al.jumps]
+        rows.append({"seed": seed, "jump_frame": k, "jumps_found": found, "jump_exact": found == [k],
+                     "offset_error_m": float(np.linalg.norm(al.offset - true)) if found else None,
+                     "scale_rel_error": abs(al.fit_result.s / s_true - 1.0),
+                     "scale_rel_std": al.fit_result.scale_std / al.fit_result.s})
+    err = np.array([r["scale_rel_error"] for r in rows])
+    return {"frames": len(frames), "corruption": {**corruption, "seeds": seeds}, "per_seed": rows,
+            "summary": {"jumps_exact": int(sum(r["jump_exact"] for r in rows)),
+                        "jumps_missed": int(sum(not r["jumps_found"] for r in rows)),
+                        "scale_rel_error_median": float(np.median(err)),
+                        "scale_rel_error_rms": float(np.sqrt(np.mean(err ** 2))),
+                        "scale_rel_error_max": float(err.max()),
+                        "seeds_under_2_percent": int((err < 0.02).sum())}}
+
+
+__all__ += ["alignment_seeds"]
+

@@ -21,6 +21,9 @@ def add_parser(bsub) -> None:
     p.add_argument("--drift", type=float, default=0.01, help="device drift at the end, fraction of the path length")
     p.add_argument("--jump-m", type=float, default=0.05, help="one jump of the device's world, metres")
     p.add_argument("--focal", action="store_true", help="also estimate the focal length with the intrinsics withheld")
+    p.add_argument("--alignment-seeds", type=int, default=0, metavar="N",
+                   help="instead of the runs: the online alignment alone on N corruption seeds, the ground truth "
+                   "(mapped by a known similarity) standing for a perfect frontend: jumps found, scale error")
     p.add_argument("--out", default=None, help="write the figures (with date, commit, machine, command) to this JSON")
     add_config_args(p)
     p.set_defaults(_handler=cmd_bench_device)
@@ -57,10 +60,15 @@ def cmd_bench_device(args: argparse.Namespace) -> int:
     if not frames or any(f.gt_T_wc is None for f in frames):
         print("omgs bench device: the data needs ground-truth poses for every frame", file=sys.stderr)
         return 2
-    out = {"data": args.data, "size": f"{frames[0].intrinsics.width}x{frames[0].intrinsics.height}",
-           **device_benchmark(frames, cfg, seed=args.seed, noise_m=args.noise_m, noise_deg=args.noise_deg,
-                              drift=args.drift, jump_m=args.jump_m)}
-    if args.focal:
+    corruption = dict(noise_m=args.noise_m, noise_deg=args.noise_deg, drift=args.drift, jump_m=args.jump_m)
+    if args.alignment_seeds > 0:
+        from ..bench.device import alignment_seeds
+
+        out = {"data": args.data, **alignment_seeds(frames, cfg, args.alignment_seeds, **corruption)}
+    else:
+        out = {"data": args.data, "size": f"{frames[0].intrinsics.width}x{frames[0].intrinsics.height}",
+               **device_benchmark(frames, cfg, seed=args.seed, **corruption)}
+    if args.focal and args.alignment_seeds <= 0:
         out["focal"] = focal_benchmark(frames, cfg)
         out["focal_synthetic_turn"] = synthetic_turn_focal()
     out["provenance"] = provenance(sys.argv[3:] if len(sys.argv) > 3 else [])

@@ -154,9 +154,14 @@ class DeviceAlignment:
     against the frontend's (scaled and rotated by the fit). A step residual over ``step_sigmas`` times its robust
     spread (and over ``jump_min_m``) is judged on the next pair: when skipping the frame makes the residual small it
     was one bad pose (weight 0); when the next step is normal again the device's world jumped (its offset is then
-    subtracted from that frame on). A jump while no step can be checked (the frontend lost) is found later on the
-    absolute residuals (``jump_frames`` consecutive ones agreeing on an offset over ``jump_sigmas`` times the fit's
-    residual).
+    subtracted from that frame on). A jump the device's noise hides in one step (5 cm under 1 cm of noise is inside
+    six sigmas of a step) is found a few pairs later as the change point of the residuals: the split of the last
+    ``2 jump_window`` pairs whose mean residuals before and after differ most, in standard errors, over
+    ``window_sigmas`` of them (and over ``jump_min_m``), where the device's own step is larger than the frontend's.
+    A jump while no step can be checked (the frontend lost) is found later on the absolute residuals
+    (``jump_frames`` consecutive ones agreeing on an offset over ``jump_sigmas`` times the fit's residual). A jump's
+    offset, first measured on the pairs that found it, becomes the mean residual of the ``jump_window`` pairs after
+    it minus that of the ones before, once they are in (local, so the frontend's own slow error cancels).
 
     The poses answered in the device's world are the frontend's mapped by the fit, plus the mean (Huber) residual of
     the ``smooth`` nearest pairs: the device's low-frequency agreement corrects the frontend's slow drift, the
@@ -164,10 +169,12 @@ class DeviceAlignment:
     """
 
     def __init__(self, window: int = 300, min_pairs: int = 8, max_scale_rel_std: float = 0.05, smooth: int = 15,
-                 step_sigmas: float = 6.0, jump_frames: int = 3, jump_sigmas: float = 3.0, jump_min_m: float = 0.02):
+                 step_sigmas: float = 6.0, jump_frames: int = 3, jump_sigmas: float = 3.0, jump_min_m: float = 0.02,
+                 jump_window: int = 10, window_sigmas: float = 6.0):
         self.window, self.min_pairs, self.max_scale_rel_std, self.smooth = window, min_pairs, max_scale_rel_std, smooth
         self.step_sigmas, self.jump_frames, self.jump_sigmas, self.jump_min_m = \
             step_sigmas, jump_frames, jump_sigmas, jump_min_m
+        self.jump_window, self.window_sigmas = jump_window, window_sigmas
         self.offset = np.zeros(3)  # subtracted from raw device positions (the sum of the jumps found)
         self.jumps: list[dict[str, Any]] = []
         self.outliers: list[int] = []  # frames whose device pose was found to be a single bad one
@@ -267,7 +274,8 @@ class DeviceAlignment:
         self.pairs[index] = self.history[index] = entry
         jump = None
         f = self.fit_result
-        if f is not None and f.n_inliers >= self.min_pairs and prev is not None:
+        stepped = f is not None and f.n_inliers >= self.min_pairs and prev is not None
+        if stepped:
             jump = self._check_steps(index, prev)
             self._refine_jump()
         elif f is not None and self.aligned:
@@ -275,6 +283,11 @@ class DeviceAlignment:
         while len(self.pairs) > self.window:
             self.pairs.popitem(last=False)
         self.refit()
+        if stepped and jump is None:
+            jump = self._check_window()
+            if jump is not None:
+                self._refine = jump["frame"]
+                self.refit()
         return jump
 
     def _check_steps(self, index: int, prev: int) -> dict[str, Any] | None:
@@ -307,10 +320,49 @@ class DeviceAlignment:
             self._dev_step_norms.append(dev_step)
         return jump
 
-    def _refine_jump(self, m: int = 5) -> None:
-        """``m`` pairs after a jump: its offset, first measured on one step (one frame's noise), becomes the mean
-        residual of the ``m`` pairs after it minus that of the ``m`` before (the frontend's own slow error cancels)."""
-        k = self._refine
+    def _check_window(self) -> dict[str, Any] | None:
+        """A jump inside the last ``2 jump_window`` pairs, found as the split of their residuals (under the current
+        fit) into a before and an after whose mean residuals differ most in standard errors (the maximum-likelihood
+        change point of a step in a mean); -> its record when one is found (its offset is then in force)."""
+        m, f = self.jump_window, self.fit_result
+        idx = [i for i in self.pairs if self.pairs[i][2] > 0][-2 * m:]  # single bad poses (weight 0) left out
+        if f is None or len(idx) < 2 * m or self._pending is not None:
+            return None
+        if any(idx[0] <= jp["frame"] <= idx[-1] for jp in self.jumps):
+            return None
+        T_est, T_dev, _ = self._arrays(idx)
+        r = T_dev[:, :3, 3] - (f.s * T_est[:, :3, 3] @ f.R.T + f.t)
+        n = len(idx)
+        csum = np.cumsum(r, axis=0)
+        best, p_best, d_best = 0.0, None, None
+        for p in range(3, n - 2):  # at least three pairs on each side
+            d = (csum[-1] - csum[p - 1]) / (n - p) - csum[p - 1] / p
+            z = float(np.linalg.norm(d)) * np.sqrt(p * (n - p) / n)
+            if z > best:
+                best, p_best, d_best = z, p, d
+        if p_best is None or p_best > n - 4:  # a split at the edge may still move: wait for one more pair
+            return None
+        # per-axis sigma of the residuals; the norm of a 3D standard normal is about 1.6 of it
+        sigma = max(f.residual_m / np.sqrt(3.0), 1e-4)
+        size = float(np.linalg.norm(d_best))
+        if best <= self.window_sigmas * 1.6 * sigma or size <= self.jump_min_m:
+            return None
+        a, k = idx[p_best - 1], idx[p_best]
+        # the device's, not the frontend's: the device's own step into frame k is the larger one
+        est_step = float(np.linalg.norm(f.s * f.R @ (self.history[k][0][:3, 3] - self.history[a][0][:3, 3])))
+        if self._device_step(a, k) <= est_step:
+            return None
+        self.offset = self.offset + d_best
+        self._set_offset(idx[p_best:], self.offset)
+        jump = {"frame": int(k), "offset_m": [float(v) for v in d_best], "size_m": size, "found_on": n}
+        self.jumps.append(jump)
+        return jump
+
+    def _refine_jump(self) -> None:
+        """``jump_window`` pairs after a jump: its offset, first measured on one step (one frame's noise) or on the
+        pairs that found it, becomes the mean residual of those pairs after it minus that of as many before (local,
+        so the frontend's own slow error cancels)."""
+        k, m = self._refine, self.jump_window
         if k is None:
             return
         idx = sorted(self.history)

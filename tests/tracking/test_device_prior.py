@@ -97,6 +97,45 @@ def test_alignment_absorbs_a_jump_of_the_device_world_and_flags_a_single_bad_pos
     assert np.sqrt(np.mean(np.square(err))) < 0.01
 
 
+def _unit(seed: int) -> np.ndarray:
+    v = np.random.default_rng(seed).normal(size=3)
+    return v / np.linalg.norm(v)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_a_jump_inside_the_device_noise_is_found_at_its_frame_and_costs_the_scale_nothing(seed):
+    """A 3 cm jump under 1 cm of device noise: inside six sigmas of one frame-to-frame step, so the step test alone
+    missed it now and then, and the scale then took the jump in (up to 24 % off on the TUM clip's path). The change
+    point of the residuals finds it at its frame, and its offset is measured on the pairs around it."""
+    n, at = 200, 80 + 10 * seed
+    dev = _walk(n, 10 + seed)
+    est = _to_est(dev)
+    raw = _noisy(dev, 20 + seed)
+    jump = 0.03 * _unit(seed)
+    raw[at:, :3, 3] += jump
+    al = DeviceAlignment(min_pairs=8)
+    for i in range(n):
+        al.add_pair(i, est[i], raw[i], 1.0)
+    assert [j["frame"] for j in al.jumps] == [at]
+    assert np.linalg.norm(al.offset - jump) < 0.01  # measured on 10 pairs on each side
+    fit = al.fit_result
+    assert fit.s == pytest.approx(A_S, rel=0.01)
+    assert al.status()["jumps"][0]["size_m"] == pytest.approx(0.03, abs=0.01)
+
+
+def test_a_jump_of_the_frontend_is_not_taken_for_the_device_s():
+    n = 160
+    dev = _walk(n, 4)
+    est = _to_est(dev)
+    est[100:, :3, 3] += np.array([0.05, 0.0, 0.0]) / A_S  # the frontend relocalised 5 cm off; the device is smooth
+    raw = _noisy(dev, 5)
+    al = DeviceAlignment(min_pairs=8)
+    for i in range(n):
+        al.add_pair(i, est[i], raw[i], 1.0)
+    assert al.jumps == []
+    assert np.allclose(al.offset, 0.0)
+
+
 def test_wild_motion_is_named():
     a = np.eye(4)
     b = np.eye(4)
@@ -204,3 +243,58 @@ def test_the_device_gravity_gives_the_session_its_up_and_a_bad_reading_is_ignore
     again.load_state_dict(pa.state_dict())
     assert again.status()["gravity"] == g
     assert PoseAnswerer(DevicePriorConfig()).status() is None  # no device, no gravity
+
+
+def _first_posed(noise_m: float, seed: int = 0):
+    """The classical frontend on the synthetic walk with device poses = ground truth + ``noise_m`` RMS position noise:
+    the result that ended initialisation and the device noise it estimated on the way."""
+    from dataclasses import replace
+
+    from omgs_engine.config import load_config
+    from omgs_engine.datasets import open_dataset
+    from omgs_engine.tracking import make_frontend
+
+    frames = list(open_dataset("synthetic:0", size=(160, 120), max_frames=20))
+    rng = np.random.default_rng(seed)
+    fe = make_frontend(load_config(None), frames[0].intrinsics)
+    noise = []
+    try:
+        for f in frames:
+            T = f.gt_T_wc.copy()
+            T[:3, 3] += noise_m / np.sqrt(3.0) * rng.normal(size=3)
+            r = fe.track(replace(f, device=DevicePose(T, None, 1.0, None)))
+            if r.info.get("init_device_noise_m") is not None:
+                noise.append(r.info["init_device_noise_m"])
+            if r.status is not TrackStatus.INITIALIZING:
+                return f.index, r.info, noise
+    finally:
+        close = getattr(fe, "close", None)
+        if close is not None:
+            close()
+    raise AssertionError("never initialised")
+
+
+def test_a_precise_device_initialises_at_once_and_a_noisy_baseline_does_not_count():
+    """The device baseline that triggers initialisation must beat the device's own noise: with 3 cm of noise a
+    3-4 cm "baseline" is noise (on the TUM clip with 1 cm of noise it triggered a two-view pair of 0.5 degrees at frame
+    5, and the frontend then lost 27 frames)."""
+    at, info, _ = _first_posed(0.001)
+    assert "init_by_device_baseline_m" in info and at <= 6
+    at_noisy, info_noisy, noise = _first_posed(0.03)
+    assert "init_by_device_baseline_m" not in info_noisy  # the frontend's own two-view test initialised
+    assert noise and 0.02 < np.median(noise) < 0.04  # the noise is estimated from the device track itself
+    assert at_noisy >= at
+
+
+def test_the_alignment_bench_finds_each_seed_s_jump_on_a_perfect_frontend():
+    """``omgs bench device --alignment-seeds``: the estimator alone over corruption seeds (1 cm, 0.5 degrees, 1 %
+    drift, a 5 cm jump), the ground truth standing for a perfect frontend."""
+    from omgs_engine.bench.device import alignment_seeds
+    from omgs_engine.config import load_config
+    from omgs_engine.datasets import open_dataset
+
+    frames = list(open_dataset("synthetic:0", size=(80, 60), max_frames=120))
+    out = alignment_seeds(frames, load_config(None), 3)
+    assert len(out["per_seed"]) == 3 and out["summary"]["jumps_missed"] == 0
+    assert all(abs(r["jumps_found"][0] - r["jump_frame"]) <= 1 for r in out["per_seed"])
+    assert out["summary"]["scale_rel_error_max"] < 0.02  # the target of the device benchmark

@@ -50,6 +50,12 @@ class Initialiser:
         device_baseline = None if device is None or ref.get("device") is None else \
             float(np.linalg.norm(device[:3, 3] - ref["device"][:3, 3]))
         by_device = device_baseline is not None and device_baseline >= self.cfg.device_init_baseline_m
+        if by_device and self.cfg.device_init_noise_sigmas > 0:
+            noise = self._device_noise_m()
+            info["init_device_noise_m"] = noise
+            # the norm of the difference of two positions with isotropic noise of RMS n has RMS sqrt(2) n
+            by_device = noise is not None and device_baseline >= \
+                self.cfg.device_init_baseline_m + self.cfg.device_init_noise_sigmas * np.sqrt(2.0) * noise
         # the reference is given up on this frame when it lost too many tracks
         keep_ref = self._shares_enough(ref, len(common_ref))
         if len(self.buffer) - 1 > self.ref_buffer_pos and not by_device:
@@ -88,6 +94,19 @@ class Initialiser:
             self.ref_buffer_pos = self._next_reference()
             info["init_reference_reset"] = True
         return TrackResult(frame.index, float(frame.timestamp), None, TrackStatus.INITIALIZING, info=info)
+
+    def _device_noise_m(self, min_samples: int = 3) -> float | None:
+        """The device's position noise (RMS over the three axes, metres) from the buffered frames' device poses:
+        the median norm of their second differences (consecutive frames), which for a hand-held motion sampled at
+        camera rates is the noise's (6 times its variance) more than the motion's. None with fewer than
+        ``min_samples`` second differences."""
+        p = [b["device"][:3, 3] for b in self.buffer if b.get("device") is not None]
+        if len(p) < min_samples + 2:
+            return None
+        p = np.asarray(p)
+        d2 = np.linalg.norm(p[2:] - 2.0 * p[1:-1] + p[:-2], axis=1)
+        # the median norm of an isotropic 3D Gaussian is 1.538 per-axis sigmas, i.e. 0.888 of its RMS norm
+        return float(np.median(d2) / 0.888 / np.sqrt(6.0))
 
     def _shares_enough(self, b: dict[str, Any], n_common: int) -> bool:
         """Whether buffered frame ``b`` may stay (or become) the reference: it shares ``n_common`` tracks with the
