@@ -353,7 +353,10 @@ class DeviceAlignment:
         if self._device_step(a, k) <= est_step:
             return None
         self.offset = self.offset + d_best
-        self._set_offset(idx[p_best:], self.offset)
+        self._set_offset([i for i in self.history if i >= k], self.offset)  # the bad single poses after it too
+        for i, entry in self.device_only.items():  # and the frames the frontend did not pose since
+            if i >= k:
+                entry[3] = self.offset.copy()
         jump = {"frame": int(k), "offset_m": [float(v) for v in d_best], "size_m": size, "found_on": n}
         self.jumps.append(jump)
         return jump
