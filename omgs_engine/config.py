@@ -271,8 +271,10 @@ class MappingConfig(_Cfg):
     voxel_size: float = Field(0.0, ge=0, description="de-duplication voxel; 0 = from pixel footprint")
     pixel_stride: int = Field(1, ge=1, description="keep one pointmap pixel in stride x stride (at least the "
                               "tracking-to-map resolution ratio, so one Gaussian per map pixel)")
-    init_opacity: float = Field(0.9, gt=0, lt=1, description="opacity of new Gaussians, in (0, 1); chosen with "
-                                "init_scale on the synthetic scene")
+    init_opacity: float = Field(0.5, gt=0, lt=1, description="opacity of new Gaussians, in (0, 1). 0.5 (3DGS seeds "
+                                "0.1): on the 200 TUM fr1/rpy frames (the one real clip here, chosen there) held-out "
+                                "PSNR +0.6 dB and SSIM +0.04 over 0.9, the renders far less speckled; -0.2 dB on the "
+                                "antialiased synthetic scene (docs/notes/2026-12-20-seed-opacity.md)")
     init_scale: float = Field(0.5, gt=0, description="initial Gaussian scale in pixel footprints (depth / focal), "
                               "> 0; chosen on the synthetic scene and the 200 TUM frames")
     prune_opacity: float = Field(0.005, ge=0, le=1)
