@@ -303,4 +303,3 @@ def alignment_seeds(frames, cfg, seeds: int, **corruption) -> dict[str, Any]:
 
 
 __all__ += ["alignment_seeds"]
-

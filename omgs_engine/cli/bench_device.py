@@ -60,7 +60,7 @@ def cmd_bench_device(args: argparse.Namespace) -> int:
     if not frames or any(f.gt_T_wc is None for f in frames):
         print("omgs bench device: the data needs ground-truth poses for every frame", file=sys.stderr)
         return 2
-    corruption = dict(noise_m=args.noise_m, noise_deg=args.noise_deg, drift=args.drift, jump_m=args.jump_m)
+    corruption = {"noise_m": args.noise_m, "noise_deg": args.noise_deg, "drift": args.drift, "jump_m": args.jump_m}
     if args.alignment_seeds > 0:
         from ..bench.device import alignment_seeds
 

@@ -97,9 +97,9 @@ class Initialiser:
 
     def _device_noise_m(self, min_samples: int = 3) -> float | None:
         """The device's position noise (RMS over the three axes, metres) from the buffered frames' device poses:
-        the median norm of their second differences (consecutive frames), which for a hand-held motion sampled at
-        camera rates is the noise's (6 times its variance) more than the motion's. None with fewer than
-        ``min_samples`` second differences."""
+        the median norm of their second differences (consecutive frames). For a hand-held motion sampled at camera
+        rates a second difference is mostly noise (its variance six times the positions'), little acceleration.
+        None with fewer than ``min_samples`` second differences."""
         p = [b["device"][:3, 3] for b in self.buffer if b.get("device") is not None]
         if len(p) < min_samples + 2:
             return None
