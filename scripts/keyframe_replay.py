@@ -3,7 +3,7 @@
 The synthetic scene's frames played forward and back (as ``scripts/load_test.py`` sends them), optionally with a
 share of the frames dropped at random (what an overloaded live session's tracker sees), tracked in process by the
 classical frontend alone. Prints, per pass over the path, the keyframes made and the rule that made each
-(``relocalized``, ``tracked_ratio``, ``parallax_or_interval``), the answers per tracking status and the ATE (Sim(3)).
+(the frontend's ``keyframe_reason``: ``relocalized``, ``tracked_ratio``, ``parallax``, ``interval``), the answers per tracking status and the ATE (Sim(3)).
 
     .venv/bin/python scripts/keyframe_replay.py --frames 1800 --keep 0.2 --json out.json
     .venv/bin/python scripts/keyframe_replay.py --set keyframe_revisit_angle_deg=0   # the rule off
@@ -28,7 +28,6 @@ def replay(frames: int, keep: float, unique: int, width: int, height: int, seed:
     from omgs_engine.config import ClassicalTrackingConfig
     from omgs_engine.datasets.synthetic import render_sequence
     from omgs_engine.eval.trajectory import ate
-    from omgs_engine.tracking.base import TrackStatus
     from omgs_engine.tracking.classical import ClassicalFrontend
 
     seq = list(render_sequence(0, unique, width, height))
@@ -37,22 +36,13 @@ def replay(frames: int, keep: float, unique: int, width: int, height: int, seed:
     stream = [dataclasses.replace(seq[order[i % len(order)]], index=i, timestamp=i / 30.0)
               for i in range(frames) if rng.random() < keep]
     fe = ClassicalFrontend(ClassicalTrackingConfig(**overrides), seq[0].intrinsics)
-    made: list[tuple[int, str]] = []
-    decide = fe._need_keyframe
-
-    def need(index, T_wc, status):  # the frontend's own rule, with the reason it fired for
-        n_tracked = int((fe.trk_mp >= 0).sum())
-        ref = fe.ref_kf_tracked
-        yes = decide(index, T_wc, status)
-        if yes:
-            why = "relocalized" if status == TrackStatus.RELOCALIZED else \
-                "tracked_ratio" if n_tracked < fe.cfg.keyframe_min_tracked_ratio * max(ref, 1) else \
-                "parallax_or_interval"
-            made.append((index, why))
-        return yes
-
-    fe._need_keyframe = need
-    status = Counter(fe.track(f).status.value for f in stream)
+    made: list[tuple[int, str]] = []  # keyframes after initialisation, with the reason the frontend gives
+    status: Counter = Counter()
+    for f in stream:
+        r = fe.track(f)
+        status[r.status.value] += 1
+        if "keyframe_reason" in r.info:
+            made.append((f.index, r.info["keyframe_reason"]))
     fe.flush()
     traj = fe.trajectory()
     err = ate(np.array([t for _, t, _ in traj]), np.stack([T for _, _, T in traj]),

@@ -360,7 +360,12 @@ def test_a_revisit_or_a_camera_standing_still_adds_no_keyframe(sequence, revisit
     order = list(range(n)) + list(range(n - 2, 0, -1)) + list(range(n)) + [n - 1] * 60
     stream = _replayed(sequence, order)
     fe = ClassicalFrontend(ClassicalTrackingConfig(keyframe_revisit_angle_deg=revisit_deg), sequence[0].intrinsics)
-    made = [f.index for f in stream if fe.track(f).is_keyframe]
+    results = [(f.index, fe.track(f)) for f in stream]
+    made = [i for i, r in results if r.is_keyframe]
+    # every keyframe after initialisation says which rule made it; a frame that is none says nothing
+    reasons = {i: r.info.get("keyframe_reason") for i, r in results}
+    assert all(reasons[i] in ("relocalized", "tracked_ratio", "parallax", "interval") for i in made if i > made[1])
+    assert all(reasons[i] is None for i, r in results if not r.is_keyframe)
     first_pass = [i for i in made if i < n]
     later = [i for i in made if i >= n + 2]  # the turn itself may still add one
     still = [i for i in made if i >= len(order) - 60]

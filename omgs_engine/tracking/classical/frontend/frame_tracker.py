@@ -32,7 +32,9 @@ class FrameTracker:
             has = self.trk_mp >= 0
             self.frame_obs[frame.index] = (self.trk_mp[has].astype(np.int64), self.trk_uv[has].astype(np.float32))
         new_kf, moved = None, {}
-        if status != TrackStatus.LOST and self._need_keyframe(frame.index, T_wc, status):
+        reason = None if status == TrackStatus.LOST else self._keyframe_reason(frame.index, T_wc, status)
+        if reason is not None:
+            info["keyframe_reason"] = reason
             new_kf, moved = self._insert_keyframe(frame, image, gray, T_wc)
         else:
             kf_id = self.kf_order[-1]

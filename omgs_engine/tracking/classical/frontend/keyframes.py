@@ -18,12 +18,15 @@ from .tracks import colour_at
 class KeyframePolicy:
     """Mixin of :class:`ClassicalFrontend`: the keyframes ``kfs`` / ``kf_order``."""
 
-    def _need_keyframe(self, index: int, T_wc: np.ndarray, status: TrackStatus) -> bool:
+    def _keyframe_reason(self, index: int, T_wc: np.ndarray, status: TrackStatus) -> str | None:
+        """Why the frame at ``T_wc`` becomes a keyframe (``relocalized``, ``tracked_ratio``: too few of the reference
+        keyframe's points tracked, ``parallax``, ``interval``), or None when it does not; the reason goes into the
+        frame's ``TrackResult.info["keyframe_reason"]``."""
         if status == TrackStatus.RELOCALIZED:
-            return True
+            return "relocalized"
         n_tracked = int((self.trk_mp >= 0).sum())
         if n_tracked < self.cfg.keyframe_min_tracked_ratio * max(self.ref_kf_tracked, 1):
-            return True
+            return "tracked_ratio"
         interval = index - self.last_kf_index >= self.cfg.keyframe_max_interval
         kf = self.kfs[self.kf_order[-1]]
         # translation parallax: baseline over median scene depth, as an angle
@@ -31,8 +34,10 @@ class KeyframePolicy:
         parallax = kf.median_depth > 0 and np.degrees(np.arctan2(base, kf.median_depth)) >= \
             self.cfg.keyframe_min_parallax_deg
         if not (interval or parallax):
-            return False
-        return self.cfg.keyframe_revisit_angle_deg <= 0 or self._covering_keyframe(T_wc) is None
+            return None
+        if self.cfg.keyframe_revisit_angle_deg > 0 and self._covering_keyframe(T_wc) is not None:
+            return None
+        return "parallax" if parallax else "interval"
 
     def _covering_keyframe(self, T_wc: np.ndarray) -> int | None:
         """The keyframe that already sees what a frame at ``T_wc`` sees, if any: its baseline to the frame subtends
