@@ -195,3 +195,22 @@ def test_a_session_without_intrinsics_reports_the_refined_focal_length():
     # ... and the final one over every keyframe, under the estimate's loose prior, goes the rest of the way
     assert est["refined"]["adjustments"] > live["refined"]["adjustments"]
     assert abs(est["refined"]["f"] / true_f - 1) < 0.5 * abs(est["f"] / true_f - 1)
+
+
+def test_local_adjustments_step_the_principal_point_and_the_final_one_takes_its_prior():
+    """With ``focal_principal_sigma_px`` the principal point is refined like the focal length: a local adjustment
+    may only step from the current point (half the PnP gate), the final one takes the loose prior it started from."""
+    from omgs_engine.camera import Intrinsics
+    from omgs_engine.config import ClassicalTrackingConfig
+    from omgs_engine.tracking.classical import ClassicalFrontend
+
+    cfg = ClassicalTrackingConfig()
+    fe = ClassicalFrontend(cfg, Intrinsics(250.0, 250.0, 159.5, 119.5, 320, 240))
+    try:
+        assert fe._principal_prior_for(False) is None and fe._principal_prior_for(True) is None  # held
+        fe.refine_focal(250.0, 25.0, 16.0)
+        fe.K[0, 2], fe.K[1, 2] = 162.0, 117.0  # where earlier adjustments moved it
+        assert fe._principal_prior_for(False) == (162.0, 117.0, 0.5 * cfg.pnp_reprojection_px)
+        assert fe._principal_prior_for(True) == (159.5, 119.5, 16.0)
+    finally:
+        fe.close()

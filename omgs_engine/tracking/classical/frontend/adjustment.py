@@ -58,7 +58,8 @@ class LocalAdjustment:
         return {"cams": cams, "fixed": fixed, "pids": pids, "ci": np.array(ci), "pi": np.array(pi),
                 "uv": np.array(uvs), "poses": np.stack([self.kfs[k].T_cw for k in cams]),
                 "X0": self.map.points_of(pids), "iterations": iterations or self.cfg.ba_iterations,
-                "K": self.K.copy(), "focal_prior": self._focal_prior_for(final), "principal_prior": self.principal_prior}
+                "K": self.K.copy(), "focal_prior": self._focal_prior_for(final),
+                "principal_prior": self._principal_prior_for(final)}
 
     def _focal_prior_for(self, final: bool) -> tuple[float, float] | None:
         """The focal length's prior in one adjustment (None: held). The final adjustment over every keyframe takes
@@ -73,6 +74,17 @@ class LocalAdjustment:
         f = float(self.K[0, 0])
         corner = 0.5 * float(np.hypot(self.intrinsics.width, self.intrinsics.height))
         return f, f * 0.5 * self.cfg.pnp_reprojection_px / corner
+
+    def _principal_prior_for(self, final: bool) -> tuple[float, float, float] | None:
+        """The same for the principal point (None: held): the final adjustment takes the prior of ``refine_focal``
+        (the point it started from, ``focal_principal_sigma_px``), a local one steps from the current point by a
+        standard deviation of half the PnP gate in pixels (a shift of the principal point shifts the whole image)."""
+        if self.principal_prior is None:
+            return None
+        if final:
+            return self.principal_prior
+        sigma = min(0.5 * self.cfg.pnp_reprojection_px, self.principal_prior[2])
+        return float(self.K[0, 2]), float(self.K[1, 2]), sigma
 
     def _solve_ba(self, p: dict[str, Any]):
         """A pure function of the problem (safe in the background thread)."""
