@@ -276,12 +276,10 @@ def alignment_seeds(frames, cfg, seeds: int, **corruption) -> dict[str, Any]:
     est = np.array(gt)  # est = A^-1 gt with A = (s_true, R0, t0): the frontend's world at half the metric scale
     est[:, :3, :3] = np.einsum("ji,njk->nik", R0, gt[:, :3, :3])
     est[:, :3, 3] = (gt[:, :3, 3] - t0) @ R0 / s_true
-    pc = cfg.system.device_prior
     rows = []
     for seed in range(seeds):
         dev, meta = corrupt(gt, seed, **corruption)
-        al = DeviceAlignment(window=pc.window, min_pairs=pc.min_pairs, smooth=pc.smooth,
-                             max_scale_rel_std=pc.max_scale_rel_std)
+        al = DeviceAlignment.from_config(cfg.system.device_prior)
         for n in range(len(gt)):
             al.add_pair(n, est[n], dev[n], 1.0)
         k = meta["jump_frame"]

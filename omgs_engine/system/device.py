@@ -35,8 +35,7 @@ class PoseAnswerer:
 
     def __init__(self, cfg: DevicePriorConfig, provisional: bool = True):
         self.cfg, self.provisional = cfg, provisional
-        self.alignment = DeviceAlignment(window=cfg.window, min_pairs=cfg.min_pairs, smooth=cfg.smooth,
-                                         max_scale_rel_std=cfg.max_scale_rel_std)
+        self.alignment = DeviceAlignment.from_config(cfg)
         self.device_world = False  # answers are in the device's world (once a device pose was accepted)
         self.last_device: tuple[float, np.ndarray] | None = None  # (timestamp, raw T_wc) of the last accepted
         self.carrying = False  # the frontend is lost and the device pose carries the session

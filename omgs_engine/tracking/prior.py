@@ -190,6 +190,12 @@ class DeviceAlignment:
         self._refine: int | None = None  # the frame of the latest jump, while its offset awaits refinement
         self._recent_residuals: collections.deque[tuple[int, np.ndarray]] = collections.deque(maxlen=jump_frames)
 
+    @classmethod
+    def from_config(cls, cfg) -> "DeviceAlignment":
+        """The alignment with a session's settings (:class:`~omgs_engine.config.DevicePriorConfig`)."""
+        return cls(window=cfg.window, min_pairs=cfg.min_pairs, smooth=cfg.smooth,
+                   max_scale_rel_std=cfg.max_scale_rel_std)
+
     def state_dict(self) -> dict[str, Any]:
         """Everything :meth:`load_state_dict` needs to go on as if never stopped (the fit is recomputed from the
         pairs, which is what :meth:`refit` does after every pair anyway)."""
@@ -260,10 +266,12 @@ class DeviceAlignment:
         _, db, _, ob = self.history[b]
         return float(np.linalg.norm((db[:3, 3] - ob) - (da[:3, 3] - oa)))
 
-    def _set_offset(self, frames: list[int], offset: np.ndarray) -> None:
+    def _set_offset(self, frames, offset: np.ndarray) -> None:
+        """``offset`` in force for ``frames``: those with a pair and those the device alone posed."""
         for i in frames:
-            if i in self.history:
-                self.history[i][3] = offset.copy()
+            entry = self.history.get(i) or self.device_only.get(i)
+            if entry is not None:
+                entry[3] = offset.copy()
 
     def add_pair(self, index: int, T_est: np.ndarray, T_dev_raw: np.ndarray, weight: float) -> dict[str, Any] | None:
         """Record a frame with both poses and refit; -> a jump record when this frame confirmed a device-world jump
@@ -330,8 +338,7 @@ class DeviceAlignment:
             return None
         if any(idx[0] <= jp["frame"] <= idx[-1] for jp in self.jumps):
             return None
-        T_est, T_dev, _ = self._arrays(idx)
-        r = T_dev[:, :3, 3] - (f.s * T_est[:, :3, 3] @ f.R.T + f.t)
+        r = self._residuals(f, idx)
         n = len(idx)
         csum = np.cumsum(r, axis=0)
         best, p_best, d_best = 0.0, None, None
@@ -353,10 +360,8 @@ class DeviceAlignment:
         if self._device_step(a, k) <= est_step:
             return None
         self.offset = self.offset + d_best
-        self._set_offset([i for i in self.history if i >= k], self.offset)  # the bad single poses after it too
-        for i, entry in self.device_only.items():  # and the frames the frontend did not pose since
-            if i >= k:
-                entry[3] = self.offset.copy()
+        # every frame from k on: the bad single poses and the frames the device alone posed too
+        self._set_offset([i for i in (*self.history, *self.device_only) if i >= k], self.offset)
         jump = {"frame": int(k), "offset_m": [float(v) for v in d_best], "size_m": size, "found_on": n}
         self.jumps.append(jump)
         return jump
@@ -423,11 +428,16 @@ class DeviceAlignment:
         T_dev = np.stack([self.corrected(self.history[i][1], self.history[i][3]) for i in idx])
         return T_est, T_dev, np.array([self.history[i][2] for i in idx])
 
+    def _residuals(self, fit: Sim3Fit, idx: list[int]) -> np.ndarray:
+        """The device positions minus the fit's image of the frontend's, [n, 3] metres."""
+        T_est, T_dev, _ = self._arrays(idx)
+        return T_dev[:, :3, 3] - (fit.s * T_est[:, :3, 3] @ fit.R.T + fit.t)
+
     def _mean_residual(self, fit: Sim3Fit, idx: list[int]) -> np.ndarray:
         if not idx:
             return np.zeros(3)
-        T_est, T_dev, w = self._arrays(idx)
-        r = T_dev[:, :3, 3] - (fit.s * T_est[:, :3, 3] @ fit.R.T + fit.t)
+        r = self._residuals(fit, idx)
+        w = np.array([self.history[i][2] for i in idx])
         n = np.linalg.norm(r, axis=1)
         delta = max(3.0 * float(np.median(n)) / 1.538, 1e-3)
         w = w * _huber_weights(n, delta)
